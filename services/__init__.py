@@ -1,0 +1,1 @@
+"""Valun services."""

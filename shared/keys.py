@@ -1,0 +1,84 @@
+"""The Zenoh key space of Valun: every key is built here and documented in
+docs/messages.md. All keys are rooted at ``valun/<mission>/``.
+
+State streams (flow field, m snapshot, statuses, clock, latest fix/telemetry) also have a
+"latest value" queryable on the same key, so a late joiner can ``get`` the current state.
+"""
+from __future__ import annotations
+
+ROOT = "valun"
+
+
+class Keys:
+    """Key builder for one mission (``mission`` is the scenario/mission name)."""
+
+    def __init__(self, mission: str) -> None:
+        if not mission or any(c in mission for c in "/*$?#"):
+            raise ValueError(f"bad mission name {mission!r}")
+        self.mission = mission
+        self.base = f"{ROOT}/{mission}"
+
+    # drifters (land unit gateway) -> DrifterFix
+    def drifter_fix(self, drifter_id: int | str = "*") -> str:
+        return f"{self.base}/drifters/{drifter_id}/fix"
+
+    # flow-fit (remote workstation) -> FlowField
+    @property
+    def flow_field(self) -> str:
+        return f"{self.base}/flow/field"
+
+    # GCS -> FieldSnapshot
+    @property
+    def field_snapshot(self) -> str:
+        return f"{self.base}/gcs/field"
+
+    # GCS -> UavCommand
+    def uav_command(self, uav_id: int | str = "*") -> str:
+        return f"{self.base}/uav/{uav_id}/command"
+
+    # UAV agent -> UavTelemetry
+    def uav_telemetry(self, uav_id: int | str = "*") -> str:
+        return f"{self.base}/uav/{uav_id}/telemetry"
+
+    # UAV agent -> ImageCapture
+    def uav_capture(self, uav_id: int | str = "*") -> str:
+        return f"{self.base}/uav/{uav_id}/capture"
+
+    # detector -> Detection
+    def detection(self, uav_id: int | str = "*") -> str:
+        return f"{self.base}/detections/{uav_id}"
+
+    # every service -> ServiceStatus
+    def status(self, service: str = "*") -> str:
+        return f"{self.base}/status/{service}"
+
+    # liveliness token of a running service instance
+    def alive(self, service: str = "*", instance: str = "*") -> str:
+        return f"{self.base}/alive/{service}/{instance}"
+
+    # supervisor -> ClockState
+    @property
+    def clock(self) -> str:
+        return f"{self.base}/clock"
+
+    # sea simulator (simulation only) -> SeaTruth
+    @property
+    def sim_truth(self) -> str:
+        return f"{self.base}/sim/truth"
+
+    # sea simulator queryable: current truth field on request (GridSpec query -> FlowField)
+    @property
+    def sim_current(self) -> str:
+        return f"{self.base}/sim/current"
+
+    # operator (web) -> OperatorAction; owners reply with ActionAck on action_ack
+    def operator_action(self, owner: str = "*") -> str:
+        return f"{self.base}/operator/{owner}/action"
+
+    @property
+    def action_ack(self) -> str:
+        return f"{self.base}/operator/ack"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.base}/**"

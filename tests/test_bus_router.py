@@ -1,0 +1,43 @@
+"""The bus over a real router process: pub/sub, latest-value queryable, liveliness,
+corrupt payloads counted."""
+import threading
+import time
+
+import numpy as np
+
+from shared.bus import Bus
+from shared.keys import Keys
+from shared.messages import FieldSnapshot, GridSpec, ServiceStatus
+
+
+def test_pubsub_latest_and_liveliness(router):
+    keys = Keys("t")
+    a, b = Bus(mode="client", connect=[router]), Bus(mode="client", connect=[router])
+    try:
+        got, ev = [], threading.Event()
+
+        def on(key, msg):
+            got.append(msg)
+            ev.set()
+
+        b.subscribe(keys.status("*"), on, expect=ServiceStatus)
+        b.subscribe(keys.status("*"), lambda k, m: None)  # a second subscriber on the same key
+        time.sleep(0.3)
+        a.put_raw(keys.status("junk"), b"\x93garbage")  # corrupt: counted, not delivered
+        a.publish_state(keys.status("x"), ServiceStatus("x", "1", 1.0, "running", {"n": 3}))
+        assert ev.wait(5)
+        assert got[0].counters == {"n": 3}
+        time.sleep(0.2)
+        assert b.counters["decode_errors"] >= 1
+        latest = b.get_latest(keys.status("*"), ServiceStatus)
+        assert [m.service for m in latest] == ["x"]
+        a.alive(keys.alive("svc", "1"))
+        time.sleep(0.3)
+        assert b.alive_now(keys.alive("svc", "*")) == [keys.alive("svc", "1")]
+        snap = FieldSnapshot(2.0, GridSpec(0, 0, 20, 4, 3), np.ones((3, 4), np.float32), 0.1, 0.0, 0.4, 1.0)
+        a.publish_state(keys.field_snapshot, snap)
+        (late,) = b.get_latest(keys.field_snapshot)
+        assert late.m.shape == (3, 4) and late.eta == 0.1
+    finally:
+        a.close()
+        b.close()
