@@ -83,3 +83,18 @@ class MissionClock:
                     return False
             else:
                 time.sleep(wait)
+
+
+def follow_clock(clock: MissionClock, bus, keys) -> None:
+    """Keep ``clock`` in step with the ClockState the supervisor publishes on
+    ``keys.clock`` (a time-scale change mid-mission, a pause), and pick up the current
+    one from its latest-value queryable at start."""
+    def on_state(_key: str, st: ClockState) -> None:
+        clock.update(st)
+
+    bus.subscribe(keys.clock, on_state, expect=ClockState)
+    try:
+        for st in bus.get_latest(keys.clock, ClockState, timeout_s=1.0):
+            clock.update(st)
+    except Exception:  # no supervisor publishing a clock: the env anchor stands
+        pass

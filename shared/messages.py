@@ -234,7 +234,7 @@ MESSAGE_TYPES: dict[str, type] = {
 
 def _pack_value(v: Any) -> Any:
     if isinstance(v, np.ndarray):
-        a = np.ascontiguousarray(v)
+        a = np.ascontiguousarray(v).reshape(v.shape)  # ascontiguousarray makes 0-d arrays 1-d
         dt = a.dtype.newbyteorder("<") if a.dtype.byteorder not in ("|", "<", "=") or a.dtype.byteorder == "=" else a.dtype
         a = a.astype(dt, copy=False)
         return {"__nd__": 1, "dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}

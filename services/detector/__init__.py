@@ -1,0 +1,1 @@
+"""Small-target detector: CenterNet-style model, tiled inference, georeferencing, services."""

@@ -1,0 +1,106 @@
+"""``valun detector train | eval | serve``.
+
+- ``train``: renders procedural tiles (and optionally mixes a user's YOLO-format images),
+  trains the model, then (unless ``--no-eval``) chooses the operating threshold on the
+  validation split and measures the held-out test set, writing the weights and
+  ``metrics.json`` beside them.
+- ``eval``: the same measurement for existing weights (``--write-metrics`` to update
+  the metrics file that the scenario's sensing model reads).
+- ``serve``: the onboard/live detector service (services.detector.service).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger("valun.detector")
+
+
+def _train(argv: list[str]) -> int:
+    from services.detector import evaluate
+    from services.detector.tiling import METRICS_PATH, WEIGHTS_PATH
+    from services.detector.train import TrainConfig, save, train
+    from shared.scenario import load_scenario
+
+    d = TrainConfig()
+    ap = argparse.ArgumentParser(prog="valun detector train")
+    ap.add_argument("--scenario", default="valun_bay")
+    ap.add_argument("--out", default=str(WEIGHTS_PATH))
+    ap.add_argument("--tiles", type=int, default=d.n_tiles, help="procedural training tiles")
+    ap.add_argument("--steps", type=int, default=d.steps)
+    ap.add_argument("--batch", type=int, default=d.batch)
+    ap.add_argument("--lr", type=float, default=d.lr)
+    ap.add_argument("--time-budget-s", type=float, default=d.time_budget_s)
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--yolo", default="", help="folder with images/ and labels/ (YOLO txt) to mix in")
+    ap.add_argument("--yolo-fraction", type=float, default=d.yolo_fraction)
+    ap.add_argument("--device", default="", help="cpu | cuda (default: cuda when present)")
+    ap.add_argument("--threads", type=int, default=d.threads)
+    ap.add_argument("--no-eval", action="store_true", help="skip threshold choice and held-out metrics")
+    ap.add_argument("--eval-frames", type=int, default=evaluate.DEFAULT_FRAMES)
+    a = ap.parse_args(argv)
+    sc = load_scenario(a.scenario)
+    cfg = TrainConfig(n_tiles=a.tiles, steps=a.steps, batch=a.batch, lr=a.lr, time_budget_s=a.time_budget_s,
+                      seed=a.seed, yolo_dir=a.yolo, yolo_fraction=a.yolo_fraction, device=a.device, threads=a.threads)
+
+    def progress(step, total, loss, parts, wall):
+        print(f"step {step + 1}/{total} loss {loss:.3f} (hm {parts['hm']:.3f} size {parts['size']:.3f} "
+              f"off {parts['off']:.3f}) {wall:.0f}s", flush=True)
+
+    model, losses = train(sc.camera, cfg, out_path=a.out, progress=progress)
+    print(f"weights written to {a.out}", flush=True)
+    if a.no_eval:
+        return 0
+    metrics = evaluate.measure(sc.camera, model, n_frames=a.eval_frames, progress=print)
+    metrics["training"] = {"command": "valun detector train " + " ".join(argv), "steps": len(losses),
+                           "final_loss": float(sum(losses[-50:]) / max(len(losses[-50:]), 1))}
+    save(model, a.out, {"train": vars(a)}, threshold=metrics["threshold"])
+    out_metrics = Path(a.out).with_name(METRICS_PATH.name)
+    out_metrics.write_text(json.dumps(metrics, indent=2) + "\n")
+    print(json.dumps({k: metrics[k] for k in ("boards", "per_class", "threshold")}, indent=2))
+    return 0
+
+
+def _eval(argv: list[str]) -> int:
+    from services.detector import evaluate
+    from services.detector.tiling import METRICS_PATH, WEIGHTS_PATH
+    from services.detector.train import load_model
+    from shared.scenario import load_scenario
+
+    ap = argparse.ArgumentParser(prog="valun detector eval")
+    ap.add_argument("--scenario", default="valun_bay")
+    ap.add_argument("--weights", default=str(WEIGHTS_PATH))
+    ap.add_argument("--frames", type=int, default=evaluate.DEFAULT_FRAMES, help="held-out frames per split")
+    ap.add_argument("--yolo", default="", help="evaluate on a labelled folder (images/ + labels/) instead")
+    ap.add_argument("--threshold", type=float, default=None, help="score threshold (default: the weights')")
+    ap.add_argument("--write-metrics", action="store_true", help=f"write {METRICS_PATH.name} beside the weights")
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args(argv)
+    import torch
+    torch.set_num_threads(a.threads)
+    sc = load_scenario(a.scenario)
+    model, ck = load_model(a.weights)
+    if a.yolo:
+        res = evaluate.evaluate_yolo(model, a.yolo, a.threshold if a.threshold is not None else ck.get("threshold", 0.3))
+        print(json.dumps(res, indent=2))
+        return 0
+    metrics = evaluate.measure(sc.camera, model, n_frames=a.frames, progress=print, threshold=a.threshold)
+    print(json.dumps(metrics, indent=2))
+    if a.write_metrics:
+        Path(a.weights).with_name(METRICS_PATH.name).write_text(json.dumps(metrics, indent=2) + "\n")
+    return 0
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] not in ("train", "eval", "serve"):
+        print("usage: valun detector {train|eval|serve} [options]", file=sys.stderr)
+        return 2
+    if argv[0] == "train":
+        return _train(argv[1:])
+    if argv[0] == "eval":
+        return _eval(argv[1:])
+    from services.detector.service import main as serve
+    return serve(argv[1:])

@@ -1,0 +1,223 @@
+"""Accuracy of the detector: precision, recall and AP@0.5 per class on held-out frames.
+
+Held-out frames are whole camera images rendered from 75 m with seeds from ranges that
+training never uses: ``VAL_SEED0 + i`` (validation split: the operating threshold is
+chosen there) and ``TEST_SEED0 + i`` (test split: the reported figures). Two image
+scales are measured: the camera's full resolution (5280 px wide, 1.8 cm/px, the paper's
+setting and the offline mode's) and the UAV simulator's rendering width
+(``camera.render_w_px``, 7.2 cm/px, what the onboard detector sees in simulation).
+
+Matching: per class, detections by falling score take the unmatched ground-truth box of
+highest IoU when it is >= 0.5 (true positive), else count as false positives. Objects
+mostly outside the frame (< 50 % of the box inside) are "don't care": a detection on
+them is neither a true nor a false positive, and they are not counted as missed.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.detector.model import CLASSES
+from services.detector.tiling import Detector, iou
+from shared.camera import ground_sampling_distance_m, image_size_px, nadir_quaternion, pixel_to_ground_enu
+from shared.scenario import CameraSpec
+from simulators.uav.render import Label, SceneObject, render_capture
+
+VAL_SEED0 = 10_000_000
+TEST_SEED0 = 20_000_000
+DEFAULT_FRAMES = 12
+IOU_MIN = 0.5
+MIN_PRECISION = 0.9
+
+
+@dataclass
+class FrameResult:
+    labels: list[Label]
+    dets: list            # tiling.Det, all above the low scoring floor
+
+
+@dataclass
+class ClassStats:
+    n_gt: int = 0
+    scores: list[float] = field(default_factory=list)
+    tp: list[bool] = field(default_factory=list)
+
+
+def heldout_scene(camera: CameraSpec, seed: int, alt_m: float = 75.0, width_px: int | None = None,
+                  heading_deg: float | None = None) -> tuple[list[SceneObject], np.ndarray, float]:
+    """Objects for one held-out frame, placed uniformly over the image footprint (plus a
+    margin, so some are cut by the border); returns (objects, q_wxyz, heading)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xE7A1]))
+    heading = float(rng.uniform(0, 360)) if heading_deg is None else heading_deg
+    q = nadir_quaternion(heading, -90 + rng.normal(0, 1.5), rng.normal(0, 1.5))
+    w, h = image_size_px(camera, width_px)
+    objs: list[SceneObject] = []
+
+    def place(kind: str, n: int) -> None:
+        for _ in range(n):
+            u, v = rng.uniform(-0.03, 1.03) * w, rng.uniform(-0.03, 1.03) * h
+            gx, gy = pixel_to_ground_enu(camera, u, v, 0.0, 0.0, alt_m, q, image_w_px=width_px)
+            objs.append(SceneObject(kind, float(gx), float(gy), float(rng.uniform(0, 360)), len(objs)))
+
+    place("target", int(rng.integers(3, 9)))
+    place("drifter", int(rng.integers(1, 4)))
+    if rng.random() < 0.5:
+        place("boat", 1)
+    # a board near a drifter, as deployed in the field
+    for o in list(objs):
+        if o.kind == "drifter" and rng.random() < 0.4:
+            d, a = rng.uniform(0.8, 3.0), rng.uniform(0, 2 * math.pi)
+            objs.append(SceneObject("target", o.x_m + d * math.cos(a), o.y_m + d * math.sin(a),
+                                    float(rng.uniform(0, 360)), len(objs)))
+    return objs, q, heading
+
+
+def render_heldout(camera: CameraSpec, seed: int, width_px: int | None = None, alt_m: float = 75.0):
+    objs, q, _ = heldout_scene(camera, seed, alt_m, width_px)
+    img, labels = render_capture(camera, 0.0, 0.0, alt_m, q, objs, seed=seed, width_px=width_px)
+    return img, labels, ground_sampling_distance_m(camera, alt_m, width_px)
+
+
+def run_frames(camera: CameraSpec, detector: Detector, seeds, width_px: int | None, score_floor: float = 0.05,
+               progress=None) -> list[FrameResult]:
+    out = []
+    t0 = time.perf_counter()
+    for k, s in enumerate(seeds):
+        img, labels, gsd = render_heldout(camera, s, width_px)
+        out.append(FrameResult(labels, detector.detect(img, gsd_m=gsd, score_min=score_floor)))
+        if progress and (k + 1) % 4 == 0:
+            progress(f"  {k + 1}/{len(seeds)} frames at {img.shape[1]} px ({time.perf_counter() - t0:.0f} s)")
+    return out
+
+
+def match(frames: list[FrameResult], threshold: float = 0.0) -> dict[str, ClassStats]:
+    stats = {c: ClassStats() for c in CLASSES}
+    for fr in frames:
+        for c in CLASSES:
+            gts = [l for l in fr.labels if l.cls == c]
+            care = np.array([l.visible_frac >= 0.5 for l in gts], bool)
+            stats[c].n_gt += int(care.sum())
+            ds = sorted((d for d in fr.dets if d.cls == c and d.score >= threshold), key=lambda d: -d.score)
+            if not ds:
+                continue
+            gt_boxes = np.array([l.box for l in gts]).reshape(-1, 4)
+            used = np.zeros(len(gts), bool)
+            ious = iou(np.array([d.box for d in ds]), gt_boxes) if len(gts) else np.zeros((len(ds), 0))
+            for i, d in enumerate(ds):
+                cand = np.where(~used, ious[i], -1.0) if len(gts) else np.zeros(0)
+                j = int(np.argmax(cand)) if len(cand) else -1
+                if j >= 0 and cand[j] >= IOU_MIN:
+                    used[j] = True
+                    if care[j]:
+                        stats[c].scores.append(d.score)
+                        stats[c].tp.append(True)
+                    continue  # a match on a don't-care object counts for nothing
+                stats[c].scores.append(d.score)
+                stats[c].tp.append(False)
+    return stats
+
+
+def pr_at(st: ClassStats, threshold: float) -> tuple[float, float, int, int]:
+    """(precision, recall, true positives, false positives) at a score threshold."""
+    s = np.asarray(st.scores)
+    tp = np.asarray(st.tp, bool)
+    keep = s >= threshold
+    n_tp, n_fp = int(tp[keep].sum()), int((~tp[keep]).sum())
+    prec = n_tp / (n_tp + n_fp) if n_tp + n_fp else 1.0
+    rec = n_tp / st.n_gt if st.n_gt else float("nan")
+    return prec, rec, n_tp, n_fp
+
+
+def average_precision(st: ClassStats) -> float:
+    """Area under the precision envelope (all-point interpolation, as VOC/COCO AP50)."""
+    if st.n_gt == 0:
+        return float("nan")
+    order = np.argsort(-np.asarray(st.scores), kind="stable")
+    tp = np.asarray(st.tp, bool)[order]
+    if len(tp) == 0:
+        return 0.0
+    ctp = np.cumsum(tp)
+    cfp = np.cumsum(~tp)
+    rec = ctp / st.n_gt
+    prec = ctp / np.maximum(ctp + cfp, 1)
+    mrec = np.concatenate([[0.0], rec, [rec[-1]]])
+    mpre = np.concatenate([[1.0], prec, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    idx = np.where(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
+
+
+def choose_threshold(st: ClassStats, min_precision: float = MIN_PRECISION) -> float:
+    """The threshold giving the highest recall with precision >= ``min_precision`` (ties:
+    the higher threshold); when none reaches it, the best F1."""
+    cands = sorted(set(np.round(np.asarray(st.scores), 4).tolist()) | {0.3})
+    best, best_key = 0.3, (-1.0, -1.0)
+    for t in cands:
+        p, r, _, _ = pr_at(st, t)
+        if not math.isfinite(r):
+            continue
+        f1 = 2 * p * r / (p + r) if p + r else 0.0
+        key = (1.0, r) if p >= min_precision else (0.0, f1)
+        if key > best_key or (key == best_key and t > best):
+            best, best_key = t, key
+    return float(best)
+
+
+def summarize(stats: dict[str, ClassStats], threshold: float) -> dict[str, dict]:
+    out = {}
+    for c, st in stats.items():
+        p, r, n_tp, n_fp = pr_at(st, threshold)
+        out[c] = {"precision": round(p, 4), "recall": round(r, 4) if math.isfinite(r) else None,
+                  "ap50": round(average_precision(st), 4) if st.n_gt else None,
+                  "n_gt": st.n_gt, "tp": n_tp, "fp": n_fp}
+    return out
+
+
+def measure(camera: CameraSpec, model, n_frames: int = DEFAULT_FRAMES, threshold: float | None = None,
+            progress=None, sim_res: bool = True) -> dict:
+    """Choose the threshold on the validation split and report the test split, at full
+    resolution (``boards`` and ``per_class``) and at the simulator's width (``sim_res``)."""
+    det = Detector.from_model(model)
+    t0 = time.perf_counter()
+    say = progress or (lambda *_: None)
+    say(f"validation split: {n_frames} full-resolution frames")
+    val = run_frames(camera, det, [VAL_SEED0 + i for i in range(n_frames)], None, progress=say)
+    if threshold is None:
+        threshold = choose_threshold(match(val)["target"])
+    say(f"operating threshold {threshold:.3f}; test split: {n_frames} full-resolution frames")
+    test = run_frames(camera, det, [TEST_SEED0 + i for i in range(n_frames)], None, progress=say)
+    per_class = summarize(match(test), threshold)
+    b = per_class["target"]
+    metrics = {
+        "boards": {"recall": b["recall"], "precision": b["precision"], "threshold": round(threshold, 4),
+                   "ap50": b["ap50"], "n_gt": b["n_gt"], "iou_min": IOU_MIN,
+                   "set": f"{n_frames} full-resolution {camera.image_w_px}x{camera.image_h_px} frames from 75 m, "
+                          f"seeds {TEST_SEED0}..{TEST_SEED0 + n_frames - 1}"},
+        "per_class": per_class,
+        "threshold": round(threshold, 4),
+        "validation": {"seeds": f"{VAL_SEED0}..{VAL_SEED0 + n_frames - 1}",
+                       "per_class": summarize(match(val), threshold)},
+    }
+    if sim_res:
+        w = camera.render_w_px
+        say(f"test split at the simulator's width ({w} px)")
+        sim = run_frames(camera, det, [TEST_SEED0 + i for i in range(n_frames * 2)], w, progress=say)
+        metrics["sim_res"] = {"width_px": w, "per_class": summarize(match(sim), threshold)}
+    metrics["wall_s"] = round(time.perf_counter() - t0, 1)
+    metrics["paper"] = {"precision": 0.861, "recall": 0.68}
+    return metrics
+
+
+def evaluate_yolo(model, root: str, threshold: float) -> dict:
+    """Precision/recall/AP per class on a user's labelled folder (native resolution)."""
+    from services.detector.data import read_yolo
+
+    det = Detector.from_model(model)
+    frames = []
+    for s in read_yolo(root):
+        labels = [Label(CLASSES[int(c)], *map(float, b)) for b, c in zip(s.boxes, s.classes)]
+        frames.append(FrameResult(labels, det.detect(s.image, score_min=0.05)))
+    return {"images": len(frames), "threshold": threshold, "per_class": summarize(match(frames), threshold)}

@@ -1,0 +1,225 @@
+"""Full-resolution tiled inference.
+
+A 5280 x 2970 frame is never shrunk for the small objects: it is cut into overlapping
+tiles (the overlap is larger than any board or drifter), each tile's detections are kept
+only where their centre falls in the tile's own *core* (the tiles' cores partition the
+frame, split at the middle of each overlap), and a final class-wise NMS removes what is
+left of duplicates. So an object on a tile border is reported once, by the tile that sees
+it whole.
+
+Boats (several metres) are larger than the network's receptive field at 1.8 cm/px; they
+are found in a *coarse pass* over the frame resized to ~7 cm/px, the scale the network
+was trained on for boats (and the scale the UAV simulator renders at). Frames already
+at a coarse scale get one pass for every class.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from services.detector.model import CLASSES, STRIDE, CenterNetSmall, ModelConfig, to_tensor
+
+WEIGHTS_PATH = Path(__file__).resolve().parent / "weights" / "detector.pt"
+METRICS_PATH = WEIGHTS_PATH.parent / "metrics.json"
+
+COARSE_GSD_M = 0.072      # scale of the coarse pass (and of the simulator's images)
+FINE_MAX_GSD_M = 0.035    # below this, small objects need the full-resolution pass
+SMALL_CLASSES = ("target", "drifter")
+
+
+@dataclass
+class Det:
+    """One detection: class, score and the pixel box in the analysed image."""
+
+    cls: str
+    score: float
+    x_min: float
+    y_min: float
+    x_max: float
+    y_max: float
+
+    @property
+    def box(self) -> np.ndarray:
+        return np.array([self.x_min, self.y_min, self.x_max, self.y_max], np.float32)
+
+    @property
+    def center(self) -> tuple[float, float]:
+        return (self.x_min + self.x_max) / 2, (self.y_min + self.y_max) / 2
+
+
+def tile_grid(width: int, height: int, tile: int, overlap: int) -> list[tuple[int, int, int, int]]:
+    """Tiles (x0, y0, x1, y1) covering the image with at least ``overlap`` px between
+    neighbours, spread evenly; a dimension smaller than ``tile`` gets one tile."""
+    def starts(n_px: int) -> list[int]:
+        if n_px <= tile:
+            return [0]
+        n = math.ceil((n_px - overlap) / (tile - overlap))
+        return [round(i * (n_px - tile) / (n - 1)) for i in range(n)]
+
+    out = []
+    for y0 in starts(height):
+        for x0 in starts(width):
+            out.append((x0, y0, min(x0 + tile, width), min(y0 + tile, height)))
+    return out
+
+
+def _cores(tiles: list[tuple[int, int, int, int]], width: int, height: int) -> list[tuple[float, float, float, float]]:
+    """Each tile's core: split at the middle of the overlap with each neighbour."""
+    xs = sorted({(t[0], t[2]) for t in tiles})
+    ys = sorted({(t[1], t[3]) for t in tiles})
+
+    def bounds(spans: list[tuple[int, int]], n_px: int) -> dict[tuple[int, int], tuple[float, float]]:
+        out = {}
+        for i, (a, b) in enumerate(spans):
+            lo = 0.0 if i == 0 else (a + spans[i - 1][1]) / 2
+            hi = float(n_px) if i == len(spans) - 1 else (spans[i + 1][0] + b) / 2
+            out[(a, b)] = (lo, hi)
+        return out
+
+    bx, by = bounds(xs, width), bounds(ys, height)
+    out = []
+    for x0, y0, x1, y1 in tiles:
+        (lx, hx), (ly, hy) = bx[(x0, x1)], by[(y0, y1)]
+        out.append((lx, ly, hx, hy))
+    return out
+
+
+def decode(out: dict[str, torch.Tensor], score_min: float, topk: int = 256) -> list[list[tuple[int, float, np.ndarray]]]:
+    """Network output -> per image a list of (class id, score, box [4] px)."""
+    heat = torch.sigmoid(out["heatmap"].float())
+    peaks = heat == F.max_pool2d(heat, 3, 1, 1)
+    heat = heat * peaks
+    n, c, h, w = heat.shape
+    scores, idx = heat.view(n, -1).topk(min(topk, c * h * w))
+    res = []
+    size = out["size"].float()
+    off = out["offset"].float()
+    for b in range(n):
+        keep = scores[b] >= score_min
+        s, ii = scores[b][keep], idx[b][keep]
+        cls = ii // (h * w)
+        pix = ii % (h * w)
+        yy, xx = pix // w, pix % w
+        ox, oy = off[b, 0, yy, xx], off[b, 1, yy, xx]
+        bw, bh = torch.exp(size[b, 0, yy, xx].clamp(-3, 6)) * STRIDE, torch.exp(size[b, 1, yy, xx].clamp(-3, 6)) * STRIDE
+        cx, cy = (xx.float() + ox) * STRIDE, (yy.float() + oy) * STRIDE
+        boxes = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], 1).numpy()
+        res.append([(int(k), float(v), bx) for k, v, bx in zip(cls.tolist(), s.tolist(), boxes)])
+    return res
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of boxes a [n, 4] with b [m, 4] -> [n, m]."""
+    a = a.reshape(-1, 1, 4)
+    b = b.reshape(1, -1, 4)
+    iw = (np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0])).clip(0)
+    ih = (np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1])).clip(0)
+    inter = iw * ih
+    area_a = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1])
+    area_b = (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1])
+    return inter / np.maximum(area_a + area_b - inter, 1e-9)
+
+
+def nms(dets: list[Det], iou_max: float = 0.3) -> list[Det]:
+    """Class-wise greedy non-maximum suppression (by score)."""
+    out: list[Det] = []
+    for c in {d.cls for d in dets}:
+        ds = sorted((d for d in dets if d.cls == c), key=lambda d: -d.score)
+        boxes = np.array([d.box for d in ds]).reshape(-1, 4)
+        alive = np.ones(len(ds), bool)
+        for i in range(len(ds)):
+            if not alive[i]:
+                continue
+            out.append(ds[i])
+            if i + 1 < len(ds):
+                ov = iou(boxes[i], boxes[i + 1:])[0]
+                alive[i + 1:] &= ov <= iou_max
+    return sorted(out, key=lambda d: -d.score)
+
+
+class Detector:
+    """The trained network with tiled, two-scale inference."""
+
+    def __init__(self, weights: str | Path | None = None, device: str | None = None, threads: int | None = None,
+                 tile: int = 1024, overlap: int = 96, batch: int = 2, bf16: bool = False) -> None:
+        if threads:
+            torch.set_num_threads(threads)
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        path = Path(weights) if weights else WEIGHTS_PATH
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+        cfg = ModelConfig(**ck.get("config", {}))
+        self.model = CenterNetSmall(cfg)
+        self.model.load_state_dict(ck["state_dict"])
+        self.model.eval().to(self.device)
+        self.threshold = float(ck.get("threshold", 0.3))
+        self.tile, self.overlap, self.batch, self.bf16 = tile, overlap, batch, bf16
+        self.weights_path = path
+
+    @classmethod
+    def from_model(cls, model: CenterNetSmall, threshold: float = 0.3, **kw) -> "Detector":
+        self = cls.__new__(cls)
+        self.device = next(model.parameters()).device
+        self.model = model.eval()
+        self.threshold = threshold
+        self.tile, self.overlap = kw.get("tile", 1024), kw.get("overlap", 96)
+        self.batch, self.bf16 = kw.get("batch", 2), kw.get("bf16", False)
+        self.weights_path = None
+        return self
+
+    @torch.inference_mode()
+    def run_tiles(self, img: np.ndarray, score_min: float, classes: tuple[str, ...] | None = None) -> list[Det]:
+        """Tiled inference over one image at its own resolution."""
+        h, w = img.shape[:2]
+        tiles = tile_grid(w, h, self.tile, self.overlap)
+        cores = _cores(tiles, w, h)
+        keep_cls = {CLASSES.index(c) for c in (classes or CLASSES)}
+        dets: list[Det] = []
+        for start in range(0, len(tiles), self.batch):
+            group = tiles[start:start + self.batch]
+            th = max(t[3] - t[1] for t in group)
+            tw = max(t[2] - t[0] for t in group)
+            ph, pw = -(-th // 16) * 16, -(-tw // 16) * 16
+            batch = np.zeros((len(group), ph, pw, 3), np.uint8)
+            for k, (x0, y0, x1, y1) in enumerate(group):
+                crop = img[y0:y1, x0:x1]
+                batch[k] = cv2.copyMakeBorder(crop, 0, ph - crop.shape[0], 0, pw - crop.shape[1], cv2.BORDER_REFLECT)
+            x = torch.from_numpy(batch[..., ::-1].copy()).permute(0, 3, 1, 2).float().div_(255.0).to(self.device)
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+                out = self.model(x)
+            for k, per in enumerate(decode(out, score_min)):
+                x0, y0, _, _ = group[k]
+                cx0, cy0, cx1, cy1 = cores[start + k]
+                for cid, s, b in per:
+                    if cid not in keep_cls:
+                        continue
+                    bx = b + np.array([x0, y0, x0, y0], np.float32)
+                    cx, cy = (bx[0] + bx[2]) / 2, (bx[1] + bx[3]) / 2
+                    if not (cx0 <= cx < cx1 and cy0 <= cy < cy1):
+                        continue  # the neighbouring tile owns it
+                    bx = np.clip(bx, 0, [w, h, w, h])
+                    dets.append(Det(CLASSES[cid], s, *map(float, bx)))
+        return nms(dets)
+
+    def detect(self, img: np.ndarray, gsd_m: float | None = None, score_min: float | None = None) -> list[Det]:
+        """All detections in a BGR image whose ground sampling distance is ``gsd_m``
+        (metres per pixel; default: the full-resolution camera's 1.8 cm when the image
+        is wider than 2600 px, else the simulator's coarse scale)."""
+        thr = self.threshold if score_min is None else score_min
+        h, w = img.shape[:2]
+        if gsd_m is None or not math.isfinite(gsd_m) or gsd_m <= 0:
+            gsd_m = 95.0 / w if w > 2600 else COARSE_GSD_M
+        if gsd_m >= FINE_MAX_GSD_M:
+            return self.run_tiles(img, thr)
+        fine = self.run_tiles(img, thr, SMALL_CLASSES)
+        f = gsd_m / COARSE_GSD_M
+        small = cv2.resize(img, (max(16, round(w * f)), max(16, round(h * f))), interpolation=cv2.INTER_AREA)
+        sx, sy = w / small.shape[1], h / small.shape[0]
+        coarse = [Det(d.cls, d.score, d.x_min * sx, d.y_min * sy, d.x_max * sx, d.y_max * sy)
+                  for d in self.run_tiles(small, thr, ("boat",))]
+        return sorted(fine + coarse, key=lambda d: -d.score)

@@ -1,0 +1,1 @@
+"""Land unit AIS drifter gateway: NMEA sources, decoding, validation, raw log."""

@@ -1,0 +1,1 @@
+"""Ground control station: probability field, sensing, HEDAC control and its service."""

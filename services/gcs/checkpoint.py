@@ -1,0 +1,113 @@
+"""GCS state on disk (file adapter): the m-field checkpoint and the capture journal.
+
+- ``gcs-checkpoint.npz``: the ProbabilityField state (m, flow faces, mass accounts) and a
+  JSON ``meta`` document (applied capture ids, UAV modes, command sequence, flow info),
+  written atomically (temporary file + rename) so a crash never leaves half a file.
+- ``captures.jsonl``: every ImageCapture received, appended and flushed *before* it is
+  applied, one JSON line with the message's msgpack bytes in base64. After a restart the
+  captures in the journal that the checkpoint had not applied are applied again.
+"""
+from __future__ import annotations
+
+import base64
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.gcs.field import ProbabilityField
+from shared.domain import SeaGrid
+from shared.messages import DecodeError, ImageCapture, decode, encode
+
+log = logging.getLogger("valun.gcs.checkpoint")
+
+CHECKPOINT = "gcs-checkpoint.npz"
+JOURNAL = "captures.jsonl"
+
+
+def save_checkpoint(state_dir: Path, fld: ProbabilityField, meta: dict[str, Any]) -> Path:
+    state_dir.mkdir(parents=True, exist_ok=True)
+    path = state_dir / CHECKPOINT
+    tmp = state_dir / (CHECKPOINT + ".tmp.npz")
+    arrays = {k: np.asarray(v) for k, v in fld.state().items()}
+    np.savez(tmp, meta=np.asarray(json.dumps(meta)), **arrays)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(state_dir: Path, grid: SeaGrid) -> tuple[ProbabilityField, dict[str, Any]] | None:
+    """The saved field and meta, or None when there is none; a corrupt or mismatched file
+    is logged and ignored (the service then starts afresh)."""
+    path = state_dir / CHECKPOINT
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            st = {k: z[k] for k in z.files}
+        meta = json.loads(str(st.pop("meta")))
+        st = {k: (v.item() if v.ndim == 0 else v) for k, v in st.items()}
+        return ProbabilityField.from_state(grid, st), meta
+    except Exception as exc:
+        log.error("unusable checkpoint %s (%s): starting afresh", path, exc)
+        return None
+
+
+class CaptureJournal:
+    """Append-only log of received captures."""
+
+    def __init__(self, state_dir: Path) -> None:
+        state_dir.mkdir(parents=True, exist_ok=True)
+        self.path = state_dir / JOURNAL
+        self._f = open(self.path, "a", encoding="ascii")
+
+    def append(self, cap: ImageCapture) -> None:
+        line = json.dumps({"id": cap.capture_id, "t_s": cap.t_s, "msg": base64.b64encode(encode(cap)).decode()})
+        self._f.write(line + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+    @staticmethod
+    def read(state_dir: Path) -> list[ImageCapture]:
+        path = state_dir / JOURNAL
+        out: list[ImageCapture] = []
+        if not path.exists():
+            return out
+        for n, line in enumerate(path.read_text(encoding="ascii", errors="replace").splitlines()):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+                out.append(decode(base64.b64decode(rec["msg"]), ImageCapture))
+            except (ValueError, KeyError, TypeError, DecodeError) as exc:
+                # a torn last line after a crash, or damage: skip it
+                log.warning("journal %s line %d unreadable: %s", path, n + 1, exc)
+        return out
+
+
+def resume(station, state_dir: Path) -> dict[str, int]:
+    """Restore a services.gcs.station.Station from ``state_dir``: the checkpoint, then the
+    journalled captures the checkpoint had not applied (oldest first)."""
+    out = {"restored": 0, "reapplied": 0}
+    got = load_checkpoint(state_dir, station.grid)
+    if got is not None:
+        fld, meta = got
+        try:
+            station.restore(fld, meta)
+            out["restored"] = 1
+            log.info("restored checkpoint at t=%.0f: %d captures applied, eta %.3f", fld.t_s, len(station.applied),
+                     fld.eta)
+        except (ValueError, KeyError, TypeError) as exc:
+            log.error("checkpoint not restored (%s): starting afresh", exc)
+    missed = [c for c in CaptureJournal.read(state_dir) if c.capture_id not in station.applied]
+    for cap in sorted(missed, key=lambda c: c.t_s):
+        if station.on_capture(cap):
+            station.counters["captures_reapplied"] += 1
+            out["reapplied"] += 1
+    if missed:
+        log.info("re-applied %d journalled captures missed by the checkpoint", out["reapplied"])
+    return out

@@ -1,0 +1,227 @@
+"""``valun gcs``: the ground control station service (Zenoh adapter around Station).
+
+Subscribes: FlowField (keys.flow_field, plus its latest value at start), UavTelemetry
+(keys.uav_telemetry('*')), ImageCapture (keys.uav_capture('*')), OperatorAction
+(keys.operator_action('gcs')), and the liveliness of the UAV agents
+(keys.alive('uav-agent', id)). Publishes every control step (scenario.hedac.control_dt_s
+of mission time) one UavCommand per active UAV on keys.uav_command(id), FieldSnapshot on
+keys.field_snapshot (publish_state, at most ``--snapshot-hz`` per wall second),
+ServiceStatus on keys.status('gcs'), ActionAck on keys.action_ack.
+
+Handlers only queue messages; the control loop (main thread) applies them, so the state
+has a single writer. State dir: a checkpoint at every flow update and every
+``--checkpoint-every`` steps; every capture is journalled before it is applied. On start
+the checkpoint is restored and the journal's captures it had not applied are applied.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from services.gcs.checkpoint import CaptureJournal, resume, save_checkpoint
+from services.gcs.station import Station, StationConfig
+from shared.bus import Bus
+from shared.clock import MissionClock
+from shared.keys import Keys
+from shared.messages import (ActionAck, ClockState, FlowField, ImageCapture, OperatorAction, ServiceStatus,
+                             UavTelemetry)
+from shared.scenario import load_scenario
+
+log = logging.getLogger("valun.gcs")
+
+
+def parse_leeway(text: str, scenario) -> tuple[float, float]:
+    """'auto': the scenario's target windage x wind report; 'none'; or 'E,N' m/s."""
+    if text == "none":
+        return (0.0, 0.0)
+    if text == "auto":
+        t = scenario.truth
+        w = float(t.get("windage", 0.0))
+        we, wn = (float(v) for v in t.get("wind_mps", [0.0, 0.0]))
+        return (w * we, w * wn)
+    e, n = (float(v) for v in text.split(","))
+    return (e, n)
+
+
+class GcsService:
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.scenario = load_scenario(args.scenario)
+        self.keys = Keys(self.scenario.name)
+        self.station = Station(self.scenario, StationConfig(args.mission_id, args.strategy,
+                                                            parse_leeway(args.leeway, self.scenario),
+                                                            sensing_model=args.sensing))
+        self.mission = self.station.mission
+        self.clock = MissionClock.from_env(default_mission_s=self.mission.start_s)
+        self.state_dir = Path(args.state_dir)
+        self.inbox: queue.Queue = queue.Queue()
+        self.stop = threading.Event()
+        self.instance = str(args.mission_id)
+        self.dt = self.station.guidance.control_dt_s
+
+    # --- handlers (worker threads): queue only -------------------------------------------
+    def _queue(self, kind: str):
+        def handler(key: str, msg) -> None:
+            self.inbox.put((kind, key, msg))
+        return handler
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        try:
+            uid = int(key.rsplit("/", 1)[-1])
+        except ValueError:
+            return
+        self.inbox.put(("alive", key, (uid, alive)))
+
+    # --- the loop --------------------------------------------------------------------------
+    def restore(self) -> None:
+        resume(self.station, self.state_dir)
+
+    def checkpoint(self) -> None:
+        try:
+            save_checkpoint(self.state_dir, self.station.field, self.station.meta())
+            self.station.counters["checkpoints"] += 1
+        except OSError as exc:
+            self.station.counters["checkpoint_errors"] += 1
+            log.error("checkpoint failed: %s", exc)
+
+    def drain(self, bus: Bus, journal: CaptureJournal) -> bool:
+        """Apply everything queued; True when a new flow was taken (checkpoint due)."""
+        st = self.station
+        new_flow = False
+        while True:
+            try:
+                kind, key, msg = self.inbox.get_nowait()
+            except queue.Empty:
+                return new_flow
+            try:
+                if kind == "flow":
+                    if st.flow_t_valid_s is None or msg.t_valid_s >= st.flow_t_valid_s:
+                        # bring m up to the new flow's start with the old flow first
+                        st.advance(min(max(msg.t_valid_s, st.field.t_s), self.clock.now()))
+                        new_flow = st.on_flow(msg) or new_flow
+                    else:
+                        st.counters["flow_older_ignored"] += 1
+                elif kind == "telemetry":
+                    st.on_telemetry(msg)
+                elif kind == "capture":
+                    if msg.capture_id not in st.applied:
+                        journal.append(msg)
+                    st.on_capture(msg)
+                elif kind == "alive":
+                    st.on_alive(*msg)
+                elif kind == "action":
+                    ack = st.on_action(msg, self.clock.now())
+                    bus.publish(self.keys.action_ack, ack)
+                elif kind == "clock":
+                    self.clock.update(msg)
+            except Exception:  # a bad message must not stop the station
+                st.counters["handler_errors"] += 1
+                log.exception("failed to apply %s from %s", kind, key)
+
+    def status(self, state: str) -> ServiceStatus:
+        st = self.station
+        counters = dict(st.counters)
+        counters.update({f"bus_{k}": v for k, v in self.bus.counters.items()})
+        return ServiceStatus("gcs", self.instance, self.clock.now(), state, counters,
+                             {"eta": st.field.eta, "mass_out": st.field.mass_out, "D_m2s": st.field.D_m2s,
+                              "flow": st.flow_detail, "paused": st.paused, "lost": sorted(st.lost),
+                              "uavs": {str(k): u.mode for k, u in st.uavs.items()},
+                              "step_ms": round(self.last_step_ms, 2)})
+
+    def run(self) -> int:
+        self.restore()
+        self.bus = bus = Bus()
+        k = self.keys
+        journal = CaptureJournal(self.state_dir)
+        bus.subscribe(k.flow_field, self._queue("flow"), expect=FlowField, maxsize=16)
+        bus.subscribe(k.uav_telemetry("*"), self._queue("telemetry"), expect=UavTelemetry)
+        bus.subscribe(k.uav_capture("*"), self._queue("capture"), expect=ImageCapture)
+        bus.subscribe(k.operator_action("gcs"), self._queue("action"), expect=OperatorAction)
+        bus.subscribe(k.clock, self._queue("clock"), expect=ClockState, maxsize=16)
+        bus.watch_alive(k.alive("uav-agent", "*"), self._on_alive)
+        bus.alive(k.alive("gcs", self.instance))
+        for msg in bus.get_latest(k.flow_field, FlowField, timeout_s=1.0):
+            self.inbox.put(("flow", k.flow_field, msg))
+        self.last_step_ms = 0.0
+        bus.publish_state(k.status("gcs"), self.status("starting"))
+        print("valun gcs ready", flush=True)
+        next_t = max(self.clock.now(), self.station.field.t_s)
+        last_snap = last_status = -math.inf
+        steps = 0
+        try:
+            while not self.stop.is_set():
+                if not self.clock.sleep_until(next_t, self.stop):
+                    break
+                now = self.clock.now()
+                t0 = time.perf_counter()
+                new_flow = self.drain(bus, journal)
+                try:
+                    cmds = self.station.control_step(now)
+                except Exception:  # keep the station up; the next step tries again
+                    self.station.counters["step_errors"] += 1
+                    log.exception("control step failed")
+                    cmds = []
+                for c in cmds:
+                    bus.publish(k.uav_command(c.uav_id), c)
+                self.last_step_ms = (time.perf_counter() - t0) * 1e3
+                steps += 1
+                wall = time.monotonic()
+                if wall - last_snap >= 1.0 / self.args.snapshot_hz:
+                    bus.publish_state(k.field_snapshot, self.station.snapshot(now))
+                    last_snap = wall
+                if new_flow or steps % self.args.checkpoint_every == 0:
+                    self.checkpoint()
+                if wall - last_status >= self.args.status_interval:
+                    bus.publish_state(k.status("gcs"), self.status("running"))
+                    last_status = wall
+                # fixed cadence in mission time; when behind, skip to now rather than burst
+                next_t = max(next_t + self.dt, self.clock.now())
+        finally:
+            self.drain(bus, journal)
+            self.checkpoint()
+            try:
+                bus.publish_state(k.status("gcs"), self.status("stopping"))
+            except Exception:
+                pass
+            journal.close()
+            bus.close()
+        return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="valun gcs", description="ground control station: m field, sensing, HEDAC")
+    ap.add_argument("--scenario", default="valun_bay")
+    ap.add_argument("--mission-id", type=int, default=1)
+    ap.add_argument("--strategy", choices=("hedac",), default="hedac")
+    ap.add_argument("--state-dir", default="state/gcs")
+    ap.add_argument("--checkpoint-every", type=int, default=20, help="control steps between checkpoints")
+    ap.add_argument("--snapshot-hz", type=float, default=1.0)
+    ap.add_argument("--status-interval", type=float, default=2.0, help="wall seconds between statuses")
+    ap.add_argument("--leeway", default="auto", help="auto (scenario wind x windage) | none | E,N m/s")
+    ap.add_argument("--sensing", choices=("per_image", "per_pass"), default=None)
+    args = ap.parse_args(argv)
+    args.snapshot_hz = min(max(args.snapshot_hz, 0.01), 1.0)
+    args.checkpoint_every = max(1, args.checkpoint_every)
+    try:
+        svc = GcsService(args)
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        print(f"valun gcs: {exc}", file=sys.stderr)
+        return 2
+
+    def on_signal(signum, frame) -> None:
+        svc.stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    return svc.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,332 @@
+"""The ground control station's mission state (core, no I/O): messages in, messages out.
+
+``Station`` owns the m field, the sensor, the HEDAC controller and what it knows of each
+UAV. The service (services.gcs.service) feeds it FlowField / UavTelemetry / ImageCapture /
+OperatorAction messages and calls ``control_step(t_s)`` every control period; the
+station returns the UavCommand of every active UAV. Times are mission time (UTC Unix s),
+positions ENU metres (lat/lon only at the message boundary).
+
+- Flow: a FlowField on any GridSpec is interpolated to the m grid; the leeway (m/s)
+  given at construction is added. D is the message's D_m2s, else estimated from its S_m.
+  If no newer flow arrives, the last one is kept and D grows linearly with the time
+  since it became valid beyond one T_u: D(t) = D * max(1, (t - t_valid) / T_u), capped
+  at D_max (the drift error S grows about linearly with time, D ~ S^2 / t).
+- Captures: de-duplicated by capture_id; a failed one changes nothing; the footprint is
+  the message's footprint_latlon when it has 4 corners, else the camera model at the
+  capture pose.
+- UAVs: known from telemetry; ``lost`` when their agent's liveliness goes away (their
+  footprints stay applied and the others keep searching); sent home on low endurance or
+  by the operator.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.gcs.field import ProbabilityField, initial_uniform_disc, resample_flow
+from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, m_centroid
+from services.gcs.sensing import Sensor, capture_footprint
+from shared.geo import valid_latlon
+from shared.messages import (ActionAck, FieldSnapshot, FlowField, GridSpec, ImageCapture, OperatorAction, UavCommand,
+                             UavTelemetry)
+from shared.scenario import Scenario
+
+log = logging.getLogger("valun.gcs")
+
+
+def _area(corners: np.ndarray) -> float:
+    x, y = corners[:, 0], corners[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def estimate_D(scenario: Scenario, S_m: float, T_u_s: float) -> float:
+    """Diffusion from the drift error S after T_u (paper: S^2/(4 T_u); rao: S^2/(2 T_u);
+    mean_distance: S^2/(pi T_u)), clamped to the scenario's [D_min, D_max]."""
+    f = scenario.flow
+    est = f.get("D_estimator", "paper")
+    denom = {"paper": 4.0, "rao": 2.0, "mean_distance": math.pi}.get(est)
+    if denom is None:
+        raise ValueError(f"unknown D_estimator {est!r}")
+    D = S_m ** 2 / (denom * T_u_s)
+    return float(np.clip(D, float(f.get("D_min_m2s", 0.05)), float(f.get("D_max_m2s", 20.0))))
+
+
+@dataclass
+class StationConfig:
+    mission_id: int = 1
+    strategy: str = "hedac"
+    leeway_mps: tuple[float, float] = (0.0, 0.0)
+    snapshot_factor: int = 4          # snapshot cells are this many m-grid cells wide
+    telemetry_timeout_s: float = 30.0  # mission seconds without telemetry: not commanded
+    sensing_model: str | None = None
+
+
+class Station:
+    def __init__(self, scenario: Scenario, cfg: StationConfig, potential: HedacPotential | None = None) -> None:
+        if cfg.strategy != "hedac":
+            raise ValueError(f"the live GCS runs hedac only (baselines are for `valun simulate`), got {cfg.strategy!r}")
+        self.scenario, self.cfg = scenario, cfg
+        self.grid = scenario.grid
+        self.mission = scenario.mission(cfg.mission_id)
+        self.deployment = scenario.deployment(self.mission.deployment)
+        self.T_u = float(scenario.flow.get("T_u_s", 600.0))
+        self.D_max = float(scenario.flow.get("D_max_m2s", 20.0))
+        self.potential = potential or HedacPotential(self.grid, float(scenario.hedac.get("alpha", 5000.0)),
+                                                     float(scenario.hedac.get("beta", 0.1)))
+        self.guidance = GuidanceConfig.from_scenario(scenario)
+        self.controller = HedacController(self.potential, self.guidance)
+        self.sensor = Sensor(self.grid, scenario.detector_recall,
+                             cfg.sensing_model or str(scenario.hedac.get("sensing", "per_image")))
+        cx, cy = scenario.frame.to_enu(self.deployment.center.lat, self.deployment.center.lon)
+        self.field = ProbabilityField(self.grid, initial_uniform_disc(self.grid, cx, cy, self.deployment.radius_m),
+                                      t_s=self.deployment.time_s)
+        self.field.set_diffusion(float(scenario.flow.get("D_min_m2s", 0.05)))
+        self.D_base = self.field.D_m2s
+        self.flow_t_valid_s: float | None = None
+        self.flow_detail = "none yet"
+        self.applied: set[str] = set()
+        self.uavs: dict[int, UavState] = {}
+        self.last_telemetry_s: dict[int, float] = {}
+        self.lost: set[int] = set()
+        self.sent_home: set[int] = set()
+        self.paused = False
+        self.seq = 0
+        self.counters: Counter[str] = Counter()
+        self.last_u: np.ndarray | None = None
+
+    # --- inputs -------------------------------------------------------------------------
+    def on_flow(self, msg: FlowField) -> bool:
+        """Swap in a new flow estimate; False (and counted) when unusable."""
+        if msg.status not in ("ok", "stale"):
+            self.counters["flow_not_ok"] += 1
+            log.warning("flow field status %s (%s): keeping the last flow", msg.status, msg.detail)
+            return False
+        g = msg.grid
+        u, v = np.asarray(msg.u_mps), np.asarray(msg.v_mps)
+        if u.shape != (g.ny, g.nx) or v.shape != (g.ny, g.nx) or g.cell_m <= 0:
+            self.counters["bad_flow"] += 1
+            log.error("flow field arrays %s/%s do not match its grid %dx%d", u.shape, v.shape, g.ny, g.nx)
+            return False
+        if not (np.isfinite(u).all() and np.isfinite(v).all()):
+            u, v = np.nan_to_num(u), np.nan_to_num(v)
+            self.counters["flow_nan_zeroed"] += 1
+        if (g.x0_m, g.y0_m, g.cell_m, g.nx, g.ny) == (self.grid.x0_m, self.grid.y0_m, self.grid.cell_m,
+                                                          self.grid.nx, self.grid.ny):
+            uu, vv = np.where(self.grid.sea, u, 0.0), np.where(self.grid.sea, v, 0.0)
+        else:
+            uu, vv = resample_flow(self.grid, g.x0_m, g.y0_m, g.cell_m, u, v)
+        lu, lv = self.cfg.leeway_mps
+        self.field.set_flow(np.where(self.grid.sea, uu + lu, 0.0), np.where(self.grid.sea, vv + lv, 0.0))
+        if math.isfinite(msg.D_m2s) and msg.D_m2s >= 0:
+            self.D_base = float(min(msg.D_m2s, self.D_max))
+        elif math.isfinite(msg.S_m):
+            self.D_base = estimate_D(self.scenario, msg.S_m, self.T_u)
+        self.flow_t_valid_s = float(msg.t_valid_s)
+        self.flow_detail = f"{msg.status} window {msg.window}"
+        self.counters["flows"] += 1
+        return True
+
+    def on_telemetry(self, msg: UavTelemetry) -> bool:
+        if msg.uav_id not in self.mission.uavs:
+            self.counters["telemetry_unknown_uav"] += 1
+            return False
+        if not valid_latlon(msg.lat, msg.lon) or not math.isfinite(msg.heading_deg):
+            self.counters["bad_telemetry"] += 1
+            log.warning("UAV %s telemetry with an impossible pose (%s, %s, %s)", msg.uav_id, msg.lat, msg.lon,
+                        msg.heading_deg)
+            return False
+        x, y = self.scenario.frame.to_enu(msg.lat, msg.lon)
+        uav = self.uavs.get(msg.uav_id)
+        spec = self.scenario.uav(msg.uav_id)
+        if uav is None:
+            hx, hy = self.scenario.frame.to_enu(spec.launch.lat, spec.launch.lon)
+            uav = UavState(msg.uav_id, x, y, msg.heading_deg, spec.speed_mps, spec.altitude_m, hx, hy,
+                           spec.endurance_s, spec.reserve_s)
+            self.uavs[msg.uav_id] = uav
+        uav.x_m, uav.y_m, uav.heading_deg = x, y, float(msg.heading_deg) % 360.0
+        if math.isfinite(msg.battery_remaining_s) and msg.battery_remaining_s >= 0:
+            uav.endurance_left_s = float(msg.battery_remaining_s)
+        if uav.mode == "lost":
+            uav.mode = "search"
+        self.lost.discard(msg.uav_id)
+        self.last_telemetry_s[msg.uav_id] = float(msg.t_s)
+        self.counters["telemetry"] += 1
+        return True
+
+    def footprint_m(self, cap: ImageCapture) -> np.ndarray | None:
+        fp = np.asarray(cap.footprint_latlon, float)
+        if fp.shape == (4, 2) and np.isfinite(fp).all():
+            x, y = self.scenario.frame.to_enu(fp[:, 0], fp[:, 1])
+            return np.stack([x, y], axis=1)
+        if not valid_latlon(cap.lat, cap.lon) or not math.isfinite(cap.alt_m) or cap.alt_m <= 0:
+            return None
+        x, y = self.scenario.frame.to_enu(cap.lat, cap.lon)
+        cam = self.scenario.camera
+        try:
+            corners = capture_footprint(cam, x, y, cap.alt_m, cap.heading_deg, cap.q_wxyz)
+        except (ValueError, ZeroDivisionError, FloatingPointError):
+            corners = None
+        nominal = cam.footprint_w_m * cam.footprint_h_m * (cap.alt_m / cam.nominal_altitude_m) ** 2
+        if corners is None or not np.isfinite(corners).all() or _area(corners) > 4 * nominal:
+            # an attitude that does not look down at the sea (or a bad quaternion): the
+            # camera is gimballed nadir, so fall back to the nadir footprint at the heading
+            self.counters["capture_attitude_fallback"] += 1
+            corners = capture_footprint(cam, x, y, cap.alt_m, cap.heading_deg, None)
+        return corners
+
+    def on_capture(self, cap: ImageCapture) -> bool:
+        """Apply a capture once; True when it changed m."""
+        if cap.capture_id in self.applied:
+            self.counters["captures_duplicate"] += 1
+            return False
+        if not cap.success:
+            self.applied.add(cap.capture_id)
+            self.counters["captures_failed"] += 1
+            return False
+        corners = self.footprint_m(cap)
+        if corners is None:
+            self.counters["bad_capture"] += 1
+            log.warning("capture %s has no usable footprint or pose", cap.capture_id)
+            return False
+        self.sensor.apply(self.field, cap.uav_id, corners, True)
+        self.applied.add(cap.capture_id)
+        self.counters["captures_applied"] += 1
+        if cap.late:
+            self.counters["captures_late"] += 1
+        return True
+
+    def on_alive(self, uav_id: int, alive: bool) -> None:
+        if alive:
+            self.lost.discard(uav_id)
+            return
+        self.lost.add(uav_id)
+        if uav_id in self.uavs:
+            self.uavs[uav_id].mode = "lost"
+        self.counters["uav_lost"] += 1
+        log.warning("UAV %s lost (agent liveliness gone): its footprints stay, the others keep searching", uav_id)
+
+    def on_action(self, act: OperatorAction, t_s: float) -> ActionAck:
+        ok, detail = True, ""
+        if act.action == "send_home":
+            try:
+                uid = int(act.target)
+            except ValueError:
+                uid = -1
+            if uid not in self.mission.uavs:
+                ok, detail = False, f"unknown UAV {act.target!r}"
+            else:
+                self.sent_home.add(uid)
+                if uid in self.uavs and self.uavs[uid].mode in ("search", "hold"):
+                    self.uavs[uid].mode = "return"
+                detail = f"UAV {uid} returning"
+        elif act.action == "pause":
+            self.paused = True
+            detail = "search paused: UAVs hold"
+        elif act.action == "resume":
+            self.paused = False
+            detail = "search resumed"
+        else:
+            ok, detail = False, f"gcs does not handle {act.action!r}"
+        self.counters["actions_ok" if ok else "actions_refused"] += 1
+        return ActionAck(act.action_id, ok, "gcs", detail, t_s)
+
+    # --- evolution and control ------------------------------------------------------------
+    def effective_D(self, t_s: float) -> float:
+        if self.flow_t_valid_s is None:
+            return self.D_base
+        age = t_s - self.flow_t_valid_s
+        return float(min(self.D_max, self.D_base * max(1.0, age / self.T_u)))
+
+    def advance(self, t_s: float) -> int:
+        """Evolve m to t_s (never backwards); returns the sub-steps taken."""
+        dt = t_s - self.field.t_s
+        if dt <= 0:
+            return 0
+        self.field.set_diffusion(self.effective_D(t_s))
+        return self.field.step(dt)
+
+    def active_uavs(self, t_s: float) -> list[UavState]:
+        out = []
+        for uid, uav in self.uavs.items():
+            if uid in self.lost or uav.mode in ("lost", "landed"):
+                continue
+            if t_s - self.last_telemetry_s.get(uid, -math.inf) > self.cfg.telemetry_timeout_s:
+                continue
+            out.append(uav)
+        return out
+
+    def control_step(self, t_s: float) -> list[UavCommand]:
+        """Advance m, solve the potential, and command every active UAV."""
+        self.advance(t_s)
+        active = self.active_uavs(t_s)
+        if t_s >= self.mission.end_s:
+            for uav in active:
+                if uav.mode in ("search", "hold"):
+                    uav.mode = "return"
+        self.last_u = self.potential.solve(self.field.density())
+        cmds = self.controller.commands(active, self.last_u, m_centroid(self.field.m, self.grid), paused=self.paused)
+        out = []
+        for c in cmds:
+            self.seq += 1
+            lat, lon = self.scenario.frame.to_latlon(c.waypoint_x_m, c.waypoint_y_m)
+            out.append(UavCommand(c.uav_id, t_s, self.seq, c.action, c.course_deg, c.speed_mps, c.altitude_m, lat, lon))
+        self.counters["steps"] += 1
+        self.counters["commands"] += len(out)
+        return out
+
+    def snapshot(self, t_s: float) -> FieldSnapshot:
+        """m summed over ``snapshot_factor``-cell blocks (probability per coarse cell)."""
+        k = max(1, int(self.cfg.snapshot_factor))
+        g = self.grid
+        ny, nx = -(-g.ny // k), -(-g.nx // k)
+        pad = np.zeros((ny * k, nx * k))
+        pad[:g.ny, :g.nx] = self.field.m
+        coarse = pad.reshape(ny, k, nx, k).sum(axis=(1, 3)).astype(np.float32)
+        n_targets = self.deployment.n_targets
+        return FieldSnapshot(t_s, GridSpec(g.x0_m, g.y0_m, g.cell_m * k, nx, ny), coarse, self.field.eta,
+                             self.field.mass_out, self.field.eta * n_targets, self.field.D_m2s,
+                             self.counters["captures_applied"])
+
+    # --- persistence ------------------------------------------------------------------
+    def meta(self) -> dict:
+        return {
+            "mission_id": self.cfg.mission_id,
+            "applied": sorted(self.applied),
+            "uavs": {str(k): {"x_m": u.x_m, "y_m": u.y_m, "heading_deg": u.heading_deg, "mode": u.mode,
+                              "endurance_left_s": u.endurance_left_s} for k, u in self.uavs.items()},
+            "last_telemetry_s": {str(k): v for k, v in self.last_telemetry_s.items()},
+            "lost": sorted(self.lost),
+            "sent_home": sorted(self.sent_home),
+            "paused": self.paused,
+            "seq": self.seq,
+            "D_base": self.D_base,
+            "flow_t_valid_s": self.flow_t_valid_s,
+            "flow_detail": self.flow_detail,
+            "counters": dict(self.counters),
+        }
+
+    def restore(self, fld: ProbabilityField, meta: dict) -> None:
+        if int(meta.get("mission_id", self.cfg.mission_id)) != self.cfg.mission_id:
+            raise ValueError(f"checkpoint is for mission {meta.get('mission_id')}, not {self.cfg.mission_id}")
+        self.field = fld
+        self.applied = set(meta.get("applied", []))
+        for k, d in meta.get("uavs", {}).items():
+            uid = int(k)
+            spec = self.scenario.uav(uid)
+            hx, hy = self.scenario.frame.to_enu(spec.launch.lat, spec.launch.lon)
+            self.uavs[uid] = UavState(uid, d["x_m"], d["y_m"], d["heading_deg"], spec.speed_mps, spec.altitude_m,
+                                      hx, hy, d["endurance_left_s"], spec.reserve_s, mode=d["mode"])
+        self.last_telemetry_s = {int(k): float(v) for k, v in meta.get("last_telemetry_s", {}).items()}
+        self.lost = set(int(x) for x in meta.get("lost", []))
+        self.sent_home = set(int(x) for x in meta.get("sent_home", []))
+        self.paused = bool(meta.get("paused", False))
+        self.seq = int(meta.get("seq", 0))
+        self.D_base = float(meta.get("D_base", self.D_base))
+        self.flow_t_valid_s = meta.get("flow_t_valid_s")
+        self.flow_detail = str(meta.get("flow_detail", ""))
+        self.counters.update(meta.get("counters", {}))
+        self.counters["restored"] += 1

@@ -1,0 +1,1 @@
+"""Mission runs: the demo, recorders and reports."""

@@ -1,0 +1,505 @@
+"""``valun uav-agent``: the per-UAV edge agent between the GCS (Zenoh) and the vehicle
+(MAVLink 2, e.g. ArduCopter or ``valun sim-uav``).
+
+- runs the mission state machine (services.uav_agent.statemachine): GUIDED, arm, take
+  off, camera on, follow the GCS's UavCommand (keys.uav_command(id)) by velocity+yaw
+  targets streamed at 5 Hz (mission time; capped at ``--max-setpoint-wall-hz``), return
+  on the GCS's order, the operator's ``send_home`` (keys.operator_action("uav-<id>")) or
+  its own safety rules (battery, geofence), hold or continue when the GCS goes silent;
+- publishes UavTelemetry on keys.uav_telemetry(id) and one ImageCapture per
+  CAMERA_IMAGE_CAPTURED on keys.uav_capture(id), with the image footprint on the sea
+  (shared.camera) as lat/lon corners;
+- journals everything it publishes (services.uav_agent.journal) and re-delivers, in
+  order and marked late, what the GCS may have missed during an outage (GCS liveliness
+  keys.alive("gcs", "*"));
+- records the vehicle's MAVLink stream (both directions) as a .tlog in ``--state-dir``.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import select
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.uav_agent.guidance import Fence, GuidanceConfig, Setpoint, guide
+from services.uav_agent.journal import Journal
+from services.uav_agent.link import Rate, TlogWriter, mavlink, open_mavlink, parse_signing_key
+from services.uav_agent.statemachine import Action, AgentConfig, MissionStateMachine, Observation, State
+from shared.camera import footprint_enu, quat_to_euler
+from shared.clock import MissionClock
+from shared.keys import Keys
+from shared.messages import (ActionAck, ClockState, ImageCapture, OperatorAction, ServiceStatus, UavCommand,
+                             UavTelemetry)
+from shared.scenario import Scenario, load_scenario
+
+log = logging.getLogger("valun.uav_agent")
+
+MODE_NUMBERS = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
+MODE_NAMES = {v: k for k, v in MODE_NUMBERS.items()}
+MASK_VELOCITY_YAW = 0b0000_1001_1100_0111   # use vx, vy, vz, yaw
+MASK_POSITION_YAW = 0b0000_1001_1111_1000   # use lat, lon, alt, yaw
+COMMAND_ACTIONS = ("search", "hold", "return", "resume", "land")
+
+
+@dataclass
+class VehicleView:
+    """What the agent knows of its vehicle, from its MAVLink stream (mission times)."""
+
+    heartbeat_t: float = -math.inf
+    armed: bool = False
+    mode: str = "UNKNOWN"
+    lat: float = math.nan
+    lon: float = math.nan
+    alt_amsl_m: float = math.nan
+    alt_m: float = math.nan              # above home
+    ve_mps: float = 0.0
+    vn_mps: float = 0.0
+    heading_deg: float = 0.0
+    position_t: float = -math.inf
+    gps_fix: int = 0
+    battery_frac: float = math.nan
+    battery_remaining_s: float = math.nan
+    home_lat: float = math.nan
+    home_lon: float = math.nan
+    camera_on: bool = False
+    statustext: list[str] = field(default_factory=list)
+
+
+class UavAgent:
+    def __init__(self, scenario: Scenario, uav_id: int, url: str, state_dir: Path, clock: MissionClock, bus: Any,
+                 *, signing_key: bytes | None = None, on_gcs_loss: str = "hold", vehicle_sysid: int | None = None,
+                 command_timeout_s: float = 10.0, fence_margin_m: float = 50.0, ack_grace_s: float = 12.0,
+                 max_setpoint_wall_hz: float = 100.0, baud: int = 57600) -> None:
+        self.scenario, self.uav_id, self.clock, self.bus = scenario, uav_id, clock, bus
+        self.keys = Keys(scenario.name)
+        self.frame = scenario.frame
+        self.spec = scenario.uav(uav_id)
+        self.fence = Fence.from_scenario(scenario, fence_margin_m)
+        self.vehicle_sysid = vehicle_sysid or uav_id
+        self.guidance = GuidanceConfig(altitude_m=self.spec.altitude_m)
+        self.sm = MissionStateMachine(AgentConfig(takeoff_alt_m=self.spec.altitude_m,
+                                                  camera_interval_s=scenario.camera.interval_s,
+                                                  on_gcs_loss=on_gcs_loss, command_timeout_s=command_timeout_s,
+                                                  reserve_s=self.spec.reserve_s))
+        state_dir.mkdir(parents=True, exist_ok=True)
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(clock.now()))
+        self.tlog = TlogWriter(state_dir / f"uav{uav_id}-{stamp}.tlog")
+        self.journal = Journal(state_dir / f"uav{uav_id}-journal.msgpack", ack_grace_s=ack_grace_s,
+                               late_after_s=max(3 * scenario.camera.interval_s, 10.0))
+        if self.journal.restored:
+            log.info("journal: %d undelivered records from a previous run will be re-sent", self.journal.restored)
+        self.conn = open_mavlink(url, source_system=255, source_component=mavlink.MAV_COMP_ID_MISSIONPLANNER,
+                                 signing_key=signing_key, baud=baud)
+        self.conn.mav.set_send_callback(self._on_sent)
+        self.v = VehicleView()
+        self.counters: dict[str, int] = {k: 0 for k in (
+            "mavlink_rx", "mavlink_bad", "commands", "commands_bad", "commands_stale", "captures",
+            "captures_failed", "captures_duplicate", "telemetry", "published", "late_sent", "setpoints",
+            "vehicle_acks_rejected", "operator_actions", "journal_acked")}
+        self._lock = threading.Lock()
+        self.command: UavCommand | None = None
+        self.command_rx_t = -math.inf
+        self.operator_home = False
+        self.gcs_tokens: set[str] = set()
+        self.images_seen: set[int] = set()
+        self.hold_xy: tuple[float, float] | None = None
+        self.last_setpoint: Setpoint | None = None
+        self.telemetry_seq = 0
+        self.setpoint_rate = Rate(5.0, max_setpoint_wall_hz)
+        self.heartbeat_rate = Rate(1.0, 20.0)
+        self.telemetry_rate = Rate(2.0, 10.0)
+        self._lq_counts = (0, 0)
+        self.stop = threading.Event()
+        self._wake = threading.Event()
+        self._last_status_wall = 0.0
+        self._bad_log_wall = 0.0
+
+    # ------------------------------------------------------------ bus inputs -------
+    def on_command(self, _key: str, cmd: UavCommand) -> None:
+        if cmd.uav_id != self.uav_id or cmd.action not in COMMAND_ACTIONS:
+            self.counters["commands_bad"] += 1
+            log.warning("ignoring a command for uav %s with action %r", cmd.uav_id, cmd.action)
+            return
+        with self._lock:
+            prev = self.command
+            if prev is not None and cmd.t_s < prev.t_s - 1e-6:
+                self.counters["commands_stale"] += 1
+                return
+            self.command, self.command_rx_t = cmd, self.clock.now()
+        self.counters["commands"] += 1
+
+    def on_operator(self, _key: str, act: OperatorAction) -> None:
+        self.counters["operator_actions"] += 1
+        ok = act.action == "send_home"
+        if ok:
+            with self._lock:
+                self.operator_home = True
+            log.warning("operator %s: send home", act.operator or "?")
+        try:
+            self.bus.publish(self.keys.action_ack, ActionAck(act.action_id, ok, f"uav-agent-{self.uav_id}",
+                                                              "returning home" if ok else
+                                                              f"{act.action} is not handled by the UAV agent",
+                                                              self.clock.now()))
+        except Exception as exc:
+            log.warning("cannot acknowledge operator action: %s", exc)
+
+    def on_gcs_alive(self, key: str, alive: bool) -> None:
+        with self._lock:
+            (self.gcs_tokens.add if alive else self.gcs_tokens.discard)(key)
+        log.info("GCS %s %s", key, "alive" if alive else "gone")
+        self._wake.set()
+
+    @property
+    def gcs_alive(self) -> bool:
+        with self._lock:
+            return bool(self.gcs_tokens)
+
+    # ------------------------------------------------------------- MAVLink ---------
+    def _on_sent(self, msg: Any) -> None:
+        self.tlog.write(self.clock.now(), msg.get_msgbuf())
+
+    def _receive(self, now: float) -> None:
+        for _ in range(1000):
+            try:
+                msg = self.conn.recv_msg()
+            except Exception as exc:
+                self.counters["mavlink_bad"] += 1
+                log.warning("bad MAVLink input: %s", exc)
+                continue
+            if msg is None:
+                return
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                self.counters["mavlink_bad"] += 1
+                if time.monotonic() - self._bad_log_wall > 10:
+                    self._bad_log_wall = time.monotonic()
+                    log.warning("rejected MAVLink packet: %s", getattr(msg, "reason", "bad data"))
+                continue
+            self.tlog.write(now, msg.get_msgbuf())
+            if msg.get_srcSystem() != self.vehicle_sysid:
+                continue
+            self.counters["mavlink_rx"] += 1
+            try:
+                self._handle(msg, mtype, now)
+            except Exception:
+                self.counters["mavlink_bad"] += 1
+                log.exception("failed to handle %s", mtype)
+
+    def _handle(self, msg: Any, mtype: str, now: float) -> None:
+        v = self.v
+        if mtype == "HEARTBEAT":
+            if msg.type == mavlink.MAV_TYPE_GCS or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                return
+            v.heartbeat_t = now
+            v.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            v.mode = MODE_NAMES.get(msg.custom_mode, f"MODE{msg.custom_mode}")
+        elif mtype == "GLOBAL_POSITION_INT":
+            v.lat, v.lon = msg.lat / 1e7, msg.lon / 1e7
+            v.alt_amsl_m, v.alt_m = msg.alt / 1000.0, msg.relative_alt / 1000.0
+            v.vn_mps, v.ve_mps = msg.vx / 100.0, msg.vy / 100.0
+            if msg.hdg != 65535:
+                v.heading_deg = msg.hdg / 100.0
+            v.position_t = now
+            if not v.armed and not math.isfinite(v.home_lat) and v.gps_fix >= 3:
+                v.home_lat, v.home_lon = v.lat, v.lon
+        elif mtype == "GPS_RAW_INT":
+            v.gps_fix = msg.fix_type
+        elif mtype == "HOME_POSITION":
+            v.home_lat, v.home_lon = msg.latitude / 1e7, msg.longitude / 1e7
+        elif mtype == "BATTERY_STATUS":
+            if msg.battery_remaining >= 0:
+                v.battery_frac = msg.battery_remaining / 100.0
+            v.battery_remaining_s = (float(msg.time_remaining) if getattr(msg, "time_remaining", 0) > 0
+                                     else v.battery_frac * self.spec.endurance_s)
+        elif mtype == "SYS_STATUS":
+            if msg.battery_remaining >= 0 and not math.isfinite(v.battery_remaining_s):
+                v.battery_frac = msg.battery_remaining / 100.0
+                v.battery_remaining_s = v.battery_frac * self.spec.endurance_s
+        elif mtype == "COMMAND_ACK":
+            ok = msg.result == mavlink.MAV_RESULT_ACCEPTED
+            if msg.command == mavlink.MAV_CMD_IMAGE_START_CAPTURE and ok:
+                v.camera_on = True
+            elif msg.command == mavlink.MAV_CMD_IMAGE_STOP_CAPTURE and ok:
+                v.camera_on = False
+            if not ok:
+                self.counters["vehicle_acks_rejected"] += 1
+                log.warning("vehicle refused command %d: result %d", msg.command, msg.result)
+        elif mtype == "CAMERA_IMAGE_CAPTURED":
+            self._capture(msg, now)
+        elif mtype == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            log.info("vehicle: %s", text.rstrip("\x00"))
+
+    def _capture(self, msg: Any, now: float) -> None:
+        idx = int(msg.image_index)
+        if idx in self.images_seen:
+            self.counters["captures_duplicate"] += 1
+            return
+        self.images_seen.add(idx)
+        q = np.array([float(c) for c in msg.q], dtype=np.float64)
+        lat, lon, alt = msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0
+        ok = msg.capture_result == 1
+        heading = math.degrees(quat_to_euler(q)[2]) % 360.0 if np.linalg.norm(q) > 0.5 else self.v.heading_deg
+        fp = np.zeros((0, 2))
+        if np.linalg.norm(q) > 0.5 and alt > 0.5:
+            x, y = self.frame.to_enu(lat, lon)
+            corners = footprint_enu(self.scenario.camera, x, y, alt, q)
+            if np.all(np.isfinite(corners)):
+                la, lo = self.frame.to_latlon(corners[:, 0], corners[:, 1])
+                fp = np.stack([la, lo], axis=1)
+        url = msg.file_url if isinstance(msg.file_url, str) else msg.file_url.decode(errors="replace")
+        t_cap = msg.time_utc / 1e6 if msg.time_utc > 0 else now
+        cap = ImageCapture(self.uav_id, f"{self.uav_id}-{idx}", idx, t_cap, lat, lon, alt, q, heading, ok,
+                           url.rstrip("\x00"), fp)
+        self.counters["captures"] += 1
+        if not ok:
+            self.counters["captures_failed"] += 1
+        self.journal.append(self.keys.uav_capture(self.uav_id), t_cap, cap)
+        self._wake.set()
+
+    def _command_long(self, command: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.conn.mav.command_long_send(self.vehicle_sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, command, 0, *p)
+
+    def _do(self, a: Action) -> None:
+        log.info("-> vehicle: %s %s%s", a.kind, a.mode, f" {a.value:g}" if a.value else "")
+        if a.kind == "set_mode":
+            self._command_long(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                               MODE_NUMBERS[a.mode])
+        elif a.kind == "arm":
+            self._command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        elif a.kind == "takeoff":
+            self._command_long(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, a.value)
+        elif a.kind == "camera_start":
+            self._command_long(mavlink.MAV_CMD_IMAGE_START_CAPTURE, 0, a.value, 0)
+        elif a.kind == "camera_stop":
+            self._command_long(mavlink.MAV_CMD_IMAGE_STOP_CAPTURE)
+
+    def _send_setpoint(self, sp: Setpoint) -> None:
+        sysid, comp = self.vehicle_sysid, mavlink.MAV_COMP_ID_AUTOPILOT1
+        yaw = math.radians(sp.yaw_deg)
+        frame = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+        if sp.kind == "velocity":
+            self.conn.mav.set_position_target_global_int_send(0, sysid, comp, frame, MASK_VELOCITY_YAW, 0, 0, 0.0,
+                                                              sp.vn_mps, sp.ve_mps, -sp.vu_mps, 0, 0, 0, yaw, 0)
+        else:
+            lat, lon = self.frame.to_latlon(sp.x_m, sp.y_m)
+            self.conn.mav.set_position_target_global_int_send(0, sysid, comp, frame, MASK_POSITION_YAW,
+                                                              int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                                              float(sp.alt_m), 0, 0, 0, 0, 0, 0, yaw, 0)
+        self.counters["setpoints"] += 1
+        self.last_setpoint = sp
+
+    # -------------------------------------------------------------- control --------
+    def _position_enu(self) -> tuple[float, float] | None:
+        if not (math.isfinite(self.v.lat) and math.isfinite(self.v.lon)):
+            return None
+        return self.frame.to_enu(self.v.lat, self.v.lon)
+
+    def _dist_home(self, xy: tuple[float, float] | None) -> float:
+        v = self.v
+        if xy is None:
+            return 0.0
+        if math.isfinite(v.home_lat):
+            hx, hy = self.frame.to_enu(v.home_lat, v.home_lon)
+        else:
+            hx, hy = self.frame.to_enu(self.spec.launch.lat, self.spec.launch.lon)
+        return math.hypot(xy[0] - hx, xy[1] - hy)
+
+    def observe(self, now: float) -> Observation:
+        v, xy = self.v, self._position_enu()
+        with self._lock:
+            cmd, rx_t, home = self.command, self.command_rx_t, self.operator_home
+        outside = False
+        if xy is not None and v.armed:
+            f, m = self.fence, self.fence.margin_m
+            outside = not (f.x_min - m <= xy[0] <= f.x_max + m and f.y_min - m <= xy[1] <= f.y_max + m)
+        return Observation(
+            t_s=now, vehicle_seen=now - v.heartbeat_t <= self.sm.cfg.vehicle_timeout_s, gps_ok=v.gps_fix >= 3,
+            armed=v.armed, mode=v.mode, alt_m=v.alt_m if math.isfinite(v.alt_m) else 0.0,
+            battery_remaining_s=v.battery_remaining_s, dist_home_m=self._dist_home(xy), camera_on=v.camera_on,
+            gcs_alive=self.gcs_alive, command=cmd, command_age_s=now - rx_t, operator_home=home,
+            outside_fence=outside)
+
+    def control(self, now: float) -> None:
+        obs = self.observe(now)
+        state_before = self.sm.state
+        for a in self.sm.update(obs):
+            self._do(a)
+        if self.sm.state != state_before:
+            log.info("state %s -> %s %s", state_before.value, self.sm.state.value, self.sm.reason)
+        if not self.sm.controls_vehicle or self.v.mode != "GUIDED":
+            self.hold_xy = None
+            return
+        if not self.setpoint_rate.due(now, self.clock.scale):
+            return
+        xy = self._position_enu()
+        if xy is None:
+            return
+        fresh = obs.gcs_alive and obs.command is not None and obs.command_age_s <= self.sm.cfg.command_timeout_s
+        cmd = obs.command if self.sm.state != State.CAMERA else None
+        holding = cmd is None or not fresh or cmd.action == "hold"
+        if holding and self.hold_xy is None:
+            self.hold_xy = xy        # where holding / continuing began
+        elif not holding:
+            self.hold_xy = None
+        sp = guide(cmd, fresh and self.sm.state != State.CAMERA, self.sm.cfg.on_gcs_loss, xy[0], xy[1], obs.alt_m,
+                   self.v.heading_deg, self.hold_xy, self.frame, self.fence, self.guidance)
+        self._send_setpoint(sp)
+
+    def _link_quality(self) -> float:
+        c, l_ = self.conn.mav_count, self.conn.mav_loss
+        dc, dl = c - self._lq_counts[0], l_ - self._lq_counts[1]
+        self._lq_counts = (c, l_)
+        return dc / (dc + dl) if dc + dl > 0 else 0.0
+
+    def telemetry(self, now: float) -> None:
+        v = self.v
+        if not math.isfinite(v.lat) or now - v.heartbeat_t > self.sm.cfg.vehicle_timeout_s * 4:
+            return
+        self.telemetry_seq += 1
+        msg = UavTelemetry(self.uav_id, now, v.lat, v.lon, v.alt_m, v.heading_deg, math.hypot(v.ve_mps, v.vn_mps),
+                           v.battery_frac if math.isfinite(v.battery_frac) else 0.0,
+                           v.battery_remaining_s if math.isfinite(v.battery_remaining_s) else 0.0,
+                           v.mode, v.armed, self._link_quality(), self.sm.state.value, self.telemetry_seq)
+        self.counters["telemetry"] += 1
+        self.journal.append(self.keys.uav_telemetry(self.uav_id), now, msg)
+        self._wake.set()
+
+    # ------------------------------------------------------------- delivery --------
+    def deliver_loop(self) -> None:
+        """Publishes journal records in order whenever the GCS is alive."""
+        tel_key = self.keys.uav_telemetry(self.uav_id)
+        while not self.stop.is_set():
+            self._wake.wait(0.05)
+            self._wake.clear()
+            wall = time.monotonic()
+            self.journal.set_gcs(self.gcs_alive, wall)
+            for key, msg in self.journal.to_send(self.clock.now(), wall):
+                try:
+                    if key == tel_key and not msg.late:
+                        self.bus.publish_state(key, msg, block=False)
+                    else:
+                        self.bus.publish(key, msg, block=key != tel_key)
+                    self.counters["published"] += 1
+                    if getattr(msg, "late", False):
+                        self.counters["late_sent"] += 1
+                except Exception as exc:  # e.g. the session closing: stays in the journal
+                    log.warning("publish failed: %s", exc)
+            self.counters["journal_acked"] += self.journal.acknowledge(wall)
+
+    def status(self) -> None:
+        if time.monotonic() - self._last_status_wall < 5.0:
+            return
+        self._last_status_wall = time.monotonic()
+        c = dict(self.counters)
+        c["journal_pending"] = self.journal.pending
+        try:
+            self.bus.publish_state(self.keys.status(f"uav-agent-{self.uav_id}"), ServiceStatus(
+                "uav-agent", str(self.uav_id), self.clock.now(), "running" if self.sm.state != State.WAIT_VEHICLE
+                else "starting", c, {"state": self.sm.state.value, "reason": self.sm.reason, "mode": self.v.mode,
+                                     "gcs_alive": self.gcs_alive, "tlog": str(self.tlog.path)}), block=False)
+        except Exception as exc:
+            log.warning("status publish failed: %s", exc)
+
+    # ---------------------------------------------------------------- loop ---------
+    def run(self) -> None:
+        deliver = threading.Thread(target=self.deliver_loop, name="deliver", daemon=True)
+        deliver.start()
+        fd = self.conn.fd
+        last_flush = time.monotonic()
+        while not self.stop.is_set():
+            now = self.clock.now()
+            self._receive(now)
+            self.control(now)
+            scale = self.clock.scale
+            if self.heartbeat_rate.due(now, scale):
+                self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                             mavlink.MAV_STATE_ACTIVE)
+            if self.telemetry_rate.due(now, scale):
+                self.telemetry(now)
+            self.status()
+            if time.monotonic() - last_flush > 1.0:
+                self.tlog.flush()
+                last_flush = time.monotonic()
+            try:
+                select.select([fd], [], [], 0.01)
+            except (OSError, ValueError):
+                time.sleep(0.01)
+        self._wake.set()
+        deliver.join(2)
+
+    def close(self) -> None:
+        self.tlog.close()
+        self.journal.close()
+        try:
+            self.conn.close()
+        except Exception:
+            pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="valun uav-agent", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", default="valun_bay")
+    ap.add_argument("--id", type=int, default=1, help="UAV id in the scenario")
+    ap.add_argument("--mavlink", default=None,
+                    help="vehicle link: udpin:HOST:PORT, udpout:, tcp:HOST:PORT, serial:DEV[:BAUD]; "
+                         "default udpin:127.0.0.1:<14550+10*id>")
+    ap.add_argument("--baud", type=int, default=57600)
+    ap.add_argument("--state-dir", default="state", help="journal and .tlog files")
+    ap.add_argument("--signing-key", default=None, help="MAVLink 2 signing secret, 64 hex digits")
+    ap.add_argument("--on-gcs-loss", choices=("hold", "continue"), default="hold",
+                    help="when the GCS's liveliness or commands stop: hold position, or finish the last leg")
+    ap.add_argument("--command-timeout-s", type=float, default=10.0, help="mission seconds without a command = lost")
+    ap.add_argument("--vehicle-sysid", type=int, default=None, help="vehicle's MAVLink system id, default --id")
+    ap.add_argument("--fence-margin-m", type=float, default=50.0)
+    ap.add_argument("--ack-grace-s", type=float, default=12.0,
+                    help="wall seconds the GCS must stay alive after a record for it to count as delivered")
+    return ap
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    scenario = load_scenario(args.scenario)
+    try:
+        scenario.uav(args.id)
+        key = parse_signing_key(args.signing_key) if args.signing_key else None
+    except (KeyError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    from shared.bus import Bus
+
+    clock = MissionClock.from_env()
+    keys = Keys(scenario.name)
+    url = args.mavlink or f"udpin:127.0.0.1:{14550 + 10 * args.id}"
+    bus = Bus()
+    agent = UavAgent(scenario, args.id, url, Path(args.state_dir), clock, bus, signing_key=key,
+                     on_gcs_loss=args.on_gcs_loss, vehicle_sysid=args.vehicle_sysid,
+                     command_timeout_s=args.command_timeout_s, fence_margin_m=args.fence_margin_m,
+                     ack_grace_s=args.ack_grace_s, baud=args.baud)
+    bus.subscribe(keys.uav_command(args.id), agent.on_command, expect=UavCommand, maxsize=100)
+    bus.subscribe(keys.operator_action(f"uav-{args.id}"), agent.on_operator, expect=OperatorAction, maxsize=100)
+    bus.subscribe(keys.clock, lambda _k, st: clock.update(st), expect=ClockState, maxsize=10)
+    bus.watch_alive(keys.alive("gcs", "*"), agent.on_gcs_alive)
+    bus.alive(keys.alive("uav-agent", str(args.id)))
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: agent.stop.set())
+    log.info("uav-agent %d: vehicle on %s (signing %s), on GCS loss %s, tlog %s", args.id, url,
+             "on" if key else "off", args.on_gcs_loss, agent.tlog.path)
+    print(f"valun uav-agent ready {args.id}", flush=True)
+    try:
+        agent.run()
+    finally:
+        agent.close()
+        bus.close()
+    log.info("uav-agent %d stopped in %s: %s", args.id, agent.sm.state.value, agent.counters)
+    return 0

@@ -1,0 +1,1 @@
+"""In-process mission simulator (valun simulate)."""

@@ -1,0 +1,1 @@
+"""Sea simulator: truth currents, drifters with AIS, targets."""

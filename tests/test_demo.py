@@ -1,0 +1,83 @@
+"""``valun demo``: router, sea simulator and gateway as real processes under the
+supervisor; the run folder holds the fixes (CSV in the flowfit format, GeoJSON), the
+track map and the fix error against the truth."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from services.mission import fixes as fixes_io
+from services.mission.demo import RECORDERS, SERVICES, _deployments_in, fix_errors_m, run_demo
+from shared.messages import DrifterFix
+from shared.scenario import load_scenario
+
+SC = load_scenario("valun_bay")
+
+
+def test_demo_short_run_writes_the_run_folder(tmp_path):
+    s = run_demo(duration_s=300.0, time_scale=100.0, run_dir=tmp_path / "run", lead_s=5.0)
+    run = tmp_path / "run"
+    for name in ("fixes.csv", "fixes.geojson", "drifters.png", "truth.csv", "status.json", "summary.json"):
+        assert (run / name).stat().st_size > 0, name
+    assert (run / "drifters.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert s["restarts"] == {"router": 0, "gateway": 0, "sea-sim": 0} and not s["interrupted"]
+    # every drifter reports every 10 s: 30 per drifter in 300 s (a report at each end may fall in)
+    assert s["drifters_heard"] == 12
+    assert all(28 <= n <= 31 for n in s["fixes_per_drifter"].values()), s["fixes_per_drifter"]
+    assert s["fix_error_m"]["median"] < 3 * s["fix_error_m"]["gps_noise_m"]
+    header = (run / "fixes.csv").read_text().splitlines()[0]
+    assert header == "time,id,lat,lon,ve,vn,role"
+    back = fixes_io.read_csv(run / "fixes.csv", SC.frame)
+    assert len(back) == s["fixes"]
+    assert {f.role for f in back} == {"fit", "validation"}
+    assert all(s["t_start_s"] <= f.t_s <= s["t_end_s"] for f in back)
+    gj = json.loads((run / "fixes.geojson").read_text())
+    kinds = [f["properties"]["kind"] for f in gj["features"]]
+    assert kinds.count("fix") == s["fixes"] and kinds.count("track") == 12
+    status = json.loads((run / "status.json").read_text())
+    assert any(k.startswith("gateway/") for k in status) and any(k.startswith("sea-sim/") for k in status)
+    assert json.loads((run / "summary.json").read_text())["fixes"] == s["fixes"]
+    assert list((run / "state" / "logs").glob("*.log"))
+
+
+def test_demo_is_built_to_grow():
+    assert SERVICES == ["gateway", "sea-sim"]
+    assert len(RECORDERS) >= 4
+
+
+def _fix(did, t, x, y, role="fit"):
+    lat, lon = SC.frame.to_latlon(x, y)
+    return DrifterFix(did, 972000000 + did, t, lat, lon, x, y, 0.1, 90.0, 0.1, 0.0, role=role)
+
+
+def test_fix_errors_interpolate_the_truth():
+    truth = {1: (np.array([0.0, 10.0]), np.array([[0.0, 0.0], [10.0, 0.0]]))}
+    errs = fix_errors_m([_fix(1, 5.0, 5.0, 3.0), _fix(1, 10.0, 10.0, 0.0), _fix(1, 11.0, 0.0, 0.0),
+                         _fix(2, 5.0, 0.0, 0.0)], truth)
+    assert errs == pytest.approx([3.0, 0.0])  # outside the truth's span / unknown drifter: left out
+
+
+def test_fixes_csv_round_trip_and_errors(tmp_path):
+    fixes = [_fix(2, 20.0, 100.0, -50.0, "validation"), _fix(1, 10.0, 0.0, 0.0)]
+    p = tmp_path / "f.csv"
+    assert fixes_io.write_csv(p, fixes) == 2
+    back = fixes_io.read_csv(p, SC.frame)
+    assert [f.drifter_id for f in back] == [1, 2]  # time order
+    assert back[1].role == "validation" and back[1].x_m == pytest.approx(100.0, abs=0.01)
+    assert back[0].ve_mps == pytest.approx(0.1) and back[0].cog_deg == pytest.approx(90.0)
+    p.write_text("time,id,lat,lon,ve,vn,role\n2025-06-04T08:10:00Z,3,44.9,14.3,0,0,fit\n")
+    assert fixes_io.read_csv(p)[0].t_s == SC.clock_to_unix("10:10") and math.isnan(fixes_io.read_csv(p)[0].x_m)
+    p.write_text("time,id,lat,lon,ve,vn,role\n1.0,x,44.9,14.3,0,0,fit\n")
+    with pytest.raises(ValueError, match=":2: bad row"):
+        fixes_io.read_csv(p)
+    p.write_text("time,id,lat\n")
+    with pytest.raises(ValueError, match="missing columns"):
+        fixes_io.read_csv(p)
+
+
+def test_map_shows_the_deployments_in_the_water():
+    a, b = SC.deployments
+    assert _deployments_in(SC, (SC.clock_to_unix("10:10"), SC.clock_to_unix("11:10"))) == [a]
+    assert _deployments_in(SC, (SC.clock_to_unix("14:30"), SC.clock_to_unix("15:00"))) == [b]
+    assert _deployments_in(SC, (SC.clock_to_unix("08:00"), SC.clock_to_unix("09:00"))) == []

@@ -1,0 +1,38 @@
+"""The shipped weights on a small held-out synthetic set (seeds never used in training):
+board recall >= 0.90 at precision >= 0.90 at the shipped operating threshold."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from services.detector.data import altitude_for_gsd
+from services.detector.evaluate import TEST_SEED0, FrameResult, match, pr_at, render_heldout
+from services.detector.tiling import METRICS_PATH, WEIGHTS_PATH, Detector
+from shared.scenario import load_scenario
+
+pytestmark = pytest.mark.skipif(not WEIGHTS_PATH.exists(), reason="no shipped weights")
+
+
+def test_shipped_weights_reach_the_goal():
+    cam = load_scenario("valun_bay").camera
+    det = Detector(threads=2)
+    # frames at the full-resolution scale (1.8 cm/px) on a 1320 px frame: the same
+    # pixels a full frame's tiles see, at a sixteenth of the cost
+    w = 1320
+    alt = altitude_for_gsd(cam, 0.018, w)
+    frames = []
+    for i in range(14):
+        img, labels, gsd = render_heldout(cam, TEST_SEED0 + 5000 + i, w, alt_m=alt)
+        frames.append(FrameResult(labels, det.detect(img, gsd_m=gsd)))
+    st = match(frames)["target"]
+    p, r, tp, fp = pr_at(st, det.threshold)
+    assert st.n_gt >= 50
+    assert r >= 0.90 and p >= 0.90, f"boards: recall {r:.3f} precision {p:.3f} ({tp} tp, {fp} fp of {st.n_gt})"
+
+
+def test_metrics_file_is_what_the_scenario_reads():
+    m = json.loads(METRICS_PATH.read_text())
+    assert m["boards"]["recall"] >= 0.90 and m["boards"]["precision"] >= 0.90
+    assert set(m["per_class"]) == {"target", "drifter", "boat"}
+    assert load_scenario("valun_bay").detector_recall == pytest.approx(m["boards"]["recall"])

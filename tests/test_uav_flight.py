@@ -1,0 +1,149 @@
+"""sim-uav + uav-agent over real UDP and a real Zenoh router, accelerated mission clock:
+take-off to 75 m, guided flight along a command sequence at 8 m/s, camera every 3 s
+with footprints matching the camera geometry, failed captures flagged, a 60 s GCS
+outage with every capture delivered afterwards in order, and the .tlog read back."""
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+from urllib.parse import urlparse
+
+import cv2
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from shared.camera import footprint_enu, nadir_quaternion  # noqa: E402
+from shared.scenario import load_scenario  # noqa: E402
+from uav_support import CommandStream, Gcs, angle_diff, mission_now, start_pair  # noqa: E402
+
+pytestmark = pytest.mark.integration
+
+SCALE = 20.0
+
+
+def test_guided_flight_camera_outage_and_tlog(services, router, tmp_path):
+    scenario = load_scenario()
+    frame = scenario.frame
+    gcs = Gcs(router)
+    gcs2 = None
+    sim, agent, clock = start_pair(services, tmp_path, SCALE, sim_args=["--capture-fail-rate", "0.3", "--seed", "5"])
+    try:
+        # take-off to 75 m, camera on, waiting for commands
+        t = gcs.wait(lambda t: t.state in ("MISSION", "GCS_LOST") and t.alt_m > 73, 30, "take-off to 75 m")
+        assert t.armed and t.mode == "GUIDED" and abs(t.alt_m - 75.0) < 2.0
+        # guided flight: a sequence of courses at 8 m/s, one command every 3 s
+        stream = CommandStream(gcs, clock)
+        legs = []
+        for course in (0.0, 90.0, 210.0):
+            stream.course = course
+            t_leg = mission_now(clock)
+            time.sleep(30.0 / SCALE)   # 30 mission seconds per leg
+            legs.append((course, t_leg + 10.0, mission_now(clock)))
+        # 60 s GCS outage: the GCS disappears, the agent holds, journals and re-sends
+        stream.stop()
+        t_out = mission_now(clock)
+        gcs.close()
+        time.sleep(60.0 / SCALE)
+        gcs2 = Gcs(router, name="test-again")
+        t_back = mission_now(clock)
+        time.sleep(1.0)
+        # back on command; stop the camera by sending the UAV home
+        gcs2.command(mission_now(clock), "return")
+        gcs2.wait(lambda t: t.state == "RETURN" and not t.late, 10, "return")
+    finally:
+        agent.stop()
+        sim.stop()
+        gcs.close()
+        if gcs2 is not None:
+            gcs2.close()
+
+    # --- flight along the command sequence ------------------------------------------
+    tel = [m for m in gcs.telemetry if not m.late]
+    for course, t0, t1 in legs:
+        seg = [m for m in tel if t0 <= m.t_s <= t1]
+        assert len(seg) >= 5, (course, len(seg))
+        for m in seg:
+            assert abs(m.speed_mps - 8.0) < 0.3, (course, m)
+            assert angle_diff(m.heading_deg, course) < 3.0, (course, m)
+            assert abs(m.alt_m - 75.0) < 1.0
+    # position follows the courses: the 90-degree leg moved the UAV east by ~8 m/s
+    c, t0, t1 = legs[1]
+    a = min((m for m in tel if m.t_s >= t0), key=lambda m: m.t_s)
+    b = max((m for m in tel if m.t_s <= t1), key=lambda m: m.t_s)
+    xa, ya = frame.to_enu(a.lat, a.lon)
+    xb, yb = frame.to_enu(b.lat, b.lon)
+    assert abs((xb - xa) / (b.t_s - a.t_s) - 8.0) < 0.3 and abs(yb - ya) < 5.0
+
+    # --- captures: every 3 s, all delivered, in order, late ones marked -----------------
+    first = {c.capture_id: c for c in gcs.captures}
+    later = gcs2.captures
+    assert [c.image_index for c in later] == sorted(c.image_index for c in later), "out of order after the outage"
+    union = dict(first)
+    union.update({c.capture_id: c for c in later})
+    caps = sorted(union.values(), key=lambda c: c.image_index)
+    n = len(caps)
+    assert n >= (legs[-1][2] - legs[0][1] + 60) / 3.0
+    assert [c.image_index for c in caps] == list(range(n)), "a capture was lost"
+    assert all(c.capture_id == f"1-{c.image_index}" for c in caps)
+    dt = np.diff([c.t_s for c in caps])
+    assert np.allclose(dt, scenario.camera.interval_s, atol=1e-3)
+    during = [c for c in caps if t_out + 1.0 < c.t_s < t_back - 1.0]
+    assert len(during) >= 15
+    wrong = [(c.image_index, round(c.t_s - t_out, 1), c.late, c.capture_id in first) for c in during
+             if not c.late or c.capture_id in first]
+    assert not wrong, wrong
+    # failed captures (fault injection 30 %): flagged and without an image
+    failed = [c for c in caps if not c.success]
+    good = [c for c in caps if c.success]
+    assert 0.1 * n <= len(failed) <= 0.55 * n
+    for c in failed:
+        assert c.file_url == ""
+    for c in good[:5]:
+        path = Path(urlparse(c.file_url).path)
+        img = cv2.imread(str(path))
+        assert img is not None and img.shape[1] == 160
+    # footprints match the camera geometry: 95 m x 53.4 m at 75 m, centred on the UAV,
+    # image width across track (top edge left -> right = heading + 90 degrees)
+    cam = scenario.camera
+    for c in caps:
+        assert c.footprint_latlon.shape == (4, 2)
+        x, y = frame.to_enu(c.lat, c.lon)
+        fx, fy = frame.to_enu(c.footprint_latlon[:, 0], c.footprint_latlon[:, 1])
+        corners = np.stack([fx, fy], axis=1)
+        assert np.allclose(corners, footprint_enu(cam, x, y, c.alt_m, nadir_quaternion(c.heading_deg)), atol=0.05)
+        k = c.alt_m / cam.nominal_altitude_m
+        assert abs(np.hypot(*(corners[1] - corners[0])) - cam.footprint_w_m * k) < 0.1
+        assert abs(np.hypot(*(corners[2] - corners[1])) - cam.footprint_h_m * k) < 0.1
+        assert np.hypot(corners[:, 0].mean() - x, corners[:, 1].mean() - y) < 0.1
+        top = math.degrees(math.atan2(*(corners[1] - corners[0]))) % 360
+        assert angle_diff(top, c.heading_deg + 90.0) < 0.5
+    on_leg = [c for c in caps if legs[1][1] <= c.t_s <= legs[1][2]]
+    assert on_leg and all(angle_diff(c.heading_deg, 90.0) < 1.0 for c in on_leg)
+
+    # --- the tlog reads back with pymavlink --------------------------------------------
+    from pymavlink import mavutil
+
+    (tlog,) = (tmp_path / "state").glob("uav1-*.tlog")
+    log = mavutil.mavlink_connection(str(tlog))
+    counts: dict[str, int] = {}
+    stamps, targets = [], []
+    while (m := log.recv_match()) is not None:
+        kind = m.get_type()
+        counts[kind] = counts.get(kind, 0) + 1
+        stamps.append(m._timestamp)
+        if kind == "SET_POSITION_TARGET_GLOBAL_INT":
+            targets.append(m._timestamp)
+    for kind in ("HEARTBEAT", "GLOBAL_POSITION_INT", "ATTITUDE", "BATTERY_STATUS", "SYS_STATUS", "GPS_RAW_INT",
+                 "CAMERA_IMAGE_CAPTURED", "COMMAND_LONG", "COMMAND_ACK", "SET_POSITION_TARGET_GLOBAL_INT"):
+        assert counts.get(kind, 0) > 0, (kind, counts)
+    assert counts["CAMERA_IMAGE_CAPTURED"] == n
+    assert np.all(np.diff(stamps) >= -1e-3)                # mission-time stamps, in order
+    assert legs[0][1] - 200 < stamps[0] < legs[0][1]
+    # guided targets streamed at >= 5 Hz of mission time while flying the legs
+    tt = np.array(targets)
+    gaps = np.diff(tt[(tt > legs[0][1]) & (tt < legs[-1][2])])
+    assert gaps.size > 50 and np.median(gaps) <= 0.21 and gaps.max() < 1.0
