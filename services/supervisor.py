@@ -98,6 +98,7 @@ class Network:
     ais_listen: str = "0.0.0.0:10110"   # the gateway's UDP socket (the land unit's AIS input)
     ais_target: str = "127.0.0.1:10110"  # where the sea simulator sends its NMEA
     web_port: int = WEB_PORT
+    web_host: str | None = None          # None: the web server's default (loopback)
 
     @classmethod
     def local(cls, ais_port: int, router_port: int = ROUTER_PORT, router_host: str = "0.0.0.0",
@@ -110,7 +111,7 @@ class Network:
     def compose(cls, ais_port: int) -> "Network":
         # service names are host names on the compose network
         return cls(f"tcp/0.0.0.0:{ROUTER_PORT}", f"tcp/router:{ROUTER_PORT}",
-                   f"0.0.0.0:{ais_port}", f"gateway:{ais_port}", WEB_PORT)
+                   f"0.0.0.0:{ais_port}", f"gateway:{ais_port}", WEB_PORT, web_host="0.0.0.0")
 
 
 def mavlink_port(uav_id: int) -> int:
@@ -142,7 +143,8 @@ def service_plan(scenario: Scenario, scenario_arg: str | None = None, mission_id
         ServiceSpec("gcs", ("gcs", "--scenario", s, "--mission-id", str(mission_id), "--strategy", "hedac",
                             "--state-dir", d("gcs")), "land unit", "gcs"),
         ServiceSpec("detector", ("detector", "serve", "--scenario", s), "onboard", "detector"),
-        ServiceSpec("web", ("web", "--scenario", s, "--port", str(net.web_port)), "land unit", "web",
+        ServiceSpec("web", ("web", "--scenario", s, "--port", str(net.web_port))
+                    + (("--host", net.web_host) if net.web_host else ()), "land unit", "web",
                     ports=(f"{net.web_port}:{net.web_port}",)),
     ]
     for uav in mission.uavs:
@@ -344,13 +346,19 @@ class ProcessSupervisor:
         now = time.monotonic()
         self._start_pending()
         for c in self.children:
-            if c.state == "backoff" and now >= c.restart_at_mono:
-                c.restarts += 1
-                log.info("%s: restarting (restart %d)", c.spec.name, c.restarts)
-                self._spawn(c)
-            else:
-                self._check(c)
-        self._publish_status()
+            try:
+                if c.state == "backoff" and now >= c.restart_at_mono:
+                    c.restarts += 1
+                    log.info("%s: restarting (restart %d)", c.spec.name, c.restarts)
+                    self._spawn(c)
+                else:
+                    self._check(c)
+            except Exception:  # one child's trouble must not stop the supervision of the others
+                log.exception("%s: supervision error", c.spec.name)
+        try:
+            self._publish_status()
+        except OSError as exc:
+            log.warning("cannot write status: %s", exc)
 
     def stop(self) -> None:
         """SIGTERM every child's process group (router last), SIGKILL after the timeout."""
@@ -386,8 +394,14 @@ class ProcessSupervisor:
         argv = [self.python, "-m", "shared.cli", *c.spec.argv]
         c._log_file.write(f"=== {stamp} start {c.starts + 1}: valun {shlex.join(c.spec.argv)}\n".encode())
         c.log_offset = c.log_path.stat().st_size
-        c.proc = subprocess.Popen(argv, env=self.env, stdin=subprocess.DEVNULL, stdout=c._log_file,
-                                  stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            c.proc = subprocess.Popen(argv, env=self.env, stdin=subprocess.DEVNULL, stdout=c._log_file,
+                                      stderr=subprocess.STDOUT, start_new_session=True)
+        except OSError as exc:
+            c.proc, c.state, c.restart_at_mono = None, "backoff", time.monotonic() + self.max_backoff_s
+            c.starts += 1
+            log.error("%s: cannot start: %s; retry in %.0f s", c.spec.name, exc, self.max_backoff_s)
+            return
         c.pid, c.starts, c.started_mono, c.state, c.alive = c.proc.pid, c.starts + 1, time.monotonic(), "running", False
         (self.run_dir / f"{c.spec.name}.pid").write_text(f"{c.pid}\n")
         self._dirty = True
@@ -406,6 +420,7 @@ class ProcessSupervisor:
         if rc is None:
             return
         c.last_rc, c.alive, self._dirty = rc, False, True
+        _signal_group(c.pid, signal.SIGKILL)  # helpers its leader left behind
         (self.run_dir / f"{c.spec.name}.pid").unlink(missing_ok=True)
         ran_s = time.monotonic() - c.started_mono
         if rc == 0:
@@ -423,12 +438,18 @@ class ProcessSupervisor:
         log.warning("%s: exited rc=%s after %.1f s; restart in %.1f s", c.spec.name, rc, ran_s, delay)
 
     def _saw_ready(self, c: Child) -> bool:
+        """Scan the log written since the last look (with a little overlap, so a line
+        split between two looks is still found)."""
         try:
             with open(c.log_path, "rb") as f:
                 f.seek(c.log_offset)
-                return READY_RE.search(f.read()) is not None
+                chunk = f.read(1 << 20)
         except OSError:
             return False
+        if READY_RE.search(chunk):
+            return True
+        c.log_offset += max(0, len(chunk) - 64)
+        return False
 
     def _stop_group(self, group: list[Child]) -> None:
         live = [c for c in group if c.proc is not None and c.proc.poll() is None]
@@ -442,10 +463,9 @@ class ProcessSupervisor:
                 log.warning("%s: no exit %.0f s after SIGTERM; SIGKILL", c.spec.name, self.stop_timeout_s)
                 _signal_group(c.pid, signal.SIGKILL)
                 c.proc.wait(5)
+        for c in live:
+            _signal_group(c.pid, signal.SIGKILL)  # helpers that outlived their leader
         for c in group:
-            # the group may hold helpers that outlived their leader
-            if c.pid is not None:
-                _signal_group(c.pid, signal.SIGKILL)
             if c.proc is not None:
                 c.last_rc = c.proc.returncode
             if c.state not in ("missing",):
@@ -601,7 +621,8 @@ class DockerSupervisor:
                 old.remove(force=True)
             kw: dict[str, Any] = dict(image=self.image, command=["valun", *spec.argv], name=name, environment=env,
                                       volumes={volname: {"bind": COMPOSE_DATA_DIR, "mode": "rw"}},
-                                      restart_policy=policy, detach=True, labels={"valun.service": spec.name})
+                                      restart_policy=policy, detach=True, init=True,
+                                      labels={"valun.service": spec.name})
             if spec.share_network_with:
                 kw["network_mode"] = f"container:{self.project}-{spec.share_network_with}"
             else:
@@ -732,6 +753,10 @@ def main(argv: list[str]) -> int:
         except BackendUnavailable as exc:
             print(f"valun up: {exc}", file=sys.stderr)
             return 2
+        except Exception as exc:  # an engine error half way: take down what started
+            print(f"valun up: docker: {type(exc).__name__}: {exc}", file=sys.stderr)
+            sup.stop()
+            return 1
     else:
         sup = ProcessSupervisor(plan, keys, clock, network.router_connect, state_dir,
                                 restart_backoff_s=args.restart_backoff_s, max_restarts=args.max_restarts,

@@ -23,13 +23,19 @@ def test_demo_short_run_writes_the_run_folder(tmp_path):
     assert (run / "drifters.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert s["restarts"] == {"router": 0, "gateway": 0, "sea-sim": 0} and not s["interrupted"]
     # every drifter reports every 10 s: 30 per drifter in 300 s (a report at each end may fall in)
-    assert s["drifters_heard"] == 12
+    assert s["drifters_heard"] == 12 and s["fixes_expected"] == 12 * 30
     assert all(28 <= n <= 31 for n in s["fixes_per_drifter"].values()), s["fixes_per_drifter"]
     assert s["fix_error_m"]["median"] < 3 * s["fix_error_m"]["gps_noise_m"]
     header = (run / "fixes.csv").read_text().splitlines()[0]
     assert header == "time,id,lat,lon,ve,vn,role"
     back = fixes_io.read_csv(run / "fixes.csv", SC.frame)
     assert len(back) == s["fixes"]
+    # the consumer of the format reads it without a complaint
+    from services.flow_fit.offline import read_fixes_csv
+
+    theirs, errors = read_fixes_csv(run / "fixes.csv", SC)
+    assert errors == [] and len(theirs) == len(back)
+    assert [f.t_s for f in theirs] == [f.t_s for f in back]
     assert {f.role for f in back} == {"fit", "validation"}
     assert all(s["t_start_s"] <= f.t_s <= s["t_end_s"] for f in back)
     gj = json.loads((run / "fixes.geojson").read_text())
@@ -66,8 +72,13 @@ def test_fixes_csv_round_trip_and_errors(tmp_path):
     assert [f.drifter_id for f in back] == [1, 2]  # time order
     assert back[1].role == "validation" and back[1].x_m == pytest.approx(100.0, abs=0.01)
     assert back[0].ve_mps == pytest.approx(0.1) and back[0].cog_deg == pytest.approx(90.0)
-    p.write_text("time,id,lat,lon,ve,vn,role\n2025-06-04T08:10:00Z,3,44.9,14.3,0,0,fit\n")
-    assert fixes_io.read_csv(p)[0].t_s == SC.clock_to_unix("10:10") and math.isnan(fixes_io.read_csv(p)[0].x_m)
+    assert p.read_text().splitlines()[1].startswith("1970-01-01T00:00:10Z,1,")
+    assert fixes_io.iso_utc(SC.clock_to_unix("10:10") + 0.25) == "2025-06-04T08:10:00.250Z"
+    p.write_text("time,id,lat,lon,ve,vn,role\n2025-06-04T08:10:00Z,3,44.9,14.3,0,0,fit\n"
+                 "1749024601.5,3,44.9,14.3,0,0,fit\n2025-06-04T08:10:02,3,44.9,14.3,0,0,\n")
+    got = fixes_io.read_csv(p)
+    assert [f.t_s - SC.clock_to_unix("10:10") for f in got] == [0.0, 1.5, 2.0]
+    assert math.isnan(got[0].x_m) and got[2].role == "unknown"
     p.write_text("time,id,lat,lon,ve,vn,role\n1.0,x,44.9,14.3,0,0,fit\n")
     with pytest.raises(ValueError, match=":2: bad row"):
         fixes_io.read_csv(p)

@@ -1,8 +1,10 @@
 """Hosts in network namespaces (tests/netns.py): a router, a publisher and a subscriber
 on separate hosts; cutting the publisher's link stops delivery, restoring it resumes
-with nothing lost, and a 30 % loss link still delivers every reliable message."""
+with nothing lost; an outage past the Zenoh lease drops the session and the client
+reconnects; a 30 % loss link still delivers every reliable message."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import textwrap
@@ -81,11 +83,21 @@ def _udp_delivery(net: netns.Network, src: str, dst: str, log_dir, n: int = 1500
     return int(recv.output().split("count")[1].split()[0]) / n
 
 
-def _start_stream(net: netns.Network, tmp_path) -> tuple[netns.HostProc, netns.HostProc]:
+def _start_stream(net: netns.Network, tmp_path, lease_ms: int | None = None) -> tuple[netns.HostProc, netns.HostProc]:
     """Router on "land", a subscriber on "sub", a 20 Hz reliable publisher on "pub"."""
-    router = net.valun("land", ["router", "--listen", net.endpoint("land", 7447)], tmp_path / "router.log")
+    if lease_ms is None:
+        router = net.valun("land", ["router", "--listen", net.endpoint("land", 7447)], tmp_path / "router.log")
+        env = {"VALUN_ZENOH_CONNECT": net.endpoint("land", 7447), "PYTHONUNBUFFERED": "1"}
+    else:
+        def conf(mode: str, where: str) -> str:
+            path = tmp_path / f"{mode}.json5"
+            path.write_text(json.dumps({"mode": mode, where: {"endpoints": [net.endpoint("land", 7447)]},
+                                        "scouting": {"multicast": {"enabled": False}},
+                                        "transport": {"link": {"tx": {"lease": lease_ms}}}}))
+            return str(path)
+        router = net.valun("land", ["router", "--config", conf("router", "listen")], tmp_path / "router.log")
+        env = {"VALUN_ZENOH_CONFIG": conf("client", "connect"), "PYTHONUNBUFFERED": "1"}
     router.wait_for("valun router ready", 30)
-    env = {"VALUN_ZENOH_CONNECT": net.endpoint("land", 7447), "PYTHONUNBUFFERED": "1"}
     sub = net.popen("sub", [sys.executable, PROBE, "sub", "valun/t/probe"], tmp_path / "sub.log", env)
     sub.wait_for("probe ready", 30)
     pub = net.popen("pub", [sys.executable, PROBE, "pub", "valun/t/probe", "--period", "0.05"],
@@ -123,6 +135,24 @@ def test_cutting_a_link_stops_delivery_and_restoring_resumes_it(tmp_path):
         assert _wait_until(lambda: any(r[1] > t_restore for r in _received(sub)), 15), "no delivery after restore"
         time.sleep(1.0)
         _assert_complete(pub, sub)
+
+
+def test_an_outage_longer_than_the_lease_closes_the_session_and_the_client_reconnects(tmp_path):
+    """What the mission fault tests build on: past the lease the session is dropped
+    (data published meanwhile is lost for Zenoh: the agents' journals re-deliver it)
+    and the client is back by itself soon after the link returns."""
+    _skip_without_netns()
+    with netns.Network(["land", "pub", "sub"]) as net:
+        pub, sub = _start_stream(net, tmp_path, lease_ms=1500)
+        with net.outage("pub"):
+            time.sleep(4.0)
+        t_restore = time.time()
+        assert _wait_until(lambda: any(r[1] > t_restore for r in _received(sub)), 10), \
+            f"the client did not reconnect:\n{pub.output()[-1500:]}"
+        resumed = min(r[1] for r in _received(sub) if r[1] > t_restore) - t_restore
+        assert resumed < 8.0
+        seqs = [s for s, _ in _received(sub)]
+        assert any(b > a + 1 for a, b in zip(seqs, seqs[1:])), "a session past its lease cannot keep its data"
 
 
 def test_a_lossy_link_still_delivers_reliable_messages(tmp_path):

@@ -321,6 +321,7 @@ def test_remote_workstation_joins_and_may_only_publish_the_flow(dep):
     fixes_remote = Collector(ff, K.drifter_fix("*"), DrifterFix)
     commands = Collector(a1, K.uav_command(1), UavCommand)
     statuses = Collector(gcs, K.status("*"), ServiceStatus)
+    fixes_land = Collector(gcs, K.drifter_fix("*"), DrifterFix)
     ff.alive(K.alive("flow-fit", "1"))
     _settle()
     gw.publish_state(K.drifter_fix(2), _fix(2))
@@ -328,6 +329,7 @@ def test_remote_workstation_joins_and_may_only_publish_the_flow(dep):
     assert [m.drifter_id for m in ff.get_latest(K.drifter_fix("*"), DrifterFix)] == [2]
 
     ff.publish(K.uav_command(1), _command(1, 666))            # refused at the land router
+    ff.publish(K.drifter_fix(9), _fix(9))                     # (so are fake drifter fixes)
     ff.publish_state(K.status("gcs"), ServiceStatus("gcs", "x", 0.0, "forged"))
     grid = GridSpec(0.0, 0.0, 20.0, 4, 3)
     u = np.full((3, 4), 0.1, np.float32)
@@ -339,6 +341,7 @@ def test_remote_workstation_joins_and_may_only_publish_the_flow(dep):
     assert commands.wait(lambda k, m: m.seq == 1)
     time.sleep(0.5)
     assert [m.seq for _, m in commands.items] == [1]
+    assert [m.drifter_id for _, m in fixes_land.items] == [2]
     assert [m.state for _, m in statuses.items if m.service == "gcs"] == []
     (latest,) = gcs.get_latest(K.flow_field, FlowField)
     assert latest.u_mps.shape == (3, 4) and latest.window == 1

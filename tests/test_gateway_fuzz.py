@@ -78,7 +78,7 @@ def test_fuzz_never_raises_and_counts_everything(lines):
     assert core.pending_lines == 0
     # an accepted single line must be a checksum-valid sentence
     for raw in accepted_raw:
-        text = raw.decode("ascii").strip()
+        text = raw.decode("ascii").strip("\r\n\t \x00")
         start = text.rfind("\\") + 1
         assert NMEAMessage(text[start:].encode()).is_valid
 

@@ -157,7 +157,8 @@ def test_faulty_link_accounts_for_every_sentence(services, bus, tmp_path):
     mmsi_to_id = {d.mmsi: d.id for d in SCENARIO.drifter_deployments[0].drifters}
     expected = sorted((mmsi_to_id[e["mmsi"]], e["t_report_s"]) for e in sent if e["fate"] in ("good", "delay"))
     got = sorted((f.drifter_id, f.t_s) for f in fixes)
-    assert got == expected  # every good report exactly once, nothing else
+    missing, extra = sorted(set(expected) - set(got)), sorted(set(got) - set(expected))
+    assert got == expected, (missing[:5], extra[:5], len(got), len(expected), gc)  # each good report once
     assert gc["accepted"] == len(expected)
     assert gc.get("rejected_checksum", 0) == fates["corrupt"]
     assert gc.get("rejected_duplicate", 0) == fates["duplicate"]

@@ -232,3 +232,32 @@ def test_valun_up_runs_the_drifter_pipeline_and_restarts_a_killed_gateway(tmp_pa
         assert (state / "logs" / "gateway.log").read_text().count("=== ") == 2
     finally:
         up.stop()
+
+
+def test_stop_escalates_to_sigkill(tmp_path, caplog):
+    """A child that ignores SIGTERM (a wrapper shell that traps it and lingers) is
+    SIGKILLed, with its whole process group, after the stop timeout."""
+    wrapper = tmp_path / "stubborn.sh"
+    wrapper.write_text(f"#!/bin/sh\ntrap '' TERM\n{sys.executable} \"$@\"\nsleep 60\n")
+    wrapper.chmod(0o755)
+    port = free_port()
+    plan = [ServiceSpec("router", ("router", "--listen", f"tcp/127.0.0.1:{port}"), "test", "router"),
+            _listen_spec("stubborn")]
+    sup = ProcessSupervisor(plan, Keys("sup_test"), MissionClock(0.0), f"tcp/127.0.0.1:{port}", tmp_path / "st",
+                            stop_timeout_s=1.0, status_interval_s=60, python=str(wrapper))
+    try:
+        sup.start()
+        _wait(lambda: (sup.poll(), sup.child("stubborn").state == "ready")[1], 20, "not ready")
+        pgid = sup.child("stubborn").pid
+    finally:
+        t0 = time.time()
+        sup.stop()
+    assert time.time() - t0 < 8
+    assert "SIGKILL" in caplog.text
+    def group_gone():
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        return False
+    _wait(group_gone, 5, "process group still there")  # killed members are reaped by init

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import os
 import shutil
 import threading
@@ -204,3 +205,138 @@ def _have(*names: str) -> list[str]:
         except ModuleNotFoundError:
             missing.append(n)
     return missing
+
+
+SCALE = 6.0   # mission seconds per wall second in the real-mission tests
+
+
+def e2e_scenario(tmp: Path) -> Path:
+    """valun_bay with UAV 1 launched from the water 400 m west of the land unit (a boat)
+    and target deployment A 350 m further west (radius 150 m, deployed at 11:19), so a
+    short run is over the probability mass and the targets from the start (the HEDAC
+    potential lives on sea cells only)."""
+    text = (SC.path).read_text()
+    text = text.replace("launch = { lat = 44.9200, lon = 14.4030 }", "launch = { lat = 44.9200, lon = 14.3980 }", 1)
+    text = text.replace('name = "valun_bay"', 'name = "valun_e2e"', 1)
+    text = text.replace('coastline = "data/', f'coastline = "{SC.path.parent}/data/', 1)
+    a = text.index('name = "A"\ntime = "10:15"')
+    head, tail = text[:a], text[a:]
+    tail = tail.replace("center = { lat = 44.9230, lon = 14.3860 }", "center = { lat = 44.9200, lon = 14.3935 }", 1)
+    tail = tail.replace("radius_m = 300.0", "radius_m = 150.0", 1)
+    # deployed just before the mission: the targets have not drifted out of the circle
+    tail = tail.replace('name = "A"\ntime = "10:15"', 'name = "A"\ntime = "11:19"', 1)
+    p = tmp / "valun_e2e.toml"
+    p.write_text(head + tail)
+    return p
+
+
+@pytest.fixture(scope="module")
+def real_mission(tmp_path_factory):
+    """Router, GCS, sim-uav 1 + uav-agent 1 (and sea-sim + detector when present) and the
+    web server on an accelerated mission clock; yields a dict with the page URL."""
+    missing = _have("gcs", "sim-uav", "uav-agent")
+    if missing:
+        pytest.skip(f"real-mission e2e needs services not in the repository yet: {missing}")
+    if _browser_missing():
+        pytest.skip(_browser_missing())
+    tmp = tmp_path_factory.mktemp("web_real")
+    scen = e2e_scenario(tmp)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = Proc(["router", "--listen", endpoint], dict(os.environ, PYTHONUNBUFFERED="1"), tmp / "router.log")
+    router.wait_for("valun router ready", 30)
+    svc = Services(tmp, endpoint)
+    t0 = SC.mission(1).start_s
+    svc.env["VALUN_CLOCK"] = json.dumps(ClockState(time.time(), t0 - 5.0, SCALE).__dict__)
+    info = {"tmp": tmp, "services": svc, "extra": [], "scenario": str(scen)}
+    try:
+        started = []
+        if not _have("sea-sim"):
+            started.append((svc.start("sea-sim", "--scenario", str(scen), "--ais-udp",
+                                      f"127.0.0.1:{free_port(2)}"), "valun sea-sim ready"))
+            info["extra"].append("sea-sim")
+        started.append((svc.start("gcs", "--scenario", str(scen), "--mission-id", "1", "--strategy", "hedac",
+                                  "--state-dir", str(tmp / "gcs")), "valun gcs ready"))
+        mav = free_port(2)
+        started.append((svc.start("sim-uav", "--scenario", str(scen), "--id", "1", "--mavlink",
+                                  f"udpout:127.0.0.1:{mav}", "--image-dir", str(tmp / "images")),
+                        "valun sim-uav ready"))
+        started.append((svc.start("uav-agent", "--scenario", str(scen), "--id", "1", "--mavlink",
+                                  f"udpin:127.0.0.1:{mav}", "--state-dir", str(tmp / "agent")), "valun uav-agent ready"))
+        weights = Path(__file__).resolve().parent.parent / "services" / "detector" / "weights" / "detector.pt"
+        if not _have("detector") and importlib.util.find_spec("services.detector.service") is not None \
+                and weights.exists():
+            started.append((svc.start("detector", "serve", "--scenario", str(scen), "--threads", "1"),
+                            "valun detector ready"))
+            info["extra"].append("detector")
+        web = svc.start("web", "--scenario", str(scen), "--port", "0", "--state-dir", str(tmp / "web"))
+        web.wait_for("valun web ready", 60)
+        import re
+        info["url"] = re.search(r"valun web ready (http://\S+)", web.output()).group(1)
+        for p, ready in started:
+            p.wait_for(ready, 90)
+        info["procs"] = {p.args[0]: p for p, _ in started}
+        drv = make_driver(tmp / "chromium-profile")
+        info["driver"] = drv
+        drv.get(info["url"])
+        yield info
+    finally:
+        if "driver" in info:
+            try:
+                save_screenshot(info["driver"], tmp, "web_map_real_mission_end.png")
+            finally:
+                info["driver"].quit()
+        svc.stop_all()
+        router.stop()
+
+
+UAV_XY = ("const e = document.getElementById('uav-marker-1');"
+          "return e ? [parseFloat(e.dataset.x), parseFloat(e.dataset.y)] : null;")
+ETA_VALUE = "const v = document.getElementById('eta').dataset.value; return v === undefined || v === '' ? null : parseFloat(v);"
+
+
+def test_real_mission_uav_moves_and_eta_rises(real_mission):
+    drv = real_mission["driver"]
+    wait_js(drv, "return document.querySelectorAll('#layer-land path').length > 0", 20, "coastline")
+    x0, y0 = wait_js(drv, UAV_XY, 60, "UAV 1 marker from the agent's telemetry")
+    eta0 = wait_js(drv, "const v = document.getElementById('eta').dataset.value; return v !== undefined && v !== ''",
+                   30, "eta from the GCS") and drv.execute_script(ETA_VALUE)
+    t_end = time.time() + 60
+    moved = rose = False
+    while time.time() < t_end and not (moved and rose):
+        x, y = drv.execute_script(UAV_XY)
+        moved = moved or math.hypot(x - x0, y - y0) > 150
+        rose = rose or drv.execute_script(ETA_VALUE) > eta0 + 1e-4
+        time.sleep(0.5)
+    assert moved, f"UAV 1 marker stayed near ({x0:.0f}, {y0:.0f})"
+    assert rose, f"eta did not rise from {eta0}"
+    assert drv.execute_script("return document.querySelectorAll('#layer-captures polygon').length") > 0
+    save_screenshot(drv, real_mission["tmp"], "web_map_real_mission_search.png")
+
+
+def test_real_mission_detection_appears(real_mission):
+    if "detector" not in real_mission["extra"] or "sea-sim" not in real_mission["extra"]:
+        pytest.skip("a detection needs sea-sim (targets in the images) and `valun detector serve` with its "
+                    f"shipped weights (services/detector/weights/detector.pt): only {real_mission['extra']} are there")
+    drv = real_mission["driver"]
+    wait_js(drv, "return document.querySelectorAll('li.detection').length", 90, "a detection from the detector")
+    wait_js(drv, "const i = document.querySelector('li.detection img'); return i && i.complete && i.naturalWidth > 0",
+            15, "detection thumbnail")
+
+
+def test_real_mission_send_home_makes_the_simulator_rtl(real_mission):
+    drv = real_mission["driver"]
+    wait_js(drv, "return document.getElementById('send-home-1')", 30, "UAV 1 card")
+    drv.find_element("id", "send-home-1").click()
+    wait_js(drv, "const a = document.querySelector('#actions li.action'); return a && a.dataset.state === 'ok'",
+            15, "send_home acknowledged by the GCS")
+    wait_js(drv, "const m = document.getElementById('uav-mode-1'); return m && m.textContent === 'RTL'", 40,
+            "UAV 1 in RTL (the simulator's mode through the agent)")
+    sim = real_mission["procs"]["sim-uav"]
+    t_end = time.time() + 10
+    while "mode RTL" not in sim.output() and time.time() < t_end:
+        time.sleep(0.2)
+    assert "mode RTL" in sim.output(), sim.output()[-2000:]
+    wait_js(drv, "return [...document.querySelectorAll('#alerts li')].some(l => l.dataset.kind === 'uav_return')",
+            10, "return alert")
+    save_screenshot(drv, real_mission["tmp"], "web_map_real_mission_rtl.png")

@@ -90,7 +90,11 @@ def _eval(argv: list[str]) -> int:
     metrics = evaluate.measure(sc.camera, model, n_frames=a.frames, progress=print, threshold=a.threshold)
     print(json.dumps(metrics, indent=2))
     if a.write_metrics:
+        metrics["training"] = ck.get("meta", {})
         Path(a.weights).with_name(METRICS_PATH.name).write_text(json.dumps(metrics, indent=2) + "\n")
+        # the operating threshold travels with the weights
+        ck["threshold"] = float(metrics["threshold"])
+        torch.save(ck, a.weights)
     return 0
 
 

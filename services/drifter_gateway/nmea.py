@@ -24,6 +24,8 @@ from typing import Any
 from pyais.messages import NMEAMessage
 
 POSITION_TYPES = frozenset((1, 2, 3, 18, 19))
+# AIS 6-bit payload armour: '0'..'W' and '`'..'w'
+_ARMOR_OK = frozenset(list(range(48, 88)) + list(range(96, 120)))
 
 
 @dataclass(frozen=True)
@@ -138,7 +140,7 @@ class NmeaDecoder:
         if not text.startswith("!"):
             return [Outcome("rejected", "malformed", detail="not an NMEA sentence")]
         head = text[1:].split(",", 1)[0]
-        if len(head) != 5 or head[2:] not in ("VDM", "VDO"):
+        if len(head) != 5 or head[2:] not in ("VDM", "VDO") or not (head[:2].isalpha() and head[:2].isupper()):
             if "*" in text and "," in text:
                 return [Outcome("ignored", "not_ais", detail=head[:8])]
             return [Outcome("rejected", "malformed", detail="no sentence structure")]
@@ -148,6 +150,9 @@ class NmeaDecoder:
             return [Outcome("rejected", "malformed", detail=f"{type(exc).__name__}: {exc}"[:120])]
         if not msg.is_valid:
             return [Outcome("rejected", "checksum")]
+        body = text[1:text.rfind("*")] if "*" in text else text[1:]
+        if body.count(",") != 6 or not _ARMOR_OK.issuperset(bytes(msg.payload)):
+            return [Outcome("rejected", "malformed", detail="bad fields or payload characters")]
         try:
             cnt, num = int(msg.frag_cnt), int(msg.frag_num)
         except (TypeError, ValueError):

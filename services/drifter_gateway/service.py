@@ -26,7 +26,7 @@ from collections import Counter
 from shared.bus import Bus
 from shared.clock import MissionClock
 from shared.keys import Keys
-from shared.messages import ServiceStatus
+from shared.messages import ClockState, ServiceStatus
 from shared.scenario import load_scenario
 
 from services.drifter_gateway.core import GatewayCore, Result
@@ -156,6 +156,10 @@ class Gateway:
     def run(self) -> int:
         self.bus = Bus()
         self.bus.alive(self.keys.alive(SERVICE, self.args.instance))
+        # the supervisor may move the clock (a new ClockState on the bus replaces VALUN_CLOCK's)
+        self.bus.subscribe(self.keys.clock, lambda k, st: self.clock.update(st), expect=ClockState, maxsize=16)
+        for st in self.bus.get_latest(self.keys.clock, ClockState, timeout_s=0.5):
+            self.clock.update(st)
         self.open_sources()
         status_key = self.keys.status(SERVICE)
         self.bus.publish_state(status_key, self.status("running"))

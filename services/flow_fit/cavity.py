@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.flow_fit.ns import LAND, SEA, MacDomain, NavierStokes, Solution
+from services.flow_fit.ns import LAND, SEA, MacDomain, NavierStokes, NotConverged, Solution
 
 # Table I: u along the vertical line through the cavity centre (x = 0.5)
 GHIA_Y = np.array([1.0000, 0.9766, 0.9688, 0.9609, 0.9531, 0.8516, 0.7344, 0.6172, 0.5000,
@@ -83,7 +83,10 @@ def run_cavity(n: int, re: float, continuation: tuple[float, ...] = ()) -> Cavit
     iters = 0
     for r in (*continuation, re):
         ns = NavierStokes(dom, 1.0 / r)
-        sol = ns.solve(x0=x0, tol=1e-8)
+        try:   # plain Newton converges from the previous Re; else pseudo-transient steps
+            sol = ns.solve(x0=x0, tol=1e-8, tau0_s=np.inf, max_iter=25)
+        except NotConverged:
+            sol = ns.solve(x0=x0, tol=1e-8, max_iter=200)
         x0, iters = sol.x, iters + sol.iterations
     solve_s = time.perf_counter() - t0
     u, v = centreline_profiles(ns, sol, n)

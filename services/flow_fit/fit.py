@@ -21,6 +21,7 @@ The reported field is always the true Navier-Stokes solution at the returned b.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ from services.flow_fit.models import BaseModel, bounded_model, open_model
 from services.flow_fit.ns import NotConverged, Solution
 from services.flow_fit.pso import pso
 
+log = logging.getLogger("valun.flow-fit.fit")
 MAX_SPEED_MPS = 3.0   # faster than any surface current here: a bad fix
 
 
@@ -137,6 +139,7 @@ class FlowModel:
         # velocity scale for the solver's pseudo time step
         self.u_ref = max(float(fl.get("wt_bound_mps", 0.3)), math.sqrt(2 * 2 * float(fl.get("p_bound_m2s2", 0.02))))
         self._grid_ops: tuple | None = None
+        self.tol = 1e-6   # Newton: relative velocity update (1e-7 m/s at 0.1 m/s)
 
     @property
     def n_b(self) -> int:
@@ -159,13 +162,20 @@ class FlowModel:
         for m, bm, st, b0 in zip(self.models, self.split(b), starts, bs):
             q = m.q_of(bm)
             if st is None:
-                out.append(m.ns.solve(q, tol=1e-7, u_ref_mps=self.u_ref))
+                out.append(m.ns.solve(q, tol=self.tol, u_ref_mps=self.u_ref))
                 continue
             x_pred = st.x + m.sensitivity(st) @ (bm - b0) if b0 is not None else st.x
             try:
-                out.append(m.ns.solve(q, x0=x_pred, tol=1e-7, u_ref_mps=self.u_ref, tau0_s=np.inf, max_iter=8))
+                out.append(m.ns.solve(q, x0=x_pred, tol=self.tol, u_ref_mps=self.u_ref, tau0_s=np.inf, max_iter=8))
+                continue
             except NotConverged:
-                out.append(m.ns.solve(q, x0=st.x, tol=1e-7, u_ref_mps=self.u_ref))
+                pass
+            # a long step: pseudo-transient from the start solution, boldly then carefully
+            h = m.dom.h_m
+            try:
+                out.append(m.ns.solve(q, x0=st.x, tol=self.tol, u_ref_mps=self.u_ref, tau0_s=10 * h / self.u_ref))
+            except NotConverged:
+                out.append(m.ns.solve(q, x0=st.x, tol=self.tol, u_ref_mps=self.u_ref))
         return out[0], out[1]
 
     def point_operators(self, x_m: np.ndarray, y_m: np.ndarray) -> list[tuple[sp.csr_matrix, sp.csr_matrix]]:
@@ -284,7 +294,7 @@ def _start(previous: "FitResult | None", model: FlowModel) -> tuple[np.ndarray, 
         xs = (previous.x_bounded, previous.x_open)
         if all(x is not None and x.size == m.dom.n for x, m in zip(xs, model.models)):
             try:
-                sols = tuple(m.ns.solve(m.q_of(bm), x0=x, tol=1e-7, u_ref_mps=model.u_ref, tau0_s=np.inf, max_iter=8)
+                sols = tuple(m.ns.solve(m.q_of(bm), x0=x, tol=model.tol, u_ref_mps=model.u_ref, tau0_s=np.inf, max_iter=8)
                              for m, bm, x in zip(model.models, model.split(b0), xs))
                 return b0, sols
             except NotConverged:
@@ -312,15 +322,17 @@ def _finish(model: FlowModel, s: DrifterSamples, fit_obj: _Objective, val_obj: _
 
 
 def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = None, budget_s: float | None = None,
-             min_fit: int | None = None, seed: int = 0, max_rounds: int = 40) -> FitResult:
+             min_fit: int | None = None, seed: int = 0, max_rounds: int = 40, rel_tol: float = 0.01) -> FitResult:
     """Fit the fused surrogate to the drifter fixes of one window (see module docstring).
 
     ``fixes``: the window's DrifterFix messages (averaged per drifter over
     flow.averaging_window_s before the latest fix); ``previous``: the last window's
     result (warm start of b and of the Newton solutions); ``budget_s``: wall-time limit
     (default flow.fit_budget_s). Raises FlowFitError("insufficient_drifters", ...) when
-    too few usable fitting drifters remain. A result whose candidate solves failed keeps
-    the best true solution found; status "failed" only when not even the start converged.
+    too few usable fitting drifters remain. Candidate solves that fail to converge are
+    rejected (the region shrinks); the result is always the best true solution found.
+    Stops at the budget, or when three accepted steps together gained less than
+    ``rel_tol`` of E_d (the remaining valley is flat: further gains overfit the noise).
     """
     t0 = time.perf_counter()
     budget_s = float(scenario.flow.get("fit_budget_s", 30.0) if budget_s is None else budget_s)
@@ -336,6 +348,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     E_c = fit_obj.E(sols)
     history = [(time.perf_counter() - t0, evaluations, E_c)]
     delta = 0.25
+    gains: list[float] = []
     for _ in range(max_rounds):
         if time.perf_counter() > deadline or delta < 1e-3:
             break
@@ -350,7 +363,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
                   max_iter=150, seeds=[z_c, lsq.x], rng=rng, deadline=deadline, stall_iter=20)
         surrogate_evals += res.evaluations
         E_pred = res.f
-        if E_c - E_pred < 1e-5 * max(E_c, 1e-6):
+        if E_c - E_pred < rel_tol * 0.2 * max(E_c, 1e-6):
             break   # the linear model sees no further gain: converged
         z_new = res.x
         try:
@@ -362,14 +375,20 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
         rho = (E_c - E_new) / max(E_c - E_pred, 1e-12)
         step = float(np.abs(z_new - z_c).max())
         if E_new < E_c:
+            gains.append(E_c - E_new)
             b_c, sols, E_c = z_new * scale, sols_new, E_new
-            if rho > 0.75 and step > 0.9 * delta:
+            if len(gains) >= 3 and sum(gains[-3:]) < rel_tol * E_c:
+                history.append((time.perf_counter() - t0, evaluations, E_c))
+                break   # three accepted steps gained less than rel_tol together: converged
+            if rho > 0.5 and step > 0.9 * delta:
                 delta = min(2.0 * delta, 2.0)
             elif rho < 0.25:
                 delta = 0.5 * step
         else:
-            delta = 0.25 * max(step, 1e-3)
+            delta = 0.4 * max(step, 1e-3)
         history.append((time.perf_counter() - t0, evaluations, E_c))
+        log.debug("trust region: E %.5f predicted %.5f true %.5f rho %.2f step %.3f delta %.3f",
+                  history[-2][2] if len(history) > 1 else E_c, E_pred, E_new, rho, step, delta)
     return _finish(model, s, fit_obj, val_obj, b_c, sols, evaluations, surrogate_evals, t0, history)
 
 

@@ -73,12 +73,14 @@ def parallel_track(m: np.ndarray, grid: SeaGrid, starts_xy: list[np.ndarray], ua
     n = len(uav_ids)
     width = b1 - b0
     n_legs_total = max(1, int(math.ceil(width / spacing_m)))
-    legs_per = max(1, int(math.ceil(n_legs_total / n)))
-    # the legs' across-track offsets: first leg half a spacing inside the edge
-    offsets = b0 + spacing_m * (np.arange(legs_per * n) + 0.5)
+    # the legs' across-track offsets, centred on the area (the swath n S >= width); at least
+    # one leg per UAV, contiguous strips as even as the leg count allows
+    n_legs = max(n_legs_total, n)
+    offsets = 0.5 * (b0 + b1) + spacing_m * (np.arange(n_legs) - (n_legs - 1) / 2)
+    strips = np.array_split(offsets, n)
     out = []
     for k, (uid, start) in enumerate(zip(uav_ids, starts_xy)):
-        offs = offsets[k * legs_per:(k + 1) * legs_per]
+        offs = strips[k]
         pts = []
         for leg, b in enumerate(offs):
             ends = (a0, a1) if leg % 2 == 0 else (a1, a0)

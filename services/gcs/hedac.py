@@ -126,9 +126,11 @@ class GuidanceConfig:
     box_margin_m: float = 150.0
     lookahead_s: float = 9.0
     home_radius_m: float = 20.0
-    # a UAV whose potential is below this fraction of the field's maximum is far from
-    # everything left to search: it flies straight to the m centroid (transit)
-    far_fraction: float = 1e-3
+    # a UAV whose potential is below this fraction of the field's maximum (about 900 m
+    # from the mass at sqrt(alpha/beta) = 224 m), or that is over land, is far from what
+    # is left to search: it flies straight to the m centroid (transit); there the
+    # gradient is weak and shaped by the coast's Neumann walls rather than by m
+    far_fraction: float = 0.02
 
     @classmethod
     def from_scenario(cls, scenario) -> "GuidanceConfig":
@@ -257,6 +259,7 @@ class HedacController:
         gx, gy = self.potential.gradient(u, xs, ys)
         u_here = self.potential.grid.bilinear(u, xs, ys)
         u_max = float(u.max()) if u.size else 0.0
+        over_sea = self.potential.grid.is_sea(xs, ys)
         out = []
         for k, uav in enumerate(active):
             others = [o for o in active if o is not uav]
@@ -274,7 +277,7 @@ class HedacController:
                 want = (uav.heading_deg + self.max_turn_deg(uav.speed_mps)) % 360  # orbit in place
                 action = "hold"
             else:
-                far = u_max <= 0 or u_here[k] < cfg.far_fraction * u_max
+                far = u_max <= 0 or u_here[k] < cfg.far_fraction * u_max or not over_sea[k]
                 if far and m_centroid_xy is not None:
                     grad = (m_centroid_xy[0] - uav.x_m, m_centroid_xy[1] - uav.y_m)
                 else:
@@ -310,7 +313,6 @@ def probability_area(m: np.ndarray, fraction: float = 0.95) -> np.ndarray:
         return np.zeros(m.shape, bool)
     order = np.argsort(flat)[::-1]
     csum = np.cumsum(flat[order])
-    k = int(np.searchsorted(csum, fraction * tot)) + 1
-    mask = np.zeros(flat.shape, bool)
-    mask[order[:k]] = True
-    return mask.reshape(m.shape)
+    k = min(int(np.searchsorted(csum, fraction * tot)), len(flat) - 1)
+    # every cell at least as dense as the k-th: ties (a uniform area) stay together
+    return (m >= flat[order[k]]) & (m > 0)

@@ -150,9 +150,13 @@ class Station:
         uav.x_m, uav.y_m, uav.heading_deg = x, y, float(msg.heading_deg) % 360.0
         if math.isfinite(msg.battery_remaining_s) and msg.battery_remaining_s >= 0:
             uav.endurance_left_s = float(msg.battery_remaining_s)
-        if uav.mode == "lost":
-            uav.mode = "search"
-        self.lost.discard(msg.uav_id)
+        # the agent's own safety rules (battery, failsafe, operator) win: follow its state
+        agent_state = (msg.state or "").upper()
+        if agent_state == "RETURN" or msg.mode.upper() == "RTL":
+            if uav.mode in ("search", "hold"):
+                uav.mode = "return"
+        elif agent_state == "LANDED" and uav.mode == "return":
+            uav.mode = "landed"
         self.last_telemetry_s[msg.uav_id] = float(msg.t_s)
         self.counters["telemetry"] += 1
         return True
@@ -201,7 +205,11 @@ class Station:
 
     def on_alive(self, uav_id: int, alive: bool) -> None:
         if alive:
+            # an agent (re)declared: a lost UAV is back (telemetry alone does not revive
+            # it: a stale journal replay must not resurrect a UAV that is gone)
             self.lost.discard(uav_id)
+            if uav_id in self.uavs and self.uavs[uav_id].mode == "lost":
+                self.uavs[uav_id].mode = "search"
             return
         self.lost.add(uav_id)
         if uav_id in self.uavs:

@@ -103,7 +103,11 @@ class FixRecorder:
         fixes_io.write_geojson(run.dir / "fixes.geojson", fixes)
         run.results["fixes"] = fixes
         per = Counter(f.drifter_id for f in fixes)
-        return {"fixes": n, "drifters_heard": len(per), "fixes_per_drifter": dict(sorted(per.items())),
+        dep = run.scenario.drifters_at(run.t_start_s)
+        interval_s = float(run.scenario.ais.get("interval_s", 10.0))
+        expected = len(dep.drifters) * int((run.t_end_s - run.t_start_s) // interval_s) if dep else 0
+        return {"fixes": n, "fixes_expected": expected, "drifters_heard": len(per),
+                "fixes_per_drifter": dict(sorted(per.items())),
                 "outputs": ["fixes.csv", "fixes.geojson"]}
 
 
@@ -301,7 +305,7 @@ def _free_port(kind: int) -> int:
 def run_demo(scenario_arg: str = "valun_bay", mission_id: int = 1, duration_s: float = 3600.0,
              time_scale: float = 60.0, start: str = "deployment", run_dir: Path | None = None,
              lead_s: float = 6.0, services: list[str] | None = None,
-             stop: threading.Event | None = None) -> dict[str, Any]:
+             stop: threading.Event | None = None, ready_timeout_s: float = 90.0) -> dict[str, Any]:
     """Run the demo; returns the summary (also written to ``run_dir/summary.json``)."""
     wall0 = time.time()
     scenario = load_scenario(scenario_arg)
@@ -331,9 +335,24 @@ def run_demo(scenario_arg: str = "valun_bay", mission_id: int = 1, duration_s: f
         for r in recorders:
             if r.key:
                 bus.subscribe(r.key, r.on_message, expect=r.expect)
+        t_ready_end = time.monotonic() + ready_timeout_s
+        while not all(c.state == "ready" for c in sup.children):
+            sup.poll()
+            bad = [c for c in sup.children if c.state in ("missing", "failed")]
+            if bad or time.monotonic() > t_ready_end:
+                who = bad or [c for c in sup.children if c.state != "ready"]
+                raise RuntimeError("not ready: " + "; ".join(f"{c.spec.name} ({c.state}):\n{sup.tail(c, 1500)}"
+                                                             for c in who))
+            time.sleep(0.05)
+        # one full simulated duration from when every service runs (normally t_start:
+        # the lead covers the start-up, but a loaded machine may take longer)
+        if clock.now() > t_start:
+            log.warning("services were ready %.0f mission s after the start; recording from then", clock.now() - t_start)
+            t_start = clock.now()
+            t_end = t_start + duration_s
         print(f"valun demo ready: {', '.join(s.name for s in plan)}; mission {scenario.unix_to_clock(t_start)} "
-              f"-> {scenario.unix_to_clock(t_end)} at {time_scale:g}x, about {duration_s / time_scale + lead_s:.0f} s",
-              flush=True)
+              f"-> {scenario.unix_to_clock(t_end)} at {time_scale:g}x, about "
+              f"{(t_end - clock.now()) / time_scale:.0f} s", flush=True)
         last_report = time.monotonic()
         # a little past the end: sentences still in flight (the link's delays)
         while not stop.is_set() and clock.now() < t_end + min(30.0, 2.0 * time_scale):

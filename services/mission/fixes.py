@@ -1,8 +1,9 @@
 """Drifter fixes as files: the CSV that ``valun demo`` writes and ``valun flowfit
 --drifters`` reads, and GeoJSON for GIS tools.
 
-CSV columns ``time,id,lat,lon,ve,vn,role``: ``time`` mission time in UTC Unix seconds
-(an ISO 8601 time with a zone is accepted on reading), ``id`` the scenario's drifter id,
+CSV columns ``time,id,lat,lon,ve,vn,role``: ``time`` ISO 8601 UTC
+(``2025-06-04T08:10:00Z``; on reading, UTC Unix seconds and times without a zone, taken
+as UTC, are accepted too), ``id`` the scenario's drifter id,
 ``lat``/``lon`` WGS84 degrees, ``ve``/``vn`` the velocity east/north in m/s (from the
 beacon's SOG/COG), ``role`` fit | validation | unknown. Rows are in time order.
 """
@@ -29,18 +30,28 @@ def write_csv(path: str | Path, fixes: Iterable[DrifterFix]) -> int:
         w = csv.writer(fh)
         w.writerow(CSV_COLUMNS)
         for f in rows:
-            w.writerow([f"{f.t_s:.3f}", f.drifter_id, f"{f.lat:.7f}", f"{f.lon:.7f}", f"{f.ve_mps:.4f}",
+            w.writerow([iso_utc(f.t_s), f.drifter_id, f"{f.lat:.7f}", f"{f.lon:.7f}", f"{f.ve_mps:.4f}",
                         f"{f.vn_mps:.4f}", f.role])
     return len(rows)
 
 
+def iso_utc(t_s: float) -> str:
+    """UTC Unix seconds -> ISO 8601 UTC with a Z (milliseconds only when not whole)."""
+    t = dt.datetime.fromtimestamp(t_s, dt.timezone.utc)
+    spec = "seconds" if abs(t_s - round(t_s)) < 5e-4 else "milliseconds"
+    if spec == "seconds":
+        t = dt.datetime.fromtimestamp(round(t_s), dt.timezone.utc)
+    return t.isoformat(timespec=spec).replace("+00:00", "Z")
+
+
 def _parse_time(text: str) -> float:
+    text = text.strip()
     try:
         return float(text)
     except ValueError:
         t = dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
         if t.tzinfo is None:
-            raise ValueError(f"time {text!r} has no zone; use UTC Unix seconds or ISO 8601 with a zone")
+            t = t.replace(tzinfo=dt.timezone.utc)
         return t.timestamp()
 
 

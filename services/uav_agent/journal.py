@@ -132,10 +132,12 @@ class Journal:
         acked = last = 0
         if not self.path.exists():
             return entries, acked, last
+        good_end = 0
         with open(self.path, "rb") as f:
             unpacker = msgpack.Unpacker(f, raw=False)
             try:
                 for rec in unpacker:
+                    good_end = unpacker.tell()
                     if not isinstance(rec, dict):
                         self.corrupt += 1
                         continue
@@ -148,9 +150,15 @@ class Journal:
                     except (KeyError, TypeError, ValueError, DecodeError) as exc:
                         self.corrupt += 1
                         log.warning("journal %s: skipping a bad record: %s", self.path, exc)
-            except Exception as exc:  # a torn last write after a crash
-                self.corrupt += 1
-                log.warning("journal %s: truncated tail (%s)", self.path, exc)
+            except Exception as exc:
+                log.warning("journal %s: unreadable from byte %d (%s)", self.path, good_end, exc)
+        size = self.path.stat().st_size
+        if good_end < size:
+            # a torn last write (crash): cut it off so that new records stay readable
+            self.corrupt += 1
+            log.warning("journal %s: dropping %d bytes of a torn record", self.path, size - good_end)
+            with open(self.path, "r+b") as f:
+                f.truncate(good_end)
         return entries, max(acked, 0), max(last, acked)
 
     def append(self, key: str, t_s: float, msg: Any) -> int:

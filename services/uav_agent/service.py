@@ -33,7 +33,7 @@ from services.uav_agent.guidance import Fence, GuidanceConfig, Setpoint, guide
 from services.uav_agent.journal import Journal
 from services.uav_agent.link import Rate, TlogWriter, mavlink, open_mavlink, parse_signing_key
 from services.uav_agent.statemachine import Action, AgentConfig, MissionStateMachine, Observation, State
-from shared.camera import footprint_enu, quat_to_euler
+from shared.camera import footprint_enu, quat_to_matrix
 from shared.clock import MissionClock
 from shared.keys import Keys
 from shared.messages import (ActionAck, ClockState, ImageCapture, OperatorAction, ServiceStatus, UavCommand,
@@ -47,6 +47,13 @@ MODE_NAMES = {v: k for k, v in MODE_NUMBERS.items()}
 MASK_VELOCITY_YAW = 0b0000_1001_1100_0111   # use vx, vy, vz, yaw
 MASK_POSITION_YAW = 0b0000_1001_1111_1000   # use lat, lon, alt, yaw
 COMMAND_ACTIONS = ("search", "hold", "return", "resume", "land")
+
+
+def image_top_heading_deg(q_wxyz: np.ndarray) -> float:
+    """Heading (deg clockwise from north) the top of the image faces: the gimbal's -z
+    axis in NED. Euler yaw is undefined for a nadir camera (pitch -90 deg)."""
+    r = quat_to_matrix(q_wxyz)
+    return math.degrees(math.atan2(-r[1, 2], -r[0, 2])) % 360.0
 
 
 @dataclass
@@ -77,7 +84,7 @@ class UavAgent:
     def __init__(self, scenario: Scenario, uav_id: int, url: str, state_dir: Path, clock: MissionClock, bus: Any,
                  *, signing_key: bytes | None = None, on_gcs_loss: str = "hold", vehicle_sysid: int | None = None,
                  command_timeout_s: float = 10.0, fence_margin_m: float = 50.0, ack_grace_s: float = 12.0,
-                 max_setpoint_wall_hz: float = 100.0, baud: int = 57600) -> None:
+                 max_setpoint_wall_hz: float = 150.0, baud: int = 57600) -> None:
         self.scenario, self.uav_id, self.clock, self.bus = scenario, uav_id, clock, bus
         self.keys = Keys(scenario.name)
         self.frame = scenario.frame
@@ -113,7 +120,7 @@ class UavAgent:
         self.hold_xy: tuple[float, float] | None = None
         self.last_setpoint: Setpoint | None = None
         self.telemetry_seq = 0
-        self.setpoint_rate = Rate(5.0, max_setpoint_wall_hz)
+        self.setpoint_rate = Rate(8.0, max_setpoint_wall_hz)   # >= 5 Hz with loop jitter
         self.heartbeat_rate = Rate(1.0, 20.0)
         self.telemetry_rate = Rate(2.0, 10.0)
         self._lq_counts = (0, 0)
@@ -247,7 +254,7 @@ class UavAgent:
         q = np.array([float(c) for c in msg.q], dtype=np.float64)
         lat, lon, alt = msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0
         ok = msg.capture_result == 1
-        heading = math.degrees(quat_to_euler(q)[2]) % 360.0 if np.linalg.norm(q) > 0.5 else self.v.heading_deg
+        heading = image_top_heading_deg(q) if np.linalg.norm(q) > 0.5 else self.v.heading_deg
         fp = np.zeros((0, 2))
         if np.linalg.norm(q) > 0.5 and alt > 0.5:
             x, y = self.frame.to_enu(lat, lon)
@@ -336,6 +343,7 @@ class UavAgent:
             self._do(a)
         if self.sm.state != state_before:
             log.info("state %s -> %s %s", state_before.value, self.sm.state.value, self.sm.reason)
+            self._last_status_wall = 0.0   # report the new state at once
         if not self.sm.controls_vehicle or self.v.mode != "GUIDED":
             self.hold_xy = None
             return
@@ -446,6 +454,26 @@ class UavAgent:
             pass
 
 
+def connect_bus(stop: threading.Event, timeout_s: float = math.inf, retry_s: float = 2.0) -> Any:
+    """A Bus, retrying while the router is unreachable (a UAV may boot before its radio
+    link is up). None after ``timeout_s`` or when ``stop`` is set."""
+    from shared.bus import Bus
+
+    t_end = time.monotonic() + timeout_s
+    attempt = 0
+    while not stop.is_set():
+        try:
+            return Bus()
+        except Exception as exc:   # zenoh.ZError: no router reachable yet
+            attempt += 1
+            if attempt == 1 or attempt % 15 == 0:
+                log.warning("Zenoh router unreachable (%s); retrying every %.0f s", exc, retry_s)
+            if time.monotonic() + retry_s > t_end:
+                return None
+            stop.wait(retry_s)
+    return None
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="valun uav-agent", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -476,12 +504,15 @@ def main(argv: list[str]) -> int:
     except (KeyError, ValueError) as exc:
         log.error("%s", exc)
         return 2
-    from shared.bus import Bus
-
     clock = MissionClock.from_env()
     keys = Keys(scenario.name)
     url = args.mavlink or f"udpin:127.0.0.1:{14550 + 10 * args.id}"
-    bus = Bus()
+    early_stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: early_stop.set())
+    bus = connect_bus(early_stop)
+    if bus is None:
+        return 0
     agent = UavAgent(scenario, args.id, url, Path(args.state_dir), clock, bus, signing_key=key,
                      on_gcs_loss=args.on_gcs_loss, vehicle_sysid=args.vehicle_sysid,
                      command_timeout_s=args.command_timeout_s, fence_margin_m=args.fence_margin_m,

@@ -44,7 +44,7 @@ from shared.keys import Keys
 from shared.messages import (ActionAck, ClockState, Detection, DrifterFix, FieldSnapshot, FlowField, ImageCapture,
                              OperatorAction, ServiceStatus, UavCommand, UavTelemetry)
 from shared.scenario import Scenario, load_scenario
-from services.web.state import ACTION_OWNERS, OperatorPicture, PictureConfig, scenario_view
+from services.web.state import ACTION_OWNERS, OperatorPicture, PictureConfig, field_rgba, scenario_view
 
 log = logging.getLogger("valun.web")
 
@@ -181,16 +181,20 @@ class WebService:
     def _on_snapshot(self, key: str, msg: FieldSnapshot) -> None:
         import cv2
 
+        # colour map and PNG outside the lock (tens of ms on a full grid); the picture and
+        # the image change together under it, so a page never learns of a field whose
+        # image is not there yet
+        png = b""
+        overlay = None
+        if OperatorPicture.snapshot_ok(msg):
+            overlay = field_rgba(np.asarray(msg.m), msg.grid.cell_m, self.picture.config.max_field_px)
+            ok, buf = cv2.imencode(".png", cv2.cvtColor(overlay[0], cv2.COLOR_RGBA2BGRA),
+                                   [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            png = buf.tobytes() if ok else b""
         with self.lock:
-            self.picture.on_snapshot(msg, time.time())
-            rgba, version = self.picture.field_rgba, self.picture.versions["field"]
-        if rgba is None:
-            return
-        ok, png = cv2.imencode(".png", cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA), [cv2.IMWRITE_PNG_COMPRESSION, 3])
-        if ok:
-            with self.lock:
-                if version >= self.field_png_version:
-                    self.field_png, self.field_png_version = png.tobytes(), version
+            self.picture.on_snapshot(msg, time.time(), overlay)
+            if png:
+                self.field_png, self.field_png_version = png, self.picture.versions["field"]
 
     def _on_alive(self, key: str, alive: bool) -> None:
         with self.lock:

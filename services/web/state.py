@@ -281,15 +281,23 @@ class OperatorPicture:
                      "wall_s": wall_s}
         self._bump("flow")
 
-    def on_snapshot(self, msg: FieldSnapshot, wall_s: float) -> None:
+    @staticmethod
+    def snapshot_ok(msg: FieldSnapshot) -> bool:
+        g = msg.grid
+        return np.asarray(msg.m).shape == (g.ny, g.nx) and g.cell_m > 0
+
+    def on_snapshot(self, msg: FieldSnapshot, wall_s: float,
+                    overlay: tuple[np.ndarray, float, float] | None = None) -> None:
+        """``overlay``: ``field_rgba(m, ...)`` already computed (the server does it outside
+        its lock)."""
         g = msg.grid
         m = np.asarray(msg.m)
-        if m.shape != (g.ny, g.nx) or g.cell_m <= 0:
+        if not self.snapshot_ok(msg):
             self.count("bad_snapshot")
             return
-        rgba, k, vmax = field_rgba(m, g.cell_m, self.config.max_field_px)
+        rgba, k, vmax = overlay if overlay is not None else field_rgba(m, g.cell_m, self.config.max_field_px)
         self.field_rgba = rgba
-        self.field = {"t_s": msg.t_s, "eta": _r(msg.eta, 5), "mass_out": _r(msg.mass_out, 5),
+        self.field = {"t_s": msg.t_s, "eta": _r(msg.eta, 7), "mass_out": _r(msg.mass_out, 7),
                       "expected_found": _r(msg.expected_found, 3), "D_m2s": _r(msg.D_m2s, 3),
                       "captures_applied": msg.captures_applied, "mass": _r(float(np.nansum(m)), 5),
                       "extent": [g.x0_m, g.x0_m + g.nx * g.cell_m, g.y0_m, g.y0_m + g.ny * g.cell_m],

@@ -415,7 +415,8 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
             else:
                 uav.transit_s += dt
         t += dt
-        flying = [u for u in uavs if u.mode != "landed"]
+        # clearance is measured while searching: the launch points themselves are closer
+        flying = [u for u in uavs if u.mode == "search" and u.entered_area]
         for a in range(len(flying)):
             for b in range(a + 1, len(flying)):
                 min_sep = min(min_sep, math.hypot(flying[a].x_m - flying[b].x_m, flying[a].y_m - flying[b].y_m))

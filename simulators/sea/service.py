@@ -42,7 +42,7 @@ from shared.bus import Bus
 from shared.clock import MissionClock
 from shared.geo import enu_to_course_speed
 from shared.keys import Keys
-from shared.messages import DecodeError, FlowField, GridSpec, SeaTruth, ServiceStatus, decode, encode
+from shared.messages import ClockState, DecodeError, FlowField, GridSpec, SeaTruth, ServiceStatus, decode, encode
 from shared.scenario import load_scenario
 
 from simulators.sea.ais import AisFaults, FaultInjector, Outgoing, encode_position, encode_static
@@ -106,6 +106,8 @@ class SeaSim:
         self.next_report: dict[int, float] = {}
         self.next_static: dict[int, float] = {}
         self.next_truth = 0.0
+        self._clock_changed = threading.Event()
+        self.max_late_s = float(sc.ais.get("max_late_s", 30.0))
 
     # --- state of the sea ---------------------------------------------------------------
     def _sync_deployments(self, t: float) -> bool:
@@ -252,33 +254,43 @@ class SeaSim:
 
     def _process_due(self, now: float) -> None:
         """Handle every event due by mission time ``now`` in time order (catching up
-        when the process fell behind), then send the lines due."""
+        when the process fell behind), then send the lines due. Reports more than
+        ``max_late_s`` behind (the gateway would call them stale) are skipped, and so are
+        truth ticks but the latest: the drift itself is always computed."""
         while not self.stop.is_set():
             t, kind, i = min(self._events())
             if t > now:
                 break
+            late = now - t > self.max_late_s
             if kind == 0:
                 self._pending_deploys.pop(0)
                 if self._sync_deployments(t):
                     self._reset_schedule(t)
             elif kind == 1:
-                self._report(i, t)
+                if late:
+                    self.counters["reports_skipped_late"] += 1
+                else:
+                    self._report(i, t)
                 self.next_report[i] = t + self.interval_s
             elif kind == 2:
-                self._static(i, t)
+                if not late:
+                    self._static(i, t)
                 self.next_static[i] = t + self.static_interval_s
             else:
-                self.bus.publish_state(self.keys.sim_truth, self.truth(t))
-                self.counters["truth_published"] += 1
+                if not late:
+                    self.bus.publish_state(self.keys.sim_truth, self.truth(t))
+                    self.counters["truth_published"] += 1
                 self.next_truth = t + self.interval_s
         self._send_due(now)
 
-    def run(self) -> int:
-        self.bus = Bus()
-        self.bus.alive(self.keys.alive(SERVICE, self.args.instance))
-        qable = self.bus.session.declare_queryable(self.keys.sim_current, self._on_current_query)
-        # catch up the drift since the deployments (seconds of CPU when started hours
-        # into a mission), then schedule from the clock as it is after that
+    def _on_clock(self, key: str, st: ClockState) -> None:
+        if st != self.clock.state:
+            self.clock.update(st)
+            self._clock_changed.set()
+
+    def _start_at_clock(self) -> None:
+        """Catch up the drift since the deployments (seconds of CPU when started hours
+        into a mission), then schedule from the clock as it is after that."""
         self._sync_deployments(self.clock.now())
         self.truth(self.clock.now())
         now = self.clock.now()
@@ -286,6 +298,17 @@ class SeaSim:
         self._pending_deploys = sorted(d.time_s for d in (*self.scenario.drifter_deployments, *self.scenario.deployments)
                                        if d.time_s > now)
         self._reset_schedule(now)
+
+    def run(self) -> int:
+        self.bus = Bus()
+        self.bus.alive(self.keys.alive(SERVICE, self.args.instance))
+        qable = self.bus.session.declare_queryable(self.keys.sim_current, self._on_current_query)
+        # the supervisor may move the clock (a new ClockState on the bus replaces VALUN_CLOCK's)
+        self.bus.subscribe(self.keys.clock, self._on_clock, expect=ClockState, maxsize=16)
+        for st in self.bus.get_latest(self.keys.clock, ClockState, timeout_s=0.5):
+            self._on_clock(self.keys.clock, st)
+        self._clock_changed.clear()
+        self._start_at_clock()
         status_key = self.keys.status(SERVICE)
         self.bus.publish_state(status_key, self.status("running"))
         print(f"valun {SERVICE} ready", flush=True)
@@ -301,6 +324,11 @@ class SeaSim:
                     wait = min(self.clock.wall_delay(ahead), max(0.0, next_status - time.monotonic()), 0.5)
                     if self.stop.wait(wait):
                         break
+                if self._clock_changed.is_set():
+                    self._clock_changed.clear()
+                    self._outbox.clear()  # lines scheduled on the old time line
+                    log.info("mission clock changed: %s", self.clock.state)
+                    self._start_at_clock()
                 self._process_due(self.clock.now())
                 if time.monotonic() >= next_status:
                     self.bus.publish_state(status_key, self.status("running"))

@@ -115,7 +115,7 @@ class SimUav:
         self.counters: dict[str, int] = {k: 0 for k in (
             "rx_packets", "rx_bad", "rx_dropped_outage", "tx_dropped_outage", "commands", "commands_rejected",
             "targets", "targets_rejected", "captures", "captures_failed", "images_written", "render_errors",
-            "render_skipped", "failsafes", "sea_truth")}
+            "render_skipped", "objects_rendered", "failsafes", "sea_truth")}
         self.streams = {name: Rate(hz, max_wall_hz) for name, hz in STREAM_HZ.items()}
         self.conn = open_mavlink(url, source_system=uav_id, source_component=mavlink.MAV_COMP_ID_AUTOPILOT1,
                                  signing_key=signing_key)
@@ -410,7 +410,8 @@ class SimUav:
             url = ""
             if job.render is not None and job.path is not None and self._renderer is not None:
                 try:
-                    img, _labels = self._renderer[0](self.scenario.camera, **job.render)
+                    img, labels = self._renderer[0](self.scenario.camera, **job.render)
+                    self.counters["objects_rendered"] += len(labels)
                     tmp = job.path.with_suffix(".part.jpg")
                     if not cv2.imwrite(str(tmp), img, [cv2.IMWRITE_JPEG_QUALITY, 92]):
                         raise OSError(f"cannot write {tmp}")
@@ -583,9 +584,11 @@ def main(argv: list[str]) -> int:
     bus = None
     keys = Keys(scenario.name)
     if _bus_configured() and not args.no_bus:
-        from shared.bus import Bus
+        from services.uav_agent.service import connect_bus
 
-        bus = Bus()
+        bus = connect_bus(threading.Event(), timeout_s=30.0)
+        if bus is None:
+            log.error("no Zenoh router: flying without the bus (empty sea in the images, no status)")
     render_w = scenario.camera.image_w_px if args.full_res else args.render_w_px
     sim = SimUav(scenario, args.id, url, Path(args.image_dir), clock, params, signing_key=key,
                  capture_fail_rate=args.capture_fail_rate, outages=outages, gps_noise_m=args.gps_noise_m,
@@ -599,7 +602,8 @@ def main(argv: list[str]) -> int:
         signal.signal(sig, lambda *_: sim.stop.set())
     log.info("sim-uav %d on %s (signing %s, bus %s)", args.id, url, "on" if key else "off",
              "on" if bus is not None else "off")
-    print(f"valun sim-uav ready {args.id}", flush=True)
+    # t0: the mission time that --link-outage START counts from
+    print(f"valun sim-uav ready {args.id} t0={sim.outages.t0_s:.3f}", flush=True)
     try:
         sim.run()
     finally:

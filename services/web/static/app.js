@@ -8,7 +8,7 @@ const VEC_SCALE_S = 2500;   // a velocity vector of v m/s is drawn v * VEC_SCALE
 
 const S = {
   scenario: null, sections: {}, alerts: [], captures: [], skew: 0, view: null,
-  selectedDet: null, ws: null, connected: false, fieldVersion: -1,
+  selectedDet: null, ws: null, connected: false, fieldVersion: -1, autoFit: true, lastFit: 0,
 };
 
 const $ = (id) => document.getElementById(id);
@@ -60,11 +60,38 @@ function fitView() {
   S.view = {cx: (x0 + x1) / 2, cy: (y0 + y1) / 2, w: w, h: w * aspect};
   applyView();
 }
+// Until the operator pans or zooms, keep the action in view: the mission's deployment
+// circle, the land unit, the UAVs and the drifters (never zooming in on its own after the
+// first fit, so the picture does not jump).
+function missionBounds() {
+  const sc = S.scenario, pts = [sc.land_unit];
+  for (const d of sc.deployments) if (d.active) {
+    pts.push([d.center[0] - d.radius_m, d.center[1] - d.radius_m], [d.center[0] + d.radius_m, d.center[1] + d.radius_m]);
+  }
+  for (const u of S.sections.uavs || []) if (u.x !== undefined && u.x !== null) pts.push([u.x, u.y]);
+  for (const d of S.sections.drifters || []) if (d.x !== null) pts.push([d.x, d.y]);
+  const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
+  return [Math.min(...xs) - 500, Math.max(...xs) + 500, Math.min(...ys) - 500, Math.max(...ys) + 500];
+}
+function autoFit(force) {
+  if (!S.autoFit || !S.view) return;
+  const now = Date.now();
+  if (!force && now - S.lastFit < 2000) return;
+  S.lastFit = now;
+  const [x0, x1, y0, y1] = missionBounds(), v = S.view, svg = $("map");
+  const inside = x0 >= v.cx - v.w / 2 && x1 <= v.cx + v.w / 2 && y0 >= v.cy - v.h / 2 && y1 <= v.cy + v.h / 2;
+  if (inside && !force) return;
+  const aspect = svg.clientHeight / Math.max(1, svg.clientWidth);
+  const w = Math.max(x1 - x0, (y1 - y0) / aspect, 3000);
+  S.view = {cx: (x0 + x1) / 2, cy: (y0 + y1) / 2, w: force ? w : Math.max(w, v.w), h: 0};
+  applyView();
+}
 function setupPanZoom() {
   const svg = $("map");
   let drag = null;
   svg.addEventListener("wheel", (ev) => {
     ev.preventDefault();
+    S.autoFit = false;
     const r = svg.getBoundingClientRect();
     const fx = (ev.clientX - r.left) / r.width - 0.5, fy = (ev.clientY - r.top) / r.height - 0.5;
     const k = ev.deltaY > 0 ? 1.2 : 1 / 1.2;
@@ -75,7 +102,7 @@ function setupPanZoom() {
     v.cx = px - fx * v.w; v.cy = py + fy * v.h;
     applyView();
   }, {passive: false});
-  svg.addEventListener("mousedown", (ev) => { drag = {x: ev.clientX, y: ev.clientY, cx: S.view.cx, cy: S.view.cy}; svg.classList.add("dragging"); });
+  svg.addEventListener("mousedown", (ev) => { S.autoFit = false; drag = {x: ev.clientX, y: ev.clientY, cx: S.view.cx, cy: S.view.cy}; svg.classList.add("dragging"); });
   window.addEventListener("mousemove", (ev) => {
     if (!drag) return;
     const m = mpp();
@@ -84,7 +111,7 @@ function setupPanZoom() {
     applyView();
   });
   window.addEventListener("mouseup", () => { drag = null; svg.classList.remove("dragging"); });
-  svg.addEventListener("dblclick", fitView);
+  svg.addEventListener("dblclick", () => { S.autoFit = false; fitView(); });
   window.addEventListener("resize", applyView);
 }
 function renderScalebar() {
@@ -119,7 +146,8 @@ function renderDeployments() {
   g.innerHTML = "";
   for (const d of S.scenario.deployments) {
     el("circle", {cx: d.center[0], cy: -d.center[1], r: d.radius_m, class: "deploy" + (d.active ? "" : " inactive")}, g);
-    const t = el("text", {x: d.center[0] + d.radius_m + 6 * m, y: -d.center[1], class: "map-label", "font-size": 12 * m, style: `stroke-width:${3 * m}px`}, g);
+    const t = el("text", {x: d.center[0], y: -d.center[1] - d.radius_m - 5 * m, class: "map-label", "text-anchor": "middle",
+                          "font-size": 12 * m, style: `stroke-width:${3 * m}px`}, g);
     t.textContent = `deployment ${d.name} (${d.n_targets} targets)`;
   }
   const lu = S.scenario.land_unit, gl = $("layer-landunit");
@@ -217,6 +245,7 @@ function renderSearch() {
   const f = S.sections.field;
   const n = S.scenario && S.scenario.mission ? (S.scenario.deployments.find((d) => d.name === S.scenario.mission.deployment) || {}).n_targets : null;
   $("eta").textContent = f ? fmt(f.eta, 3) : "–";
+  $("eta").dataset.value = f && f.eta !== null ? f.eta : "";
   $("expected-found").textContent = f ? `${fmt(f.expected_found, 2)}${n ? " / " + n : ""}` : "–";
   $("field-info").textContent = f ? `m field at ${clockText(f.t_s)} · D ${fmt(f.D_m2s, 2)} m²/s · ${f.captures_applied} images applied · mass out ${fmt(f.mass_out, 3)}` : "no probability field yet (GCS not running?)";
   const paused = S.sections.mission && S.sections.mission.paused;
@@ -324,7 +353,8 @@ function renderActions() {
     li.dataset.id = a.action_id;
     li.dataset.state = a.state;
     const label = {ok: "acknowledged", pending: "waiting for ack", refused: "refused", no_ack: "no ack"}[a.state] || a.state;
-    li.innerHTML = `${esc(a.action.replace("_", " "))} ${esc(a.target)} → ${esc(a.owner)}: <span class="st ${a.state}">${label}</span>` +
+    const tgt = a.action.includes("detection") ? a.target.split("_").slice(0, 2).join(" ") : a.target;
+    li.innerHTML = `${esc(a.action.replace("_", " "))} ${esc(tgt)} → ${esc(a.owner)}: <span class="st ${a.state}">${label}</span>` +
       `${a.by ? " by " + esc(a.by) : ""}${a.detail ? ` <span class="small">(${esc(a.detail)})</span>` : ""}`;
     ul.appendChild(li);
   }
@@ -367,7 +397,7 @@ function applyMessage(msg) {
   Object.assign(S.sections, sec);
   if (msg.captures) { S.captures.push(...msg.captures); renderCapturesAppend(msg.captures); }
   if (msg.alerts) { S.alerts = msg.alerts; renderAlerts(); }
-  if ("uavs" in sec) { renderUavs(); renderUavCards(); }
+  if ("uavs" in sec) { autoFit(false); renderUavs(); renderUavCards(); }
   if ("drifters" in sec) renderDrifters();
   if ("flow" in sec) { renderFlow(); renderFlowInfo(); }
   if ("field" in sec || "mission" in sec) { renderField(); renderSearch(); }
@@ -399,6 +429,7 @@ async function start() {
   S.scenario = await r.json();
   renderStatic();
   fitView();
+  autoFit(true);
   setupPanZoom();
   $("btn-pause").addEventListener("click", () => sendAction("pause", ""));
   $("btn-resume").addEventListener("click", () => sendAction("resume", ""));

@@ -1,0 +1,289 @@
+"""``valun flow-fit``: the remote workstation's flow-fit service.
+
+    valun flow-fit --scenario S --state-dir DIR [--budget-s S] [--t-u-s S] [--min-fit N]
+
+- Subscribes to every drifter's fixes (``keys.drifter_fix('*')``, DrifterFix) and keeps
+  each drifter's recent history.
+- Every T_u (flow.T_u_s) of mission time, at whole multiples of T_u, it fits the fused
+  surrogate (services.flow_fit.fit) on the fixes of the last averaging window
+  (flow.averaging_window_s), warm-started from the previous window, measures the drift
+  error S of the previous field (drifters integrated from their positions at t - T_u)
+  and the diffusion coefficient D, and publishes the FlowField on ``keys.flow_field``
+  on scenario.grid with ``publish_state`` (late joiners get it).
+- Bad windows (too few usable fitting drifters, drifters on land/outside, NaN or absurd
+  velocities, a fit that fails) are reported: the last good field is re-published with
+  the window's status and detail in FlowField.status/detail, and in the ServiceStatus;
+  before any good field exists only the ServiceStatus tells.
+- The last good fit (b, field, Newton solutions, figures) is checkpointed in
+  ``--state-dir``; a restarted service re-publishes it and warm-starts from it.
+- ServiceStatus on ``keys.status('flow-fit')`` every ``--status-interval`` wall seconds.
+Mission time comes from VALUN_CLOCK (MissionClock.from_env).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import signal
+import threading
+import time
+from collections import Counter, deque
+from pathlib import Path
+
+import numpy as np
+
+from shared.bus import Bus
+from shared.clock import MissionClock
+from shared.keys import Keys
+from shared.messages import DrifterFix, FlowField, ServiceStatus
+from shared.scenario import load_scenario
+
+from services.flow_fit.drift import diffusion_from_scenario, drift_error, endpoints
+from services.flow_fit.fit import FitResult, FlowFitError, fit_flow, flow_model, grid_spec
+
+log = logging.getLogger("valun.flow-fit")
+SERVICE = "flow-fit"
+CHECKPOINT = "flow_fit_checkpoint.npz"
+MAX_FIELD_SPEED_MPS = 3.0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="valun flow-fit", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", default="valun_bay")
+    ap.add_argument("--state-dir", default="runs/flow-fit", help="checkpoint directory")
+    ap.add_argument("--instance", default="1")
+    ap.add_argument("--budget-s", type=float, default=None, help="fit wall budget (default flow.fit_budget_s)")
+    ap.add_argument("--t-u-s", type=float, default=None, help="update period T_u (default flow.T_u_s)")
+    ap.add_argument("--averaging-window-s", type=float, default=None)
+    ap.add_argument("--min-fit", type=int, default=None, help="fewest fitting drifters (default flow.min_fit_drifters or 3)")
+    ap.add_argument("--status-interval", type=float, default=2.0, help="wall seconds between ServiceStatus")
+    return ap
+
+
+class FlowFitService:
+    def __init__(self, args: argparse.Namespace, scenario, bus: Bus, clock: MissionClock) -> None:
+        self.args, self.scenario, self.bus, self.clock = args, scenario, bus, clock
+        self.keys = Keys(scenario.name)
+        fl = scenario.flow
+        self.T_u = float(args.t_u_s or fl.get("T_u_s", 600.0))
+        self.window_s = float(args.averaging_window_s or fl.get("averaging_window_s", 120.0))
+        self.grid_spec = grid_spec(scenario)
+        self.counters: Counter[str] = Counter()
+        self.lock = threading.Lock()
+        self.fixes: dict[int, deque[DrifterFix]] = {}
+        # history long enough for the drift error over T_u and the averaging window
+        self._keep_s = self.T_u + self.window_s + 120.0
+        self._maxlen = 10_000
+        self.last_good: FlitState | None = None
+        self.last_window: dict = {}
+        self.window = 0
+        self.state_dir = Path(args.state_dir)
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+
+    # --- input ----------------------------------------------------------------------------
+    def on_fix(self, key: str, fix: DrifterFix) -> None:
+        self.counters["fixes_received"] += 1
+        if not (math.isfinite(fix.t_s) and math.isfinite(fix.x_m) and math.isfinite(fix.y_m)):
+            self.counters["fixes_bad"] += 1
+            self.bus.rlog.warning("badfix", "drifter %s: fix with non-finite time/position dropped", fix.drifter_id)
+            return
+        with self.lock:
+            dq = self.fixes.setdefault(int(fix.drifter_id), deque(maxlen=self._maxlen))
+            if dq and fix.t_s <= dq[-1].t_s:
+                if any(abs(f.t_s - fix.t_s) < 1e-6 for f in dq):
+                    self.counters["fixes_duplicate"] += 1
+                    return
+                dq.append(fix)
+                items = sorted(dq, key=lambda f: f.t_s)
+                dq.clear()
+                dq.extend(items)
+            else:
+                dq.append(fix)
+            while dq and dq[-1].t_s - dq[0].t_s > self._keep_s:
+                dq.popleft()
+
+    def _snapshot(self) -> dict[int, list[DrifterFix]]:
+        with self.lock:
+            return {k: list(v) for k, v in self.fixes.items()}
+
+    # --- one window -------------------------------------------------------------------------
+    def run_window(self, t: float) -> FlowField | None:
+        """Fit the window ending at mission time t; publish; return the published field."""
+        self.window += 1
+        snap = self._snapshot()
+        fixes = [f for fl in snap.values() for f in fl if t - self.window_s <= f.t_s <= t]
+        S_all, S_val = self._drift_error(snap, t)
+        D = diffusion_from_scenario(self.scenario, S_all, self.T_u)
+        prev = self.last_good.result if self.last_good else None
+        status, detail = "ok", ""
+        res: FitResult | None = None
+        try:
+            res = fit_flow(self.scenario, fixes, previous=prev, budget_s=self.args.budget_s,
+                           min_fit=self.args.min_fit)
+            speed = float(np.nanmax(np.hypot(res.u_mps, res.v_mps))) if res.u_mps.size else 0.0
+            if not (math.isfinite(res.E_d_mps) and math.isfinite(speed)) or speed > MAX_FIELD_SPEED_MPS:
+                status, detail = "failed", f"fit produced an unusable field (E_d {res.E_d_mps}, max speed {speed})"
+            elif res.status != "ok":
+                status, detail = res.status, res.detail
+            rej = res.samples.rejected if res.samples else {}
+            if rej and status == "ok":
+                detail = "rejected: " + "; ".join(f"drifter {k}: {v}" for k, v in sorted(rej.items()))
+        except FlowFitError as exc:
+            status, detail = exc.status, exc.detail
+        except Exception as exc:  # a solver failure must not stop the service
+            log.exception("window %d: fit failed", self.window)
+            status, detail = "failed", f"{type(exc).__name__}: {exc}"
+        self.counters["windows"] += 1
+        self.last_window = {"window": self.window, "t_s": t, "status": status, "detail": detail,
+                            "n_fixes": len(fixes), "S_m": S_all, "S_validation_m": S_val, "D_m2s": D}
+        if status == "ok" and res is not None:
+            self.counters["fits_ok"] += 1
+            msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail)
+            self.last_good = FlitState(res, msg)
+            self.last_window.update(E_d_mps=res.E_d_mps, validation_error_mps=res.validation_error_mps,
+                                    evaluations=res.evaluations, wall_s=res.wall_s)
+            log.info("window %d t=%s: E_d %.4f m/s, validation %.4f m/s, S %.1f m (validation %.1f m), D %.3f m2/s, "
+                     "%d evaluations, %.1f s", self.window, self.scenario.unix_to_clock(t), res.E_d_mps,
+                     res.validation_error_mps, S_all, S_val, D, res.evaluations, res.wall_s)
+            self.bus.publish_state(self.keys.flow_field, msg)
+            self._checkpoint()
+            return msg
+        self.counters[f"windows_{status}"] += 1
+        log.warning("window %d t=%s: %s: %s", self.window, self.scenario.unix_to_clock(t), status, detail)
+        if self.last_good is None:
+            return None
+        old = self.last_good.message
+        msg = FlowField(**{**old.__dict__, "status": status, "detail": detail, "window": self.window,
+                           "S_m": S_all, "S_validation_m": S_val, "D_m2s": D})
+        self.bus.publish_state(self.keys.flow_field, msg)
+        return msg
+
+    def _drift_error(self, snap: dict[int, list[DrifterFix]], t: float) -> tuple[float, float]:
+        """S (all, validation) of the previous good field over [t - T_u, t]."""
+        if self.last_good is None:
+            return math.nan, math.nan
+        hist = {k: [(f.t_s, f.x_m, f.y_m) for f in v] for k, v in snap.items()}
+        roles = {k: (v[-1].role if v else "fit") for k, v in snap.items()}
+        ids, a, b, d = endpoints(hist, t, self.T_u, tol_s=max(60.0, self.window_s))
+        if not ids:
+            return math.nan, math.nan
+        msg = self.last_good.message
+        de = drift_error(self.scenario.grid, msg.u_mps.astype(float), msg.v_mps.astype(float), ids,
+                         np.array([roles[i] for i in ids]), a, b, d)
+        return de.S(), de.S("validation")
+
+    # --- checkpoint -------------------------------------------------------------------------
+    def _checkpoint(self) -> None:
+        st = self.last_good
+        if st is None:
+            return
+        r, m = st.result, st.message
+        meta = {k: getattr(m, k) for k in ("t_valid_s", "E_d_mps", "validation_error_mps", "S_m", "S_validation_m",
+                                            "D_m2s", "evaluations", "wall_s", "n_fit", "n_validation", "window",
+                                            "detail")}
+        tmp = self.state_dir / (CHECKPOINT + ".tmp.npz")
+        try:
+            np.savez(tmp, b=r.b, u=m.u_mps, v=m.v_mps, x_bounded=r.x_bounded, x_open=r.x_open,
+                     meta=json.dumps(meta, default=float))
+            os.replace(tmp, self.state_dir / CHECKPOINT)
+        except OSError as exc:
+            self.counters["checkpoint_errors"] += 1
+            log.error("cannot write checkpoint: %s", exc)
+
+    def restore(self) -> bool:
+        path = self.state_dir / CHECKPOINT
+        if not path.exists():
+            return False
+        try:
+            with np.load(path) as z:
+                meta = json.loads(str(z["meta"]))
+                u, v = z["u"], z["v"]
+                if u.shape != (self.grid_spec.ny, self.grid_spec.nx):
+                    raise ValueError(f"checkpoint grid {u.shape} is not this scenario's")
+                res = FitResult(u.astype(float), v.astype(float), meta["E_d_mps"], meta["validation_error_mps"],
+                                z["b"], int(meta["evaluations"]), meta["wall_s"], x_bounded=z["x_bounded"],
+                                x_open=z["x_open"])
+        except Exception as exc:
+            self.counters["checkpoint_errors"] += 1
+            log.error("cannot read checkpoint %s: %s", path, exc)
+            return False
+        self.window = int(meta.get("window", 0))
+        msg = FlowField(float(meta["t_valid_s"]), self.grid_spec, u.astype(np.float32), v.astype(np.float32),
+                        "ok", "restored from checkpoint", float(meta["E_d_mps"]), float(meta["validation_error_mps"]),
+                        float(meta["S_m"]), float(meta["S_validation_m"]), float(meta["D_m2s"]),
+                        int(meta["evaluations"]), float(meta["wall_s"]), int(meta["n_fit"]),
+                        int(meta["n_validation"]), np.asarray(res.b, float), self.window)
+        self.last_good = FlitState(res, msg)
+        self.bus.publish_state(self.keys.flow_field, msg)
+        self.counters["restored"] += 1
+        log.info("restored the window-%d field (t_valid %s) from %s", self.window,
+                 self.scenario.unix_to_clock(msg.t_valid_s), path)
+        return True
+
+    # --- status / loop ----------------------------------------------------------------------
+    def status(self, state: str) -> ServiceStatus:
+        detail = {"last_window": self.last_window, "T_u_s": self.T_u,
+                  "drifters": sorted(self.fixes), "has_field": self.last_good is not None}
+        return ServiceStatus(SERVICE, self.args.instance, self.clock.now(), state, dict(self.counters),
+                             json.loads(json.dumps(detail, default=lambda o: o.item() if hasattr(o, "item") else str(o))))
+
+    def state_name(self) -> str:
+        st = self.last_window.get("status", "ok")
+        return "running" if st == "ok" else "degraded"
+
+    def loop(self, stop: threading.Event) -> None:
+        next_t = (math.floor(self.clock.now() / self.T_u) + 1) * self.T_u
+        while not stop.is_set():
+            if not self.clock.sleep_until(next_t, stop):
+                return
+            try:
+                self.run_window(next_t)
+            except Exception:  # keep the service alive whatever a window does
+                self.counters["window_errors"] += 1
+                log.exception("window at %s failed", next_t)
+            # skip windows already past (a fit longer than T_u at a fast clock)
+            next_t = max(next_t + self.T_u, (math.floor(self.clock.now() / self.T_u) + 1) * self.T_u)
+
+
+class FlitState:
+    """The last good fit and the message published for it."""
+
+    def __init__(self, result: FitResult, message: FlowField) -> None:
+        self.result, self.message = result, message
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    scenario = load_scenario(args.scenario)
+    clock = MissionClock.from_env()
+    flow_model(scenario)  # build the base models before declaring ready
+    bus = Bus()
+    svc = FlowFitService(args, scenario, bus, clock)
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    status_key = svc.keys.status(SERVICE)
+    try:
+        bus.subscribe(svc.keys.drifter_fix("*"), svc.on_fix, expect=DrifterFix)
+        bus.alive(svc.keys.alive(SERVICE, args.instance))
+        svc.restore()
+        bus.publish_state(status_key, svc.status("running"))
+        worker = threading.Thread(target=svc.loop, args=(stop,), name="windows", daemon=True)
+        worker.start()
+        print(f"valun {SERVICE} ready", flush=True)
+        while not stop.wait(args.status_interval):
+            bus.publish_state(status_key, svc.status(svc.state_name()))
+            if not worker.is_alive():
+                log.error("window loop ended unexpectedly")
+                break
+        bus.publish_state(status_key, svc.status("stopping"))
+        worker.join(timeout=2.0)   # a fit in progress is abandoned (daemon thread)
+    finally:
+        bus.close()
+    return 0
