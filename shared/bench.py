@@ -10,6 +10,7 @@ BENCHES = {
     "field": "services.gcs.bench:main",
     "detector": "services.detector.bench:main",
     "mission": "services.mission.bench:main",
+    "gateway": "services.drifter_gateway.bench:main",
     "web": "services.web.bench:main",
 }
 

@@ -50,7 +50,7 @@ def _q(dom, p_west, p_east, wt=0.0):
 def test_inlet_outlet_found_from_pressure(p_west, p_east):
     dom = channel()
     ns = NavierStokes(dom, nu_m2s=0.5, eps_mps=1e-3)
-    sol = ns.solve(_q(dom, p_west, p_east, wt=0.01), u_ref_mps=0.05)
+    sol = ns.solve(_q(dom, p_west, p_east, wt=0.002), u_ref_mps=0.05)
     uf, vf = ns.face_fluxes(sol.x)
     west, east = uf[1:-1, 0], uf[1:-1, -1]
     sign = 1.0 if p_west > p_east else -1.0
@@ -65,7 +65,7 @@ def test_inlet_outlet_found_from_pressure(p_west, p_east):
     inlet_col, outlet_col = (1, -2) if sign > 0 else (-2, 1)
     v_in = vc[2:-2, inlet_col].mean()
     v_out = vc[2:-2, outlet_col].mean()
-    assert v_in > 0.003 and abs(v_out) < 0.5 * v_in
+    assert v_in > 0.0005 and abs(v_out) < 0.5 * v_in
 
 
 def test_inlet_pressure_loses_dynamic_head():

@@ -7,7 +7,6 @@ import pytest
 
 from services.drifter_gateway.core import GatewayCore
 from services.drifter_gateway.validate import ValidationConfig, report_time
-from shared.geo import KNOT_MPS
 from shared.scenario import load_scenario
 from simulators.sea.ais import corrupt_sentence, encode_position, encode_static, nmea_sentence, split_payload
 from pyais import encode_dict

@@ -151,3 +151,43 @@ def test_replay_through_the_service(services, bus, tmp_path):
     key = lambda f: (f.drifter_id, f.t_s, f.x_m, f.y_m)  # noqa: E731
     assert live and sorted(map(key, replayed)) == sorted(map(key, live))
     assert "rejected (malformed)" in rp.output()
+
+
+def test_tcp_and_serial_sources_through_the_service(services, bus, tmp_path):
+    """One gateway reading an AIS receiver over TCP (as its client) and a serial port."""
+    import os
+
+    clock = MissionClock(T0, 20.0)
+    services.env["VALUN_CLOCK"] = clock.to_env()
+    server = socket.socket()
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    master, slave = os.openpty()
+    logdir = tmp_path / "nmea"
+    gw = services.start("gateway", "--tcp", f"127.0.0.1:{server.getsockname()[1]}", "--serial",
+                        f"{os.ttyname(slave)}:38400", "--log-dir", str(logdir), "--status-interval", "0.2")
+    gw.wait_for("valun gateway ready")
+    server.settimeout(10)
+    conn, _ = server.accept()
+    sender = Sender(0, clock)
+    tcp_lines = [sender.line() for _ in range(12)]
+    conn.sendall("".join(s + "\r\n" for s in tcp_lines).encode())
+    time.sleep(0.5)  # the serial source opens the pty
+    serial_lines = [sender.line() for _ in range(12)]
+    os.write(master, "".join(s + "\r\n" for s in serial_lines).encode())
+    assert wait_lines(bus, 24)
+    (st,) = bus.get_latest(KEYS.status("gateway"), ServiceStatus)
+    assert st.counters["accepted"] >= 12
+    srcs = st.detail["sources"]
+    assert any(k.startswith("tcp:") and v["lines"] == 12 for k, v in srcs.items())
+    assert any(k.startswith("serial:") and v["lines"] == 12 for k, v in srcs.items())
+    gw.stop()
+    conn.close()
+    server.close()
+    os.close(master)
+    os.close(slave)
+    (path,) = logdir.iterdir()
+    recs = list(read_log(path))
+    assert sorted(r.raw.decode() for r in recs) == sorted(tcp_lines + serial_lines)
+    assert {r.source.split(":")[0] for r in recs} == {"tcp", "serial"}

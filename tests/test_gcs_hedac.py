@@ -28,12 +28,15 @@ def test_potential_matches_analytic_neumann_cosine_mode():
     kx, ky = math.pi / Lx, 2 * math.pi / Ly
     a, b = 2e-6, 1e-6
     rho = a + b * np.cos(kx * X) * np.cos(ky * Y)
-    u = HedacPotential(g, alpha, beta).solve(rho)
+    u = HedacPotential(g, alpha, beta, dtype=np.float64).solve(rho)
     exact = a / beta + b * np.cos(kx * X) * np.cos(ky * Y) / (beta + alpha * (kx ** 2 + ky ** 2))
     amp = b / (beta + alpha * (kx ** 2 + ky ** 2))
     assert np.max(np.abs(u - exact)) < 0.01 * amp
     # the boundary condition: no gradient across the box edge
     assert np.max(np.abs(u[:, 0] - u[:, 1])) < 0.03 * amp
+    # single precision (the default) agrees to ~1e-5 of the solution
+    u32 = HedacPotential(g, alpha, beta, dtype=np.float32).solve(rho)
+    assert np.max(np.abs(u32 - u)) < 1e-4 * np.abs(u).max()
 
 
 def test_potential_neumann_at_coast_and_land_filled():
@@ -42,7 +45,7 @@ def test_potential_neumann_at_coast_and_land_filled():
     g = box_grid(40, 40, 20.0, land)
     rho = np.zeros(g.shape)
     rho[20, 5] = 1e-3
-    P = HedacPotential(g)
+    P = HedacPotential(g, dtype=np.float64)
     u = P.solve(rho)
     # equation holds on sea cells: beta u - alpha lap u = rho with coast faces closed
     us = P.matrix @ u[g.sea]

@@ -70,3 +70,36 @@ def test_truth_stream_across_a_redeployment(services, bus):
         age = (int(t_rx) - m.second) % 60
         assert age <= 20, age  # 20 mission s = 0.2 s wall at 100x
     assert status.counters["reports"] > 0 and status.counters["truth_published"] >= 10
+
+
+def test_follows_a_clock_change_on_the_bus(services, bus):
+    """The supervisor may move the mission clock (ClockState on keys.clock): the sim
+    jumps with it, deployments and all."""
+    from shared.messages import ClockState
+
+    t_a = SCENARIO.drifter_deployments[0].time_s
+    t_b = next(d.time_s for d in SCENARIO.drifter_deployments if d.name == "B")
+    services.env["VALUN_CLOCK"] = MissionClock(t_a, 60.0).to_env()
+    truth, lock = [], threading.Lock()
+    bus.subscribe(KEYS.sim_truth, lambda k, m: (lock.acquire(), truth.append(m), lock.release()), SeaTruth)
+    sim = services.start("sea-sim", "--ais-udp", f"127.0.0.1:{free_port(socket.SOCK_DGRAM)}")
+    sim.wait_for("valun sea-sim ready", 60)
+    time.sleep(0.5)
+    jump = ClockState(time.time(), t_b + 100.0, 60.0)
+    bus.publish(KEYS.clock, jump)
+    t_end = time.time() + 15
+    while time.time() < t_end:
+        with lock:
+            late = [m for m in truth if m.t_s >= t_b + 100.0]
+        if len(late) >= 3:
+            break
+        time.sleep(0.1)
+    assert sim.stop() == 0
+    assert len(late) >= 3, [m.t_s for m in truth][-5:]
+    with lock:
+        early = [m for m in truth if m.t_s < t_a + 3600]
+    assert early and all(m.t_s < t_b for m in early)
+    m = late[0]
+    ids, xy = SeaTruthModel(SCENARIO).drifter_positions("B", m.t_s)
+    np.testing.assert_allclose(m.drifter_xy_m, xy, atol=0.05)
+    assert "mission clock changed" in sim.log_path.read_text()

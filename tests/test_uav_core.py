@@ -55,6 +55,7 @@ def test_takeoff_climb_rate_and_arming_rules():
     assert v.arm()[0] and v.takeoff(75)[0]
     v.step_to(T0 + 10)
     assert 0 < v.s.alt_m <= 3.0 * 10 and v.s.vu_mps <= 3.0 + 1e-9
+    assert v.set_mode("GUIDED")[0] and v.target_kind == "takeoff"   # a re-sent mode keeps the take-off
     v.step_to(T0 + 40)
     assert abs(v.s.alt_m - 75) < 0.5 and not v.disarm()[0]   # no disarm in the air
     assert abs(v.s.x_m) < 1e-6 and abs(v.s.y_m) < 1e-6

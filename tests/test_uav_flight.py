@@ -18,7 +18,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from shared.camera import footprint_enu, nadir_quaternion  # noqa: E402
 from shared.keys import Keys  # noqa: E402
-from shared.messages import SeaTruth, ServiceStatus  # noqa: E402
+from shared.messages import ActionAck, OperatorAction, SeaTruth, ServiceStatus  # noqa: E402
 from shared.scenario import load_scenario  # noqa: E402
 from uav_support import CommandStream, Gcs, angle_diff, mission_now, start_pair  # noqa: E402
 
@@ -63,9 +63,13 @@ def test_guided_flight_camera_outage_and_tlog(services, router, tmp_path):
         gcs2 = Gcs(router, name="test-again")
         t_back = mission_now(clock)
         time.sleep(1.0)
-        # back on command; stop the camera by sending the UAV home
-        gcs2.command(mission_now(clock), "return")
-        gcs2.wait(lambda t: t.state == "RETURN" and not t.late, 10, "return")
+        # the operator sends the UAV home from the map: acknowledged, RTL, camera off
+        acks = []
+        gcs2.bus.subscribe(Keys("valun_bay").action_ack, lambda _k, m: acks.append(m), expect=ActionAck)
+        time.sleep(0.2)
+        gcs2.bus.publish(Keys("valun_bay").operator_action("uav-1"),
+                         OperatorAction("a1", "send_home", "1", mission_now(clock), "tester"))
+        gcs2.wait(lambda t: t.state == "RETURN" and t.mode == "RTL" and not t.late, 10, "return")
         (sim_status,) = gcs2.bus.get_latest(Keys("valun_bay").status("sim-uav-1"), ServiceStatus)
     finally:
         agent.stop()
@@ -73,6 +77,12 @@ def test_guided_flight_camera_outage_and_tlog(services, router, tmp_path):
         gcs.close()
         if gcs2 is not None:
             gcs2.close()
+
+    assert [(a.action_id, a.ok) for a in acks] == [("a1", True)]
+    # during the outage the agent held position (telemetry delivered late afterwards)
+    held = [m for m in gcs2.telemetry if m.late and t_out + 15.0 < m.t_s < t_back - 5.0]
+    assert len(held) >= 20 and all(m.state == "GCS_LOST" and m.speed_mps < 0.5 for m in held)
+    assert [m.seq for m in gcs2.telemetry] == sorted(m.seq for m in gcs2.telemetry)
 
     # the images were rendered with the sea truth's objects in view
     assert sim_status.counters["sea_truth"] >= 1 and sim_status.counters["objects_rendered"] >= 2
@@ -167,3 +177,51 @@ def test_guided_flight_camera_outage_and_tlog(services, router, tmp_path):
     tt = np.array(targets)
     gaps = np.diff(tt[(tt > legs[0][1]) & (tt < legs[-1][2])])
     assert gaps.size > 50 and np.median(gaps) <= 0.3 and gaps.max() < 1.5, (np.median(gaps), gaps.max())
+
+
+def test_router_outage_nothing_lost(tmp_path):
+    """The radio link to the land unit drops (here: the Zenoh router dies for 60 mission
+    seconds and comes back on the same port). Puts during the outage go nowhere; the
+    journal re-sends everything the GCS may have missed, in order, once the GCS is seen
+    again."""
+    import os
+
+    from conftest import Proc, Services, free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def start_router(n: int) -> Proc:
+        r = Proc(["router", "--listen", endpoint], dict(os.environ, PYTHONUNBUFFERED="1"), tmp_path / f"router{n}.log")
+        r.wait_for("valun router ready", 30)
+        return r
+
+    router = start_router(0)
+    services = Services(tmp_path, endpoint)
+    gcs = None
+    try:
+        gcs = Gcs(endpoint)
+        sim, agent, clock = start_pair(services, tmp_path, SCALE)
+        gcs.wait(lambda t: t.state in ("MISSION", "GCS_LOST") and t.alt_m > 73, 30, "take-off")
+        stream = CommandStream(gcs, clock)
+        time.sleep(1.0)
+        router.kill()
+        t_down = mission_now(clock)
+        time.sleep(60.0 / SCALE)
+        router = start_router(1)
+        t_up = mission_now(clock)
+        # clients reconnect by themselves; wait for live telemetry after the outage
+        gcs.wait(lambda t: not t.late and t.t_s > t_up + 5.0 and t.state == "MISSION", 30, "reconnection")
+        time.sleep(0.5)
+        stream.stop()
+    finally:
+        services.stop_all()
+        router.stop()
+        if gcs is not None:
+            gcs.close()
+    caps = sorted({c.image_index: c for c in gcs.captures}.values(), key=lambda c: c.image_index)
+    assert [c.image_index for c in caps] == list(range(len(caps)))
+    during = [c for c in caps if t_down + 1.0 < c.t_s < t_up - 12.0]
+    assert len(during) >= 12 and all(c.late for c in during)
+    # telemetry taken during the outage arrived too, in order
+    late_tel = [m.seq for m in gcs.telemetry if m.late and t_down + 1.0 < m.t_s < t_up - 12.0]
+    assert len(late_tel) >= 15 and late_tel == sorted(late_tel)

@@ -12,10 +12,13 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
+import services.uav_agent.link  # noqa: E402,F401  (puts pymavlink on MAVLink 2)
 from pymavlink import mavutil  # noqa: E402
 
 from conftest import REPO, Proc  # noqa: E402
 from uav_support import clock_env, udp_port  # noqa: E402
+
+pytestmark = pytest.mark.integration
 
 
 def _sim(tmp_path, port: int, scale: float, *args: str) -> Proc:
@@ -91,10 +94,11 @@ def test_signed_link_accepts_only_the_right_key(tmp_path):
 def test_user_pymavlink_script_flies_the_simulator(tmp_path):
     """simulators/uav/examples/fly_box.py, run as a user would run it."""
     port = udp_port()
-    sim = _sim(tmp_path, port, 5.0)
+    sim = _sim(tmp_path, port, 8.0)
     try:
         r = subprocess.run([sys.executable, str(REPO / "simulators/uav/examples/fly_box.py"), "--connect",
-                            f"udpin:127.0.0.1:{port}", "--alt", "20", "--leg-s", "3"],
+                            f"udpin:127.0.0.1:{port}", "--alt", "20", "--leg-s", "3",
+                            "--heartbeat-hz", "4"],
                            capture_output=True, text=True, timeout=90, env=dict(os.environ, MAVLINK20="1"))
     finally:
         sim.stop()
@@ -105,6 +109,6 @@ def test_user_pymavlink_script_flies_the_simulator(tmp_path):
     leg = next(line for line in out.splitlines() if line.startswith("leg flown"))
     assert "ground speed 6.0 m/s heading 45 deg" in leg
     images = int(next(line for line in out.splitlines() if line.startswith("images")).split()[1])
-    assert images >= 5                           # 3 s wall x 5 = 15 mission s at one per 2 s
+    assert images >= 6                           # 3 s wall x 8 = 24 mission s at one per 2 s
     assert "reached position target" in out and "landed and disarmed in mode 6" in out
     assert len(list((tmp_path / "img").glob("*.jpg"))) >= images

@@ -102,3 +102,7 @@ def test_command_link_outage_vehicle_failsafe_signed(services, router, tmp_path)
     last = tel[-1]
     assert not last.armed and dist_m(last.lat, last.lon, spec.launch.lat, spec.launch.lon) < 5.0
     assert "vehicle switched to RTL" in agent.log_path.read_text()
+    # the capture records lost on the dead link were asked for again and all arrived
+    idx = sorted(c.image_index for c in gcs.captures)
+    assert idx == list(range(len(idx))) and len(idx) >= 15
+    assert any(t_start + 50.0 < c.t_s < t_start + 90.0 for c in gcs.captures)

@@ -27,7 +27,6 @@ from pathlib import Path
 import pytest
 
 from conftest import Proc, Services, free_port
-from shared.bus import Bus
 from shared.keys import Keys
 from shared.messages import ActionAck, ClockState, OperatorAction
 from shared.scenario import load_scenario

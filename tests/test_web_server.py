@@ -212,13 +212,17 @@ def test_survives_vanishing_clients_and_router_restart(tmp_path):
     import os
 
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    router = Proc(["router", "--listen", endpoint], env, tmp_path / "router-1.log")
-    router.wait_for("valun router ready", 30)
     services = Services(tmp_path, endpoint)
+    router = None
     pub = None
     try:
+        # the web server starts before the router: it serves the page and keeps trying
         web, url = start_web(services, tmp_path, clock_env())
         probe = WsProbe(url)
+        probe.wait(lambda p: p.fulls and any(a["kind"] == "bus_down" for a in p.alerts), 10, "bus_down alert")
+        assert json.loads(get(url + "api/health")[1])["bus_connected"] is False
+        router = Proc(["router", "--listen", endpoint], env, tmp_path / "router-1.log")
+        router.wait_for("valun router ready", 30)
         probe.wait(lambda p: p.sections["services"]["bus_connected"], 15, "bus connection")
         # browsers that connect and vanish: abruptly, mid-stream, and politely
         for _ in range(5):
@@ -266,4 +270,5 @@ def test_survives_vanishing_clients_and_router_restart(tmp_path):
         if pub is not None:
             pub.close()
         services.stop_all()
-        router.stop()
+        if router is not None:
+            router.stop()

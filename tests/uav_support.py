@@ -3,7 +3,6 @@ uav-agent pair on a free UDP port, and an in-test GCS on the bus."""
 from __future__ import annotations
 
 import json
-import math
 import socket
 import threading
 import time
@@ -128,5 +127,3 @@ def dist_m(lat1, lon1, lat2, lon2) -> float:
     return float(haversine_m(lat1, lon1, lat2, lon2))
 
 
-__all__ = ["Gcs", "CommandStream", "start_pair", "clock_env", "mission_now", "udp_port", "angle_diff", "dist_m",
-           "math"]

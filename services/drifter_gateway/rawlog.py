@@ -8,10 +8,12 @@ Line format (tab separated, one received line per log line)::
 The sentence is written as received when it is printable ASCII without tabs; anything
 else (binary junk, non-ASCII) is written ``b64:<base64 of the raw bytes>`` so the log is
 lossless and replayable (``read_log``). Each append is one ``os.write`` on an O_APPEND
-descriptor followed by ``fsync``, made by the source thread as soon as it has read the
-lines and before they are queued for processing: a process killed at any instant
-(SIGKILL) has every line it had read on disk, whole (the kernel keeps a completed write
-when the process dies); the fsync covers a power cut too.
+descriptor, made by the source thread as soon as it has read the lines and before they
+are queued for processing: a process killed at any instant (SIGKILL) has every line it
+had read in the file, whole (the kernel keeps a completed write when the process dies).
+``fsync`` (against a power cut) follows a write when ``fsync_interval_s`` has passed
+since the last one (0: after every write), and ``sync_if_due``/``close`` catch the rest:
+one fsync per line would cap the log at a few hundred lines a second on a plain disk.
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ import base64
 import datetime as dt
 import os
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -66,10 +69,13 @@ def parse_line(line: str) -> LogRecord | None:
 class RawLog:
     """Append-only daily NMEA log (see module docstring)."""
 
-    def __init__(self, directory: str | Path, fsync: bool = True) -> None:
+    def __init__(self, directory: str | Path, fsync: bool = True, fsync_interval_s: float = 0.2) -> None:
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.fsync = fsync
+        self.fsync_interval_s = fsync_interval_s
+        self._last_sync = 0.0
+        self._dirty = False
         self._fd: int | None = None
         self._day: str | None = None
         self.lines = 0
@@ -107,10 +113,23 @@ class RawLog:
             while view:
                 n = os.write(fd, view)
                 view = view[n:]
-            if self.fsync:
-                os.fsync(fd)
+            self._dirty = True
+            self._sync(force=False)
             self.lines += len(recs)
             self.bytes += len(data)
+
+    def _sync(self, force: bool) -> None:
+        if not (self.fsync and self._dirty and self._fd is not None):
+            return
+        now = time.monotonic()
+        if force or now - self._last_sync >= self.fsync_interval_s:
+            os.fsync(self._fd)
+            self._last_sync, self._dirty = now, False
+
+    def sync_if_due(self) -> None:
+        """fsync what was written since the last fsync if the interval has passed."""
+        with self._lock:
+            self._sync(force=False)
 
     def close(self) -> None:
         with self._lock:
@@ -123,6 +142,7 @@ class RawLog:
             except OSError:
                 pass
             os.close(self._fd)
+            self._dirty = False
             self._fd = None
 
 

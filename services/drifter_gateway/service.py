@@ -10,7 +10,9 @@ stream: late joiners get each drifter's latest fix). Its ServiceStatus (counts b
 reason, last fix per drifter) goes on ``keys.status("gateway")`` every
 ``--status-interval`` wall seconds. Each rejection reason is logged once per interval
 with the number of lines it hit since. Mission time comes from VALUN_CLOCK (the real
-UTC clock otherwise). A replay-only gateway exits when the replay ends.
+UTC clock otherwise) or a newer ClockState on ``keys.clock``; a fix's time is the
+receive time corrected to the report's UTC second (see validate.py). A replay-only
+gateway exits when the replay ends.
 """
 from __future__ import annotations
 
@@ -72,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--log-interval", type=float, default=10.0, help="wall seconds between logs of one reason")
     ap.add_argument("--stale-s", type=float, help="reject fixes older than this (mission s)")
     ap.add_argument("--margin-m", type=float, help="domain margin (m)")
+    ap.add_argument("--fsync-interval", type=float, default=0.2,
+                    help="most wall seconds between fsyncs of the raw log (0: every write; it is kill-safe anyway)")
     ap.add_argument("--no-fsync", action="store_true", help="skip fsync of the raw log (kill-safe, not power-safe)")
     return ap
 
@@ -85,7 +89,7 @@ class Gateway:
         cfg = ValidationConfig.from_dict(self.scenario.raw.get("gateway"), stale_s=args.stale_s,
                                          margin_m=args.margin_m)
         self.core = GatewayCore(self.scenario, cfg)
-        self.rawlog = RawLog(args.log_dir, fsync=not args.no_fsync)
+        self.rawlog = RawLog(args.log_dir, fsync=not args.no_fsync, fsync_interval_s=args.fsync_interval)
         self.stop = threading.Event()
         self.queue: queue.Queue[list[RawLine]] = queue.Queue()
         self.rejections = RejectionLog(args.log_interval)
@@ -127,7 +131,12 @@ class Gateway:
 
     def handle(self, batch: list[RawLine]) -> None:
         for r in batch:
-            res = self.core.process(r.raw, r.t_rx_s, r.wall_s)
+            try:
+                res = self.core.process(r.raw, r.t_rx_s, r.wall_s)
+            except Exception:  # a bug on one line must not stop the gateway (the line is logged)
+                self.counters["internal_errors"] += 1
+                log.exception("failed on line %r", r.raw[:100])
+                continue
             self.publish(res)
 
     def publish(self, res: Result) -> None:
@@ -173,6 +182,7 @@ class Gateway:
                     batch = None
                 if batch:
                     self.handle(batch)
+                self.rawlog.sync_if_due()
                 if time.monotonic() >= next_status:
                     self.publish(self.core.flush(self.clock.now()))
                     self.bus.publish_state(status_key, self.status("running"))

@@ -76,8 +76,9 @@ class Source(threading.Thread):
 class UdpSource(Source):
     def __init__(self, host: str, port: int, *args) -> None:
         super().__init__(f"udp:{port}", *args)
+        # no SO_REUSEADDR: on Linux it would let a second gateway share the port and
+        # silently take the datagrams; UDP has no TIME_WAIT to wait out
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         except OSError:

@@ -31,7 +31,7 @@ from shared.domain import SeaGrid
 class HedacPotential:
     """The factorised HEDAC operator on a sea grid."""
 
-    def __init__(self, grid: SeaGrid, alpha: float = 5000.0, beta: float = 0.1) -> None:
+    def __init__(self, grid: SeaGrid, alpha: float = 5000.0, beta: float = 0.1, dtype=np.float32) -> None:
         if alpha <= 0 or beta <= 0:
             raise ValueError("alpha and beta must be positive")
         self.grid, self.alpha, self.beta = grid, float(alpha), float(beta)
@@ -55,8 +55,11 @@ class HedacPotential:
         c = np.concatenate(cols + [np.arange(self.n)])
         vals = np.concatenate([np.full(sum(len(x) for x in rows), -w), diag])
         self.matrix = sp.csc_matrix((vals, (r, c)), shape=(self.n, self.n))
-        # symmetric matrix: a minimum-degree ordering of A^T + A halves the fill of COLAMD
-        self._lu = splu(self.matrix, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+        # symmetric matrix: a minimum-degree ordering of A^T + A halves the fill of COLAMD.
+        # Single precision (default) halves the back-substitution's memory traffic and
+        # time; its ~1e-5 relative error is far below what steering by grad u notices.
+        self.dtype = np.dtype(dtype)
+        self._lu = splu(self.matrix.astype(self.dtype), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
         # nearest sea cell of every cell, to extend u over land
         _, (jn, in_) = ndimage.distance_transform_edt(~sea, return_indices=True)
         self._nearest = (jn, in_)
@@ -64,7 +67,9 @@ class HedacPotential:
     def solve(self, density: np.ndarray) -> np.ndarray:
         """u [ny, nx] for a source density [ny, nx] (1/m^2); land filled from the nearest sea."""
         rhs = np.asarray(density, float).ravel()[self._flat]
-        x = self._lu.solve(rhs)
+        # scale to O(1) so single precision keeps its relative accuracy whatever m's units
+        scale = float(np.abs(rhs).max()) or 1.0
+        x = self._lu.solve((rhs / scale).astype(self.dtype)).astype(float) * scale
         u = np.zeros(self.grid.shape)
         u.ravel()[self._flat] = x
         jn, in_ = self._nearest

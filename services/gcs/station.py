@@ -148,8 +148,11 @@ class Station:
                            spec.endurance_s, spec.reserve_s)
             self.uavs[msg.uav_id] = uav
         uav.x_m, uav.y_m, uav.heading_deg = x, y, float(msg.heading_deg) % 360.0
-        if math.isfinite(msg.battery_remaining_s) and msg.battery_remaining_s >= 0:
+        # an agent that cannot estimate the time left sends 0: then use the charge
+        if math.isfinite(msg.battery_remaining_s) and msg.battery_remaining_s > 0:
             uav.endurance_left_s = float(msg.battery_remaining_s)
+        elif math.isfinite(msg.battery_frac) and 0 <= msg.battery_frac <= 1:
+            uav.endurance_left_s = float(msg.battery_frac) * spec.endurance_s
         # the agent's own safety rules (battery, failsafe, operator) win: follow its state
         agent_state = (msg.state or "").upper()
         if agent_state == "RETURN" or msg.mode.upper() == "RTL":

@@ -18,6 +18,11 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its protocol v
 
 from pymavlink import mavutil  # noqa: E402
 
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
+    # something imported pymavlink before MAVLINK20 was set: switch it to MAVLink 2
+    os.environ["MAVLINK20"] = "1"
+    mavutil.set_dialect(mavutil.current_dialect or "ardupilotmega")
+
 mavlink = mavutil.mavlink
 
 
@@ -36,8 +41,8 @@ def open_mavlink(url: str, source_system: int, source_component: int, signing_ke
                  baud: int = 57600, link_id: int = 0) -> Any:
     """Open a pymavlink connection; with ``signing_key``, outgoing packets are signed and
     incoming unsigned or wrongly signed packets are rejected (they come out as BAD_DATA)."""
-    if mavlink.WIRE_PROTOCOL_VERSION != "2.0":
-        raise RuntimeError("pymavlink was imported before MAVLINK20=1 was set: MAVLink 2 is required")
+    if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
+        raise RuntimeError("pymavlink is set to MAVLink 1: MAVLink 2 is required (set MAVLINK20=1)")
     device = url
     if url.startswith("serial:"):
         parts = url[len("serial:"):].rsplit(":", 1)

@@ -109,7 +109,7 @@ class UavAgent:
         self.v = VehicleView()
         self.counters: dict[str, int] = {k: 0 for k in (
             "mavlink_rx", "mavlink_bad", "commands", "commands_bad", "commands_stale", "captures",
-            "captures_failed", "captures_duplicate", "telemetry", "published", "late_sent", "setpoints",
+            "captures_failed", "captures_duplicate", "captures_requested", "captures_unrecovered", "telemetry", "published", "late_sent", "setpoints",
             "vehicle_acks_rejected", "operator_actions", "journal_acked")}
         self._lock = threading.Lock()
         self.command: UavCommand | None = None
@@ -117,6 +117,8 @@ class UavAgent:
         self.operator_home = False
         self.gcs_tokens: set[str] = set()
         self.images_seen: set[int] = set()
+        self.max_image_index = -1
+        self.missing: dict[int, list[float]] = {}   # image index -> [last request t, requests]
         self.hold_xy: tuple[float, float] | None = None
         self.last_setpoint: Setpoint | None = None
         self.telemetry_seq = 0
@@ -241,6 +243,10 @@ class UavAgent:
                 log.warning("vehicle refused command %d: result %d", msg.command, msg.result)
         elif mtype == "CAMERA_IMAGE_CAPTURED":
             self._capture(msg, now)
+        elif mtype == "CAMERA_CAPTURE_STATUS":
+            # images the camera has taken that never reached us (lost at the end of a run)
+            for idx in range(self.max_image_index + 1, int(msg.image_count)):
+                self.missing.setdefault(idx, [-math.inf, 0])
         elif mtype == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             log.info("vehicle: %s", text.rstrip("\x00"))
@@ -251,6 +257,11 @@ class UavAgent:
             self.counters["captures_duplicate"] += 1
             return
         self.images_seen.add(idx)
+        self.missing.pop(idx, None)
+        for gap in range(self.max_image_index + 1, idx):
+            if gap not in self.images_seen:
+                self.missing.setdefault(gap, [-math.inf, 0])   # [last request t, requests]
+        self.max_image_index = max(self.max_image_index, idx)
         q = np.array([float(c) for c in msg.q], dtype=np.float64)
         lat, lon, alt = msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0
         ok = msg.capture_result == 1
@@ -271,6 +282,25 @@ class UavAgent:
             self.counters["captures_failed"] += 1
         self.journal.append(self.keys.uav_capture(self.uav_id), t_cap, cap)
         self._wake.set()
+
+    def request_missing_captures(self, now: float) -> None:
+        """Ask the vehicle again for CAMERA_IMAGE_CAPTURED records lost on the link (gaps in
+        image_index): MAV_CMD_REQUEST_MESSAGE(263, index), every 2 s, up to 10 times."""
+        if not self.missing or now - self.v.heartbeat_t > 2.0:
+            return
+        sent = 0
+        for idx, st in sorted(self.missing.items()):
+            if st[1] >= 10:
+                continue
+            if now - st[0] >= 2.0 and sent < 5:
+                st[0], st[1] = now, st[1] + 1
+                sent += 1
+                self.counters["captures_requested"] += 1
+                self._command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED, idx)
+        for idx in [i for i, st in self.missing.items() if st[1] >= 10 and now - st[0] > 5.0]:
+            del self.missing[idx]
+            self.counters["captures_unrecovered"] += 1
+            log.error("capture %d-%d never arrived from the vehicle", self.uav_id, idx)
 
     def _command_long(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
@@ -428,6 +458,7 @@ class UavAgent:
             now = self.clock.now()
             self._receive(now)
             self.control(now)
+            self.request_missing_captures(now)
             scale = self.clock.scale
             if self.heartbeat_rate.due(now, scale):
                 self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,

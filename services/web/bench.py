@@ -5,7 +5,8 @@ a whole 25-minute Valun Bay mission at its real rates: telemetry of 2 UAVs at 4 
 captures every 3 s, 12 drifters every 10 s, an m snapshot at 1 Hz on the 20 m grid, a
 flow field every T_u and a few detections; then measures what one push tick costs the
 server (build + JSON for a client that has seen everything but the last second) and the
-size of what a browser receives. Prints one JSON document.
+size of what a browser receives. m is a smooth blob around the mission's deployment (as
+the GCS's field is); the grid is the full 20 m grid. Prints one JSON document.
 """
 from __future__ import annotations
 
@@ -43,8 +44,11 @@ def main(argv: list[str]) -> int:
     pic = svc.picture
     g = sc.grid
     grid = GridSpec(g.x0_m, g.y0_m, g.cell_m, g.nx, g.ny)
-    rng = np.random.default_rng(0)
-    m = (rng.random((g.ny, g.nx)) * g.sea).astype(np.float32)
+    # m as the GCS has it: a drifted, diffused blob around the mission's deployment
+    dep = sc.deployment(ms.deployment)
+    cx, cy = sc.frame.to_enu(dep.center.lat, dep.center.lon)
+    X, Y = g.meshgrid()
+    m = (np.exp(-((X - cx) ** 2 + (Y - cy) ** 2) / (2 * (1.5 * dep.radius_m) ** 2)) * g.sea).astype(np.float32)
     m /= m.sum()
     u = np.where(g.sea, 0.08, 0.0).astype(np.float32)
     cam = sc.camera

@@ -52,6 +52,7 @@ SERVICE = "web"
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 PUSH_INTERVAL_S = 0.25       # browsers get changes at most this late
 UAV_REFRESH_S = 1.0          # UAV cards carry ages: refresh them at least this often
+UAV_MIN_INTERVAL_S = 0.45    # ... and at most this often (the UAV section with tracks is the largest)
 STATUS_INTERVAL_S = 2.0
 THUMB_PX = 192               # longest side of a detection thumbnail
 
@@ -105,7 +106,7 @@ def crop_window(img_w: int, img_h: int, box_px: list[float], full_w_px: int, mar
     return a, b, c, d
 
 
-class MissionRecord:
+class OperatorRecord:
     """The operator's decisions, one JSON object per line (append-only)."""
 
     def __init__(self, path: Path) -> None:
@@ -153,7 +154,7 @@ class WebService:
         self.picture = OperatorPicture(scenario, mission_id, config)
         self.picture.on_clock(self.clock.state, time.time())
         self.lock = threading.Lock()
-        self.record = MissionRecord(state_dir / "operator_record.jsonl")
+        self.record = OperatorRecord(state_dir / "operator_record.jsonl")
         for det_id, e in self.record.decisions().items():
             self.picture.set_decision(det_id, e["decision"], e)
         self.scenario_json = _json(scenario_view(scenario, mission_id))
@@ -421,8 +422,11 @@ def _update_for(svc: WebService, client: Client, cache: dict[tuple[str, int], An
         if name == "captures":
             continue
         v = pic.versions[name]
-        stale_uavs = name == "uavs" and wall_s - client.uav_sent_wall >= UAV_REFRESH_S
-        if full or client.versions.get(name) != v or stale_uavs:
+        changed = client.versions.get(name) != v
+        if name == "uavs" and not full:   # the biggest section (tracks): at most 2 Hz, at least 1 Hz
+            since = wall_s - client.uav_sent_wall
+            changed = (changed and since >= UAV_MIN_INTERVAL_S) or since >= UAV_REFRESH_S
+        if full or changed:
             key = (name, v)
             if name == "uavs":   # carries wall-time ages: not cacheable across ticks
                 sections[name] = pic.section(name, wall_s)

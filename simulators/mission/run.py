@@ -132,7 +132,7 @@ def _simulated_fixes(truth, scenario: Scenario, t_end_s: float, rng: np.random.G
 
 
 def build_flow_windows(scenario: Scenario, truth, t0_s: float, t1_s: float, source: str,
-                       leeway: bool) -> tuple[list[FlowWindow], str]:
+                       leeway: bool, fit_budget_s: float | None = None) -> tuple[list[FlowWindow], str]:
     """Flow-estimate windows every T_u from t0_s (target deployment) to t1_s."""
     g = scenario.grid
     T_u = float(scenario.flow.get("T_u_s", 600.0))
@@ -157,7 +157,7 @@ def build_flow_windows(scenario: Scenario, truth, t0_s: float, t1_s: float, sour
         if fit_fn is not None:
             try:
                 fixes = _simulated_fixes(truth, scenario, t, rng)
-                budget = float(scenario.flow.get("fit_budget_s", 30.0))
+                budget = float(scenario.flow.get("fit_budget_s", 30.0) if fit_budget_s is None else fit_budget_s)
                 res = fit_fn(scenario, fixes, previous=previous, budget_s=budget)
                 previous = res
                 u, v = np.asarray(res.u_mps, float), np.asarray(res.v_mps, float)
@@ -214,10 +214,12 @@ class Prepared:
 _MEMO: dict[str, Prepared] = {}
 
 
-def _cache_key(scenario: Scenario, mission_id: int, flow: str, leeway: bool, scheme: str) -> str:
+def _cache_key(scenario: Scenario, mission_id: int, flow: str, leeway: bool, scheme: str,
+               fit_budget_s: float | None = None) -> str:
     h = hashlib.sha256()
     h.update(scenario.path.read_bytes())
-    h.update(json.dumps([CACHE_VERSION, mission_id, flow, leeway, scheme]).encode())
+    key = [CACHE_VERSION, mission_id, flow, leeway, scheme] + ([] if fit_budget_s is None else [fit_budget_s])
+    h.update(json.dumps(key).encode())
     for mod in ("services/gcs/field.py", "simulators/sea/truth.py", "services/flow_fit/fit.py"):
         p = Path(__file__).resolve().parents[2] / mod
         if p.exists():
@@ -226,10 +228,11 @@ def _cache_key(scenario: Scenario, mission_id: int, flow: str, leeway: bool, sch
 
 
 def prepare(scenario: Scenario, mission_id: int, flow: str = "auto", leeway: bool = True,
-            scheme: str = "tvd", cache_dir: Path | None = None, need_potential: bool = True) -> Prepared:
+            scheme: str = "tvd", cache_dir: Path | None = None, need_potential: bool = True,
+            fit_budget_s: float | None = None) -> Prepared:
     from simulators.sea.truth import SeaTruthModel
 
-    key = _cache_key(scenario, mission_id, flow, leeway, scheme)
+    key = _cache_key(scenario, mission_id, flow, leeway, scheme, fit_budget_s)
     if key in _MEMO:
         p = _MEMO[key]
         if need_potential and p.potential is None:
@@ -261,7 +264,8 @@ def prepare(scenario: Scenario, mission_id: int, flow: str = "auto", leeway: boo
             log.warning("ignoring unreadable cache %s: %s", path, exc)
             fld = None
     if fld is None:
-        windows, label = build_flow_windows(scenario, truth, dep.time_s, mission.end_s + 1.0, flow, leeway)
+        windows, label = build_flow_windows(scenario, truth, dep.time_s, mission.end_s + 1.0, flow, leeway,
+                                            fit_budget_s)
         fld = ProbabilityField(g, m0, t_s=dep.time_s, scheme=scheme)
         evolve(fld, windows, mission.start_s)
         if path is not None:
@@ -558,6 +562,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-leeway", action="store_true", help="m drifts with the current only")
     ap.add_argument("--no-drift-compensation", action="store_true", help="baseline patterns fixed on the map")
     ap.add_argument("--scheme", choices=("tvd", "upwind"), default="tvd")
+    ap.add_argument("--fit-budget-s", type=float, default=None,
+                    help="flow-fit wall budget per window (default: the scenario's flow.fit_budget_s)")
     ap.add_argument("--duration-s", type=float, default=None, help="shorter search than the mission's")
     ap.add_argument("--timeline-dt", type=float, default=30.0)
     ap.add_argument("--cache-dir", type=Path, default=None, help=f"presearch cache (default {default_cache_dir()})")
@@ -575,7 +581,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cache = None if args.no_cache else (args.cache_dir or default_cache_dir())
     prep = prepare(sc, args.mission, args.flow, not args.no_leeway, args.scheme, cache,
-                   need_potential=args.strategy == "hedac")
+                   need_potential=args.strategy == "hedac", fit_budget_s=args.fit_budget_s)
     runs = []
     for s in seeds:
         r = run_seed(prep, args.strategy, s, args.targets, args.sensing, args.capture_success, args.timeline_dt,
@@ -591,7 +597,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"({ups}) step {r['compute_ms_per_step']['step']['median']:.1f} ms wall {r['wall_s']:.1f} s",
                   flush=True)
     out = summarize(args.strategy, runs, prep, {"targets": args.targets, "leeway": not args.no_leeway,
-                                                 "sensing": runs[0]["uavs"] and (args.sensing or sc.hedac.get("sensing", "per_image")),
+                                                 "sensing": args.sensing or sc.hedac.get("sensing", "per_image"),
                                                  "capture_success": args.capture_success,
                                                  "drift_compensation": not args.no_drift_compensation})
     text = json.dumps(out, default=lambda o: o.item() if hasattr(o, "item") else str(o))

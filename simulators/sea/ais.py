@@ -121,10 +121,10 @@ class AisFaults:
     garbage: float = 0.0
     delay_max_s: float = 6.0
     duplicate_delay_s: float = 1.0
-    stale_delay_s: float = 40.0
+    stale_delay_s: float = 35.0
     jump_m: float = 1500.0
     off_domain_m: float = 30000.0
-    clean_first: int = 3          # first reports of a drifter are never jumps (anchor the track)
+    clean_first: int = 3          # no jump before a drifter's first good reports (they anchor its track)
     silent: tuple[tuple[int, float, float], ...] = ()
     seed: int = 1
 
@@ -172,17 +172,20 @@ class FaultInjector:
 
     def fate(self, drifter_id: int) -> str:
         f = self.faults
-        n = self.sent_by_drifter.get(drifter_id, 0)
-        self.sent_by_drifter[drifter_id] = n + 1
+        n_good = self.sent_by_drifter.get(drifter_id, 0)
         r = float(self.rng.random())
+        fate = FATE_GOOD
         for name in ("drop", "corrupt", "duplicate", "delay", "stale", "jump", "off_domain"):
             p = getattr(f, name)
             if r < p:
-                if name in ("jump", "off_domain") and n < f.clean_first:
-                    return FATE_GOOD
-                return name
+                fate = name
+                break
             r -= p
-        return FATE_GOOD
+        if fate == "jump" and n_good < f.clean_first:
+            fate = FATE_GOOD  # a wild first fix would be taken as the track's anchor
+        if fate in (FATE_GOOD, "delay", "duplicate"):
+            self.sent_by_drifter[drifter_id] = n_good + 1
+        return fate
 
     def report(self, drifter_id: int, mmsi: int, t_s: float, encode) -> list[Outgoing]:
         """Lines for one report at mission time t_s. ``encode(dx_m, dy_m)`` returns the

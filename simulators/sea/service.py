@@ -5,7 +5,10 @@
 - Drifters of the deployment in the water are advected by the truth current (RK4,
   simulators.sea.truth) from their deployment time; targets with the current plus
   leeway. Mission time comes from VALUN_CLOCK (default: the first drifter deployment,
-  at ``--scale``).
+  at ``--scale``) or a newer ClockState on ``keys.clock``. Started hours into a mission,
+  the sim first catches up the drift, then prints ready; a process that falls more than
+  ``scenario.ais.max_late_s`` (30 s) behind skips the reports it is late for (the gateway
+  would reject them as stale) but never the drift.
 - Each drifter sends an AIS position report (type ``scenario.ais.msg_type``, 18 by
   default) every ``scenario.ais.interval_s`` mission seconds, stamped with the report's
   mission time (its UTC second on the air), with GPS noise (``truth.gps_noise_m``
@@ -42,7 +45,7 @@ from shared.bus import Bus
 from shared.clock import MissionClock
 from shared.geo import enu_to_course_speed
 from shared.keys import Keys
-from shared.messages import ClockState, DecodeError, FlowField, GridSpec, SeaTruth, ServiceStatus, decode, encode
+from shared.messages import ClockState, FlowField, GridSpec, SeaTruth, ServiceStatus, decode, encode
 from shared.scenario import load_scenario
 
 from simulators.sea.ais import AisFaults, FaultInjector, Outgoing, encode_position, encode_static
@@ -113,22 +116,24 @@ class SeaSim:
     def _sync_deployments(self, t: float) -> bool:
         """Put the deployments in the water at t; True when that changed."""
         changed = False
-        dep = self.scenario.drifters_at(t)
-        if dep is not None and dep is not self._drifter_dep:
-            ids, xy0, t0 = self.model.drifter_start(dep.name)
-            self._drifters = Drift(self.model, ids, xy0, t0)
-            self._drifter_dep = dep
-            self._mmsi = {d.id: d.mmsi for d in dep.drifters}
+        dep = self.scenario.drifters_at(t)  # None before the first one (the clock moved back)
+        if dep is not self._drifter_dep:
+            self._drifter_dep, self._drifters, self._mmsi = dep, None, {}
+            if dep is not None:
+                ids, xy0, t0 = self.model.drifter_start(dep.name)
+                self._drifters = Drift(self.model, ids, xy0, t0)
+                self._mmsi = {d.id: d.mmsi for d in dep.drifters}
+                log.info("drifter deployment %s in the water (%d drifters)", dep.name, len(ids))
             changed = True
-            log.info("drifter deployment %s in the water (%d drifters)", dep.name, len(ids))
         live = [d for d in self.scenario.deployments if d.time_s <= t]
         tdep = max(live, key=lambda d: d.time_s) if live else None
-        if tdep is not None and tdep is not self._target_dep:
-            ids, xy0, t0 = self.model.target_start(tdep.name)
-            self._targets = Drift(self.model, ids, xy0, t0, windage=True)
-            self._target_dep = tdep
+        if tdep is not self._target_dep:
+            self._target_dep, self._targets = tdep, None
+            if tdep is not None:
+                ids, xy0, t0 = self.model.target_start(tdep.name)
+                self._targets = Drift(self.model, ids, xy0, t0, windage=True)
+                log.info("target deployment %s in the water (%d targets)", tdep.name, len(ids))
             changed = True
-            log.info("target deployment %s in the water (%d targets)", tdep.name, len(ids))
         return changed
 
     def truth(self, t: float) -> SeaTruth:
@@ -216,10 +221,13 @@ class SeaSim:
                             detail="sea-sim truth current")
             query.reply(self.keys.sim_current, encode(msg))
             self.counters["current_queries"] += 1
-        except (DecodeError, ValueError) as exc:
+        except Exception as exc:  # DecodeError, a bad t_s, ...: answer, count, keep serving
             self.counters["bad_queries"] += 1
             log.warning("bad sim_current query: %s", exc)
-            query.reply_err(f"bad query: {exc}")
+            try:
+                query.reply_err(f"bad query: {exc}")
+            except Exception:
+                pass
 
     def status(self, state: str) -> ServiceStatus:
         t = self.clock.now()

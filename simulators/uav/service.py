@@ -63,7 +63,8 @@ SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR
 
 # Stream rates (Hz, mission time) like ArduPilot's SRn_* defaults for a telemetry radio.
 STREAM_HZ = {"HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "GPS_RAW_INT": 5.0,
-             "GLOBAL_POSITION_INT": 10.0, "ATTITUDE": 10.0, "VFR_HUD": 4.0, "HOME_POSITION": 0.2}
+             "GLOBAL_POSITION_INT": 10.0, "ATTITUDE": 10.0, "VFR_HUD": 4.0, "HOME_POSITION": 0.2,
+             "CAMERA_CAPTURE_STATUS": 1.0}
 
 CELLS = 6                  # 6S pack
 PACK_CAPACITY_MAH = 15_300.0
@@ -125,6 +126,7 @@ class SimUav:
         self._truth_lock = threading.Lock()
         self._jobs: queue.Queue[_CaptureJob | None] = queue.Queue()
         self._done: queue.Queue[tuple[_CaptureJob, str]] = queue.Queue()
+        self.captured: dict[int, tuple[_CaptureJob, str]] = {}   # image index -> record, for re-requests
         self._renderer = _load_renderer()
         self._worker = threading.Thread(target=self._render_loop, name="render", daemon=True)
         self._worker.start()
@@ -272,6 +274,13 @@ class SimUav:
                 return MAV_RESULT_UNSUPPORTED
             us = p[1]
             self.streams[name].hz = STREAM_HZ[name] if us == 0 else (0.0 if us < 0 else 1e6 / us)
+            return MAV_RESULT_ACCEPTED
+        if c == mavlink.MAV_CMD_REQUEST_MESSAGE and int(p[0]) == mavlink.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED:
+            # the camera protocol's way to recover a missed image record: p2 = image index
+            rec = self.captured.get(int(p[1]))
+            if rec is None:
+                return MAV_RESULT_DENIED
+            self._send_capture(*rec)
             return MAV_RESULT_ACCEPTED
         if c == mavlink.MAV_CMD_REQUEST_MESSAGE:
             name = _msg_name(int(p[0]))
@@ -429,11 +438,15 @@ class SimUav:
                 job, url = self._done.get_nowait()
             except queue.Empty:
                 return
-            self.conn.mav.camera_image_captured_send(
-                int((job.t_s - self.t_boot_s) * 1000), int(job.t_s * 1e6), 0,
-                int(round(job.lat * 1e7)), int(round(job.lon * 1e7)), int(round(job.alt_amsl_m * 1000)),
-                int(round(job.rel_alt_m * 1000)), [float(v) for v in job.q_wxyz], job.image_index,
-                1 if job.ok else 0, url.encode()[:205])
+            self.captured[job.image_index] = (job, url)
+            self._send_capture(job, url)
+
+    def _send_capture(self, job: _CaptureJob, url: str) -> None:
+        self.conn.mav.camera_image_captured_send(
+            int((job.t_s - self.t_boot_s) * 1000), int(job.t_s * 1e6), 0,
+            int(round(job.lat * 1e7)), int(round(job.lon * 1e7)), int(round(job.alt_amsl_m * 1000)),
+            int(round(job.rel_alt_m * 1000)), [float(v) for v in job.q_wxyz], job.image_index,
+            1 if job.ok else 0, url.encode()[:205])
 
     # --------------------------------------------------------------- telemetry -----
     def _send_streams(self, now: float) -> None:
@@ -491,6 +504,12 @@ class SimUav:
             mav.vfr_hud_send(s.ground_speed_mps, s.ground_speed_mps, int(round(s.heading_deg)) % 360,
                              int(min(100, 100 * v.power_rel * 0.55)) if s.armed else 0,
                              s.alt_m + self.home_alt_m, s.vu_mps)
+        elif name == "CAMERA_CAPTURE_STATUS":
+            cam = self.camera
+            # image_count counts the records sent (a rendering may still be in progress)
+            mav.camera_capture_status_send(boot_ms, 3 if cam.capturing else 0, 0,
+                                           cam.interval_s if cam.capturing else 0.0, 0, 64_000.0,
+                                           len(self.captured))
         elif name == "HOME_POSITION":
             lat, lon = self.frame.to_latlon(*v.home)
             mav.home_position_send(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(self.home_alt_m * 1000)),

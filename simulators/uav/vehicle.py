@@ -161,6 +161,8 @@ class Vehicle:
             self.s.mode = name
             return True, name
         prev = self.s.mode
+        if name == prev:
+            return True, name          # re-sent mode: keep the current target / RTL phase
         self.s.mode = name
         self._target = None
         self._rtl_phase = ""
@@ -409,7 +411,6 @@ class Vehicle:
         fly home at that altitude, then land."""
         self._rtl_phase = "climb"
         self._rtl_xy = (self.s.x_m, self.s.y_m)
-        self._rtl_entry = self.s.alt_m
         self._rtl_cruise_alt = max(self.p.rtl_alt_m, self.s.alt_m)
 
 

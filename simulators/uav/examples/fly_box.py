@@ -21,12 +21,13 @@ from pymavlink import mavutil  # noqa: E402
 
 GUIDED, RTL = 4, 6
 _last_heartbeat = 0.0
+HEARTBEAT_PERIOD_S = 1.0
 
 
 def keepalive(m):
     """A GCS heartbeat once a second: the vehicle's link-loss failsafe watches for it."""
     global _last_heartbeat
-    if time.time() - _last_heartbeat >= 1.0:
+    if time.time() - _last_heartbeat >= HEARTBEAT_PERIOD_S:
         _last_heartbeat = time.time()
         m.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
@@ -73,7 +74,11 @@ def main():
     ap.add_argument("--alt", type=float, default=20.0)
     ap.add_argument("--speed", type=float, default=6.0)
     ap.add_argument("--leg-s", type=float, default=4.0, help="wall seconds of the velocity leg")
+    ap.add_argument("--heartbeat-hz", type=float, default=1.0,
+                    help="GCS heartbeat rate; raise it for a simulator on an accelerated clock")
     args = ap.parse_args()
+    global HEARTBEAT_PERIOD_S
+    HEARTBEAT_PERIOD_S = 1.0 / args.heartbeat_hz
 
     m = mavutil.mavlink_connection(args.connect, source_system=255, source_component=190)
     hb = m.wait_heartbeat(timeout=30)
