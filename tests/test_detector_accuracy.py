@@ -16,7 +16,7 @@ pytestmark = pytest.mark.skipif(not WEIGHTS_PATH.exists(), reason="no shipped we
 
 def test_shipped_weights_reach_the_goal():
     cam = load_scenario("valun_bay").camera
-    det = Detector(threads=2)
+    det = Detector(threads=1)  # one thread: the test machine is shared
     # frames at the full-resolution scale (1.8 cm/px) on a 1320 px frame: the same
     # pixels a full frame's tiles see, at a sixteenth of the cost
     w = 1320

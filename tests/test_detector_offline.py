@@ -44,7 +44,7 @@ def test_offline_run(tmp_path):
     log = tmp_path / "captures.jsonl"
     log.write_text("\n".join(json.dumps(r) for r in journal) + "\n")
     out = tmp_path / "out" / "detections.geojson"
-    summary = run(imgs, out, log, show_progress=False)
+    summary = run(imgs, out, log, threads=1, show_progress=False)
     assert summary["images"] == 4
     assert "IMG_0002.jpg" in summary["problems"] and "IMG_0003.jpg" in summary["problems"]
     with open(out.with_name("detections.csv")) as fh:
@@ -59,3 +59,33 @@ def test_offline_run(tmp_path):
     gj = json.loads(out.read_text())
     assert gj["type"] == "FeatureCollection" and len(gj["features"]) == len(rows) - 1
     assert cv2.imread(summary["contact_sheet"]) is not None
+
+
+def test_tlog_telemetry(tmp_path, monkeypatch):
+    """CAMERA_IMAGE_CAPTURED messages of a MAVLink 2 .tlog (8-byte timestamp + frame)."""
+    import struct
+
+    monkeypatch.setenv("MAVLINK20", "1")
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from services.detector.offline import match_pose, read_tlog
+
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=100)
+    q = nadir_quaternion(45.0)
+    frames = [mav.heartbeat_encode(2, 3, 0, 0, 4).pack(mav)]
+    for i in range(3):
+        frames.append(mav.camera_image_captured_encode(1000 * i, 0, 0, 449300000 + i, 143700000, 80000, 75000,
+                                                       list(q), i, 1, f"file:///img/IMG_{i:04d}.jpg".encode()).pack(mav))
+    frames.append(mav.camera_image_captured_encode(5000, 0, 0, 0, 0, 0, 0, [1, 0, 0, 0], 9, 0, b"").pack(mav))  # failed
+    path = tmp_path / "flight.tlog"
+    path.write_bytes(b"".join(struct.pack(">Q", 1_700_000_000_000_000 + k) + f for k, f in enumerate(frames)))
+    poses = read_tlog(path)
+    assert [p.image_index for p in poses] == [0, 1, 2]
+    p = poses[1]
+    assert p.lat == pytest.approx(44.9300001) and p.alt_m == pytest.approx(75.0)
+    assert p.heading_deg == pytest.approx(45.0) and p.name == "IMG_0001.jpg"
+    by_name = {x.name: x for x in poses}
+    by_index = {x.image_index: x for x in poses}
+    assert match_pose("IMG_0002.jpg", by_name, by_index) is poses[2]
+    assert match_pose("DJI_0001.JPG", by_name, by_index) is poses[1]   # by the number in the name
+    assert match_pose("IMG_0042.jpg", by_name, by_index) is None

@@ -46,7 +46,7 @@ def test_board_on_a_tile_border_is_detected_once():
     w = 1320
     alt = altitude_for_gsd(cam, 0.018, w)   # full-resolution scale on a smaller frame
     gsd = ground_sampling_distance_m(cam, alt, w)
-    det = Detector(tile=320, overlap=64)
+    det = Detector(tile=320, overlap=64, threads=1)
     tiles = tile_grid(w, 742, det.tile, det.overlap)
     cores = _cores(tiles, w, 742)
     q = nadir_quaternion(0.0)

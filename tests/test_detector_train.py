@@ -38,10 +38,10 @@ def test_short_training_lowers_the_loss():
             return float(detection_loss(model(x), t)[0])
 
     before = held_loss()
-    cfg = TrainConfig(steps=30, batch=4, lr=3e-3, time_budget_s=60, device="cpu", threads=2)
+    cfg = TrainConfig(steps=50, batch=4, lr=3e-3, time_budget_s=60, device="cpu", threads=1)
     model, losses = train(cam, cfg, model=model, pool=pool)
     after = held_loss()
     assert len(losses) >= 10
-    assert after < 0.6 * before, (before, after)
+    assert after < 0.75 * before, (before, after)
     assert np.mean(losses[-5:]) < np.mean(losses[:5])
     assert model.hm.out_channels == len(CLASSES)

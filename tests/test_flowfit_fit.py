@@ -29,6 +29,27 @@ def fixes_from_field(scenario, fm, sols, pts, t=1000.0, roles=None, n_per=3):
     return out
 
 
+def outward_velocity(m, sol):
+    """Outward normal velocity (m/s) through the boundary face next to each OPEN cell."""
+    d = m.dom
+    uf, vf = m.ns.face_fluxes(sol.x)
+    J, I = d.open_cells
+    NY, NX = d.types.shape
+    out = np.zeros(len(J))
+    for n, (j, i) in enumerate(zip(J, I)):
+        vals = []
+        if i > 0 and d.types[j, i - 1] == 0:
+            vals.append(-uf[j, i - 1])
+        if i < NX - 1 and d.types[j, i + 1] == 0:
+            vals.append(uf[j, i])
+        if j > 0 and d.types[j - 1, i] == 0:
+            vals.append(-vf[j - 1, i])
+        if j < NY - 1 and d.types[j + 1, i] == 0:
+            vals.append(vf[j, i])
+        out[n] = np.mean(vals) if vals else 0.0
+    return out
+
+
 def sea_points(scenario, n, seed):
     rng = np.random.default_rng(seed)
     g = scenario.flow_grid
@@ -68,10 +89,18 @@ def test_fit_recovers_a_field_the_model_produced(scenario):
     err = np.sqrt(np.mean((res.u_mps - u_true)[sea] ** 2 + (res.v_mps - v_true)[sea] ** 2))
     print("field error near the drifters", err)
     assert err < 0.4 * speed, (err, speed)
-    # and the tangential boundary velocities where the flow enters
-    wt_fit, _ = fm.bounded.boundary_profile(fm.split(res.b)[0])
-    wt_true, _ = fm.bounded.boundary_profile(fm.split(b_true)[0])
-    assert np.corrcoef(wt_fit, wt_true)[0, 1] > 0.5
+    # the boundary values themselves: the open model's (all round the drifters) are
+    # recovered -- total pressure up to its constant level, and the tangential velocity
+    # where the flow enters (at outlets w_t has no effect: zero-gradient there); the
+    # bounded model's far edges, kilometres from any drifter, are only weakly seen
+    m = fm.open
+    k = 1
+    wt_t, p_t = m.boundary_profile(fm.split(b_true)[k])
+    wt_f, p_f = m.boundary_profile(fm.split(res.b)[k])
+    inlet = outward_velocity(m, sols_true[k]) < -0.002
+    assert inlet.sum() > 20
+    assert np.corrcoef(p_f, p_t)[0, 1] > 0.9
+    assert np.corrcoef(wt_f[inlet], wt_t[inlet])[0, 1] > 0.6
     # the reported field is a true Navier-Stokes solution of the returned b
     sols_check = fm.solve(res.b, (None, None))
     u_c, v_c = fm.grid_field(sols_check)

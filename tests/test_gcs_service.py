@@ -131,6 +131,8 @@ def test_gcs_service_end_to_end(services, bus, scenario, tmp_path):
         assert st.counters["captures_applied"] == 1
         assert st.counters["bus_decode_errors"] >= 1
         assert st.detail["uavs"]["1"] == "lost"
+        assert st.detail["flow"].startswith("ok") and st.counters["flows"] == 1   # the latest, fetched at start
+        assert st.detail["D_m2s"] >= 0.8
     finally:
         tele.stop.set()
         tele.join(2)

@@ -121,3 +121,13 @@ def test_evolve_swaps_flow_windows():
     sim.evolve(f, w, 2000.0)
     cx = (f.m * X).sum() / f.total
     assert cx == pytest.approx(300 + 200 - 100, abs=2.0)
+
+
+def test_failed_captures_change_nothing(prep):
+    # the paper's mission 1: one camera failing; here UAV 2 never captures
+    r = sim.run_seed(prep, "lawnmower", 1, capture_success={2: 0.0}, duration_s=300.0)
+    u1, u2 = r["uavs"]
+    assert u2["images_failed"] == u2["images"] == 100 and u1["images_failed"] == 0
+    alone = sim.run_seed(prep, "lawnmower", 1, duration_s=300.0)
+    assert r["eta_final"] < alone["eta_final"]
+    assert sim._parse_capture_success("2:0.1,1:1") == {2: 0.1, 1: 1.0}

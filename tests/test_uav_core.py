@@ -296,6 +296,7 @@ def test_journal_file_survives_a_restart(tmp_path):
         f.write(b"\x85\xa3seq")                           # a torn write at a crash
     j2 = Journal(path)
     assert j2.restored == 2 and j2.corrupt == 1
+    assert j2.last_by_key["tel"].seq == 1 and j2.last_by_key["cap"].capture_id == "1-1"
     j2.set_gcs(True, 10.0)
     out = j2.to_send(T0 + 3, 10.0)
     assert [(k, m.late) for k, m in out] == [("tel", True), ("cap", True)]

@@ -166,6 +166,18 @@ def test_page_live_from_bus(services, bus, tmp_path):
         drv.find_element("css selector", "li.detection button.confirm").click()
         wait_js(drv, "return document.querySelector('li.detection .decision').textContent === 'CONFIRMED'", 10,
                 "confirmed decision")
+        # a whole mission's captures (2 UAVs, 25 min: about 1000) and the page still answers
+        for i in range(1000):
+            bus.publish(KEYS.uav_capture(2), capture(SC, 2, 1000 + i, T0 + 100 + i, -2500.0 + 3 * (i % 400),
+                                                     -2000.0 + 60 * (i // 400), True, None, heading_deg=90.0))
+        wait_js(drv, "return document.querySelectorAll('#layer-captures polygon').length >= 1000", 20,
+                "1000 capture footprints")
+        t = time.time()
+        drv.execute_script("return 1")
+        assert time.time() - t < 0.5, "page busy"
+        x3 = drv.execute_script(MARKER_X % 1)
+        time.sleep(1.5)
+        assert drv.execute_script(MARKER_X % 1) < x3 - 10, "UAV 1 marker stopped moving under the capture load"
         # the UAV goes RTL (as its simulator would report): a return alert
         stop.set()
         feeder.join(5)
@@ -323,12 +335,30 @@ def test_real_mission_detection_appears(real_mission):
             15, "detection thumbnail")
 
 
+ACTION_STATE = ("const a = [...document.querySelectorAll('#actions li.action')].find(l => l.textContent.startsWith(%r));"
+                "return a ? a.dataset.state : null;")
+UAV_CMD = "const c = document.querySelector('#uav-card-1 .info'); return c ? c.textContent : '';"
+
+
+def test_real_mission_pause_resume(real_mission):
+    drv = real_mission["driver"]
+    drv.find_element("id", "btn-pause").click()
+    wait_js(drv, "return " + repr("ok") + " === (function(){" + ACTION_STATE % "pause" + "})()", 15,
+            "pause acknowledged by the GCS")
+    wait_js(drv, "return document.getElementById('search-state').textContent === 'PAUSED'", 5, "PAUSED badge")
+    wait_js(drv, "return (function(){" + UAV_CMD + "})().includes('cmd hold')", 20, "UAV 1 commanded to hold")
+    drv.find_element("id", "btn-resume").click()
+    wait_js(drv, "return " + repr("ok") + " === (function(){" + ACTION_STATE % "resume" + "})()", 15,
+            "resume acknowledged by the GCS")
+    wait_js(drv, "return (function(){" + UAV_CMD + "})().includes('cmd search')", 20, "UAV 1 searching again")
+
+
 def test_real_mission_send_home_makes_the_simulator_rtl(real_mission):
     drv = real_mission["driver"]
     wait_js(drv, "return document.getElementById('send-home-1')", 30, "UAV 1 card")
     drv.find_element("id", "send-home-1").click()
-    wait_js(drv, "const a = document.querySelector('#actions li.action'); return a && a.dataset.state === 'ok'",
-            15, "send_home acknowledged by the GCS")
+    wait_js(drv, "return " + repr("ok") + " === (function(){" + ACTION_STATE % "send home" + "})()", 15,
+            "send_home acknowledged by the GCS")
     wait_js(drv, "const m = document.getElementById('uav-mode-1'); return m && m.textContent === 'RTL'", 40,
             "UAV 1 in RTL (the simulator's mode through the agent)")
     sim = real_mission["procs"]["sim-uav"]

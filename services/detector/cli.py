@@ -57,10 +57,10 @@ def _train(argv: list[str]) -> int:
     metrics = evaluate.measure(sc.camera, model, n_frames=a.eval_frames, progress=print)
     metrics["training"] = {"command": "valun detector train " + " ".join(argv), "steps": len(losses),
                            "final_loss": float(sum(losses[-50:]) / max(len(losses[-50:]), 1))}
-    save(model, a.out, {"train": vars(a)}, threshold=metrics["threshold"])
+    save(model, a.out, {"train": vars(a)}, thresholds=metrics["thresholds"])
     out_metrics = Path(a.out).with_name(METRICS_PATH.name)
     out_metrics.write_text(json.dumps(metrics, indent=2) + "\n")
-    print(json.dumps({k: metrics[k] for k in ("boards", "per_class", "threshold")}, indent=2))
+    print(json.dumps({k: metrics[k] for k in ("boards", "per_class", "thresholds")}, indent=2))
     return 0
 
 
@@ -84,7 +84,10 @@ def _eval(argv: list[str]) -> int:
     sc = load_scenario(a.scenario)
     model, ck = load_model(a.weights)
     if a.yolo:
-        res = evaluate.evaluate_yolo(model, a.yolo, a.threshold if a.threshold is not None else ck.get("threshold", 0.3))
+        from services.detector.model import CLASSES
+        from services.detector.tiling import thresholds_from
+        thr = {c: a.threshold for c in CLASSES} if a.threshold is not None else thresholds_from(ck)
+        res = evaluate.evaluate_yolo(model, a.yolo, thr)
         print(json.dumps(res, indent=2))
         return 0
     metrics = evaluate.measure(sc.camera, model, n_frames=a.frames, progress=print, threshold=a.threshold)
@@ -94,6 +97,7 @@ def _eval(argv: list[str]) -> int:
         Path(a.weights).with_name(METRICS_PATH.name).write_text(json.dumps(metrics, indent=2) + "\n")
         # the operating threshold travels with the weights
         ck["threshold"] = float(metrics["threshold"])
+        ck["thresholds"] = dict(metrics["thresholds"])
         torch.save(ck, a.weights)
     return 0
 

@@ -60,7 +60,7 @@ def render_tile(camera: CameraSpec, seed: int, width_px: int = 448, gsd_m: float
     """One procedural training tile. ``seed`` fixes everything (scene and image)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xDE7]))
     if coarse is None:
-        coarse = bool(rng.random() < 0.4)
+        coarse = bool(rng.random() < 0.45)
     if gsd_m is None:
         gsd_m = float(rng.uniform(*(COARSE_GSD_M if coarse else FINE_GSD_M)))
     alt = altitude_for_gsd(camera, gsd_m, width_px)
@@ -80,7 +80,7 @@ def render_tile(camera: CameraSpec, seed: int, width_px: int = 448, gsd_m: float
     # densities per tile, so that most tiles hold something and some hold nothing
     place("target", int(rng.choice([0, 1, 1, 2, 2, 3, 4, 6] if not coarse else [0, 1, 2, 4, 6, 8, 10])))
     place("drifter", int(rng.choice([0, 0, 1, 1, 2] if not coarse else [0, 1, 2, 3])))
-    if coarse and rng.random() < 0.45:
+    if coarse and rng.random() < 0.6:
         place("boat", int(rng.integers(1, 3)))
     elif not coarse and rng.random() < 0.08:
         place("boat", 1)

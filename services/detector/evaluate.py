@@ -1,8 +1,8 @@
 """Accuracy of the detector: precision, recall and AP@0.5 per class on held-out frames.
 
 Held-out frames are whole camera images rendered from 75 m with seeds from ranges that
-training never uses: ``VAL_SEED0 + i`` (validation split: the operating threshold is
-chosen there) and ``TEST_SEED0 + i`` (test split: the reported figures). Two image
+training never uses: ``VAL_SEED0 + i`` (validation split: the per-class operating
+thresholds are chosen there) and ``TEST_SEED0 + i`` (test split: the reported figures). Two image
 scales are measured: the camera's full resolution (5280 px wide, 1.8 cm/px, the paper's
 setting and the offline mode's) and the UAV simulator's rendering width
 (``camera.render_w_px``, 7.2 cm/px, what the onboard detector sees in simulation).
@@ -151,67 +151,85 @@ def average_precision(st: ClassStats) -> float:
 
 
 def choose_threshold(st: ClassStats, min_precision: float = MIN_PRECISION) -> float:
-    """The threshold giving the highest recall with precision >= ``min_precision`` (ties:
-    the higher threshold); when none reaches it, the best F1."""
+    """The operating threshold: among the thresholds with precision >= ``min_precision``
+    those of the highest recall, and of these the median (a margin on both sides for
+    unseen data); when none reaches the precision, the best F1."""
     cands = sorted(set(np.round(np.asarray(st.scores), 4).tolist()) | {0.3})
-    best, best_key = 0.3, (-1.0, -1.0)
+    rows = []
     for t in cands:
         p, r, _, _ = pr_at(st, t)
-        if not math.isfinite(r):
-            continue
-        f1 = 2 * p * r / (p + r) if p + r else 0.0
-        key = (1.0, r) if p >= min_precision else (0.0, f1)
-        if key > best_key or (key == best_key and t > best):
-            best, best_key = t, key
-    return float(best)
+        if math.isfinite(r):
+            rows.append((t, p, r, 2 * p * r / (p + r) if p + r else 0.0))
+    if not rows:
+        return 0.3
+    ok = [x for x in rows if x[1] >= min_precision and x[2] > 0]  # no detections is no operating point
+    if ok:
+        best_r = max(x[2] for x in ok)
+        plateau = [x[0] for x in ok if x[2] >= best_r - 1e-9]
+        return float(plateau[len(plateau) // 2])
+    return float(max(rows, key=lambda x: x[3])[0])
 
 
-def summarize(stats: dict[str, ClassStats], threshold: float) -> dict[str, dict]:
+def summarize(stats: dict[str, ClassStats], thresholds: dict[str, float]) -> dict[str, dict]:
     out = {}
     for c, st in stats.items():
-        p, r, n_tp, n_fp = pr_at(st, threshold)
+        p, r, n_tp, n_fp = pr_at(st, thresholds[c])
         out[c] = {"precision": round(p, 4), "recall": round(r, 4) if math.isfinite(r) else None,
                   "ap50": round(average_precision(st), 4) if st.n_gt else None,
-                  "n_gt": st.n_gt, "tp": n_tp, "fp": n_fp}
+                  "n_gt": st.n_gt, "tp": n_tp, "fp": n_fp, "threshold": round(thresholds[c], 4)}
     return out
 
 
 def measure(camera: CameraSpec, model, n_frames: int = DEFAULT_FRAMES, threshold: float | None = None,
             progress=None, sim_res: bool = True) -> dict:
-    """Choose the threshold on the validation split and report the test split, at full
-    resolution (``boards`` and ``per_class``) and at the simulator's width (``sim_res``)."""
+    """Choose the per-class thresholds on the validation split (full-resolution frames
+    and frames at the simulator's width together: one detector serves both) and report
+    the test split at full resolution (``boards`` and ``per_class``) and at the
+    simulator's width (``sim_res``). ``threshold`` forces one threshold for all."""
     det = Detector.from_model(model)
     t0 = time.perf_counter()
     say = progress or (lambda *_: None)
-    say(f"validation split: {n_frames} full-resolution frames")
-    val = run_frames(camera, det, [VAL_SEED0 + i for i in range(n_frames)], None, progress=say)
+    w_sim = camera.render_w_px
+    say(f"validation split: {n_frames} full-resolution frames + {2 * n_frames} at {w_sim} px")
+    val_full = run_frames(camera, det, [VAL_SEED0 + i for i in range(n_frames)], None, progress=say)
+    val_sim = run_frames(camera, det, [VAL_SEED0 + 1000 + i for i in range(2 * n_frames)], w_sim, progress=say)
+    val_stats = match(val_full + val_sim)
     if threshold is None:
-        threshold = choose_threshold(match(val)["target"])
-    say(f"operating threshold {threshold:.3f}; test split: {n_frames} full-resolution frames")
+        thresholds = {c: choose_threshold(val_stats[c]) for c in CLASSES}
+    else:
+        thresholds = {c: float(threshold) for c in CLASSES}
+    say(f"operating thresholds {thresholds}; test split: {n_frames} full-resolution frames")
     test = run_frames(camera, det, [TEST_SEED0 + i for i in range(n_frames)], None, progress=say)
-    per_class = summarize(match(test), threshold)
+    per_class = summarize(match(test), thresholds)
     b = per_class["target"]
     metrics = {
-        "boards": {"recall": b["recall"], "precision": b["precision"], "threshold": round(threshold, 4),
+        "boards": {"recall": b["recall"], "precision": b["precision"], "threshold": b["threshold"],
                    "ap50": b["ap50"], "n_gt": b["n_gt"], "iou_min": IOU_MIN,
                    "set": f"{n_frames} full-resolution {camera.image_w_px}x{camera.image_h_px} frames from 75 m, "
                           f"seeds {TEST_SEED0}..{TEST_SEED0 + n_frames - 1}"},
         "per_class": per_class,
-        "threshold": round(threshold, 4),
-        "validation": {"seeds": f"{VAL_SEED0}..{VAL_SEED0 + n_frames - 1}",
-                       "per_class": summarize(match(val), threshold)},
+        "threshold": b["threshold"],
+        "thresholds": {c: round(t, 4) for c, t in thresholds.items()},
+        "validation": {"seeds": f"{VAL_SEED0}..{VAL_SEED0 + n_frames - 1} (full), "
+                                f"{VAL_SEED0 + 1000}..{VAL_SEED0 + 1000 + 2 * n_frames - 1} ({w_sim} px)",
+                       "per_class": summarize(val_stats, thresholds)},
     }
     if sim_res:
-        w = camera.render_w_px
-        say(f"test split at the simulator's width ({w} px)")
-        sim = run_frames(camera, det, [TEST_SEED0 + i for i in range(n_frames * 2)], w, progress=say)
-        metrics["sim_res"] = {"width_px": w, "per_class": summarize(match(sim), threshold)}
+        say(f"test split at the simulator's width ({w_sim} px)")
+        sim = run_frames(camera, det, [TEST_SEED0 + 1000 + i for i in range(n_frames * 2)], w_sim, progress=say)
+        metrics["sim_res"] = {"width_px": w_sim, "set": f"{2 * n_frames} frames from 75 m, seeds "
+                              f"{TEST_SEED0 + 1000}..{TEST_SEED0 + 1000 + 2 * n_frames - 1}",
+                              "per_class": summarize(match(sim), thresholds)}
+    from services.detector.georef import error_table
+    metrics["georef_error_m"] = {"note": "ground error of a pixel from 75 m for telemetry errors (nadir camera, "
+                                         "over the image; exact telemetry: < 0.05 m)",
+                                 "table": error_table(camera, 75.0, (0.0, 1.0, 2.0, 5.0), (0.0, 2.0, 5.0))}
     metrics["wall_s"] = round(time.perf_counter() - t0, 1)
     metrics["paper"] = {"precision": 0.861, "recall": 0.68}
     return metrics
 
 
-def evaluate_yolo(model, root: str, threshold: float) -> dict:
+def evaluate_yolo(model, root: str, thresholds: dict[str, float]) -> dict:
     """Precision/recall/AP per class on a user's labelled folder (native resolution)."""
     from services.detector.data import read_yolo
 
@@ -220,4 +238,4 @@ def evaluate_yolo(model, root: str, threshold: float) -> dict:
     for s in read_yolo(root):
         labels = [Label(CLASSES[int(c)], *map(float, b)) for b, c in zip(s.boxes, s.classes)]
         frames.append(FrameResult(labels, det.detect(s.image, score_min=0.05)))
-    return {"images": len(frames), "threshold": threshold, "per_class": summarize(match(frames), threshold)}
+    return {"images": len(frames), "per_class": summarize(match(frames), thresholds)}

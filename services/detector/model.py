@@ -7,10 +7,10 @@ Output at stride 4 (one cell = 4x4 input pixels):
 - ``size``    [N, 2, H/4, W/4]: box width and height as log(pixels / 4),
 - ``offset``  [N, 2, H/4, W/4]: sub-cell centre offset in cells (0..1).
 
-The backbone goes down to stride 16 and comes back up to stride 4 (a U-shaped
-feature pyramid), which gives a receptive field of ~150 px: plenty for 28 px boards at
-full resolution and for boats once the frame is seen at the coarse (~7 cm/px) scale
-(see tiling.detect_image, which runs a fine and a coarse pass).
+The backbone goes down to stride 32 and comes back up to stride 4 (a U-shaped
+feature pyramid), a receptive field of several hundred pixels: plenty for 28 px boards
+at full resolution and for whole boats (50-140 px) once the frame is seen at the coarse
+(~7 cm/px) scale (see tiling.Detector.detect, which runs a fine and a coarse pass).
 """
 from __future__ import annotations
 
@@ -47,6 +47,17 @@ class ModelConfig:
     widths: tuple[int, int, int, int] = (12, 24, 40, 64)   # channels at stride 2, 4, 8, 16
     head: int = 24
     n_classes: int = len(CLASSES)
+    w32: int = 80   # channels of a stride-32 level (0: none), context for whole boats
+
+
+def model_from_checkpoint(ck: dict) -> "CenterNetSmall":
+    """The network of a checkpoint written by services.detector.train.save."""
+    cfg = dict(ck.get("config", {}))
+    cfg.setdefault("w32", 0)  # checkpoints from before the stride-32 level
+    cfg["widths"] = tuple(cfg.get("widths", ModelConfig.widths))
+    model = CenterNetSmall(ModelConfig(**cfg))
+    model.load_state_dict(ck["state_dict"])
+    return model.eval()
 
 
 class CenterNetSmall(nn.Module):
@@ -60,6 +71,11 @@ class CenterNetSmall(nn.Module):
         self.s8 = Block(w8)
         self.down16 = conv_bn(w8, w16, 2)
         self.s16 = nn.Sequential(Block(w16), Block(w16))
+        if cfg.w32:
+            self.down32 = conv_bn(w16, cfg.w32, 2)
+            self.s32 = Block(cfg.w32)
+            self.lat16 = conv_bn(cfg.w32, w16, k=1)
+            self.up16 = conv_bn(w16, w16)
         self.lat8 = conv_bn(w16, w8, k=1)
         self.up8 = conv_bn(w8, w8)
         self.lat4 = conv_bn(w8, w4, k=1)
@@ -76,6 +92,9 @@ class CenterNetSmall(nn.Module):
         f4 = self.s4(self.stem(x))
         f8 = self.s8(self.down8(f4))
         f16 = self.s16(self.down16(f8))
+        if self.cfg.w32:
+            f32 = self.s32(self.down32(f16))
+            f16 = self.up16(f16 + F.interpolate(self.lat16(f32), size=f16.shape[-2:], mode="nearest"))
         u8 = self.up8(f8 + F.interpolate(self.lat8(f16), size=f8.shape[-2:], mode="nearest"))
         u4 = self.up4(f4 + F.interpolate(self.lat4(u8), size=f4.shape[-2:], mode="nearest"))
         return {"heatmap": self.hm(u4), "size": self.wh(u4), "offset": self.off(u4)}

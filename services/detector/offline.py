@@ -55,8 +55,15 @@ class Pose:
 
 
 def _heading_from_q(q: np.ndarray) -> float:
-    from shared.camera import quat_to_euler
-    return math.degrees(quat_to_euler(q)[2]) % 360.0
+    """Direction (deg from north) of the image's top on the ground: Euler yaw is
+    degenerate for a camera looking straight down."""
+    from shared.camera import quat_to_matrix
+    if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-6:
+        return math.nan
+    top = quat_to_matrix(q) @ np.array([0.0, 0.0, -1.0])  # image top = gimbal -z, in NED
+    if math.hypot(top[0], top[1]) < 1e-6:
+        return math.nan
+    return math.degrees(math.atan2(top[1], top[0])) % 360.0
 
 
 def read_tlog(path: Path) -> list[Pose]:

@@ -56,8 +56,9 @@ def read_image(path: Path) -> np.ndarray | None:
         return None
     if data.size == 0:
         return None
-    # a JPEG cut short still decodes (grey bottom) in OpenCV: require the end marker
-    if data[:2].tobytes() == b"\xff\xd8" and b"\xff\xd9" not in data[-64:].tobytes():
+    # a JPEG cut short still decodes (grey bottom) in OpenCV: require the end-of-image
+    # marker near the end (some cameras append a little data after it)
+    if data[:2].tobytes() == b"\xff\xd8" and b"\xff\xd9" not in data[-16384:].tobytes():
         return None
     img = cv2.imdecode(data, cv2.IMREAD_COLOR)
     return img
@@ -148,7 +149,7 @@ class DetectorService:
         lat = list(self.latency)
         return ServiceStatus(SERVICE, self.args.instance, self.clock.now(), state, counters,
                              {"mean_latency_s": round(float(np.mean(lat)), 3) if lat else None,
-                              "weights": str(self.detector.weights_path), "threshold": self.detector.threshold,
+                              "weights": str(self.detector.weights_path), "thresholds": self.detector.thresholds,
                               "device": str(self.detector.device)})
 
     def run(self) -> int:

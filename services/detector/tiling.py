@@ -3,7 +3,8 @@
 A 5280 x 2970 frame is never shrunk for the small objects: it is cut into overlapping
 tiles (the overlap is larger than any board or drifter), each tile's detections are kept
 only where their centre falls in the tile's own *core* (the tiles' cores partition the
-frame, split at the middle of each overlap), and a final class-wise NMS removes what is
+frame, split at the middle of each overlap; a small margin keeps an object whose centre
+the two tiles place on either side of the split), and a class-wise NMS merges what is
 left of duplicates. So an object on a tile border is reported once, by the tile that sees
 it whole.
 
@@ -23,13 +24,16 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from services.detector.model import CLASSES, STRIDE, CenterNetSmall, ModelConfig, to_tensor
+from services.detector.model import CLASSES, STRIDE, CenterNetSmall, model_from_checkpoint
 
 WEIGHTS_PATH = Path(__file__).resolve().parent / "weights" / "detector.pt"
 METRICS_PATH = WEIGHTS_PATH.parent / "metrics.json"
 
-COARSE_GSD_M = 0.072      # scale of the coarse pass (and of the simulator's images)
-FINE_MAX_GSD_M = 0.035    # below this, small objects need the full-resolution pass
+# scales (m/px) the network was trained on (services.detector.data): images outside a
+# band are resampled to its reference scale for that pass
+FINE_GSD_M, FINE_BAND_M = 0.018, (0.013, 0.026)        # full resolution: boards ~28 px
+COARSE_GSD_M, COARSE_BAND_M = 0.072, (0.052, 0.095)    # simulator width: boards ~7 px
+FINE_MAX_GSD_M = 0.026    # coarser than this, one (coarse-scale) pass sees every class
 SMALL_CLASSES = ("target", "drifter")
 
 
@@ -96,7 +100,7 @@ def decode(out: dict[str, torch.Tensor], score_min: float, topk: int = 256) -> l
     peaks = heat == F.max_pool2d(heat, 3, 1, 1)
     heat = heat * peaks
     n, c, h, w = heat.shape
-    scores, idx = heat.view(n, -1).topk(min(topk, c * h * w))
+    scores, idx = heat.reshape(n, -1).topk(min(topk, c * h * w))
     res = []
     size = out["size"].float()
     off = out["offset"].float()
@@ -143,6 +147,14 @@ def nms(dets: list[Det], iou_max: float = 0.3) -> list[Det]:
     return sorted(out, key=lambda d: -d.score)
 
 
+def thresholds_from(ck: dict) -> dict[str, float]:
+    """Per-class operating thresholds of a checkpoint (``thresholds``, or one
+    ``threshold`` for all; 0.3 when it has neither)."""
+    base = float(ck.get("threshold", 0.3))
+    per = ck.get("thresholds") or {}
+    return {c: float(per.get(c, base)) for c in CLASSES}
+
+
 class Detector:
     """The trained network with tiled, two-scale inference."""
 
@@ -153,20 +165,18 @@ class Detector:
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         path = Path(weights) if weights else WEIGHTS_PATH
         ck = torch.load(path, map_location="cpu", weights_only=False)
-        cfg = ModelConfig(**ck.get("config", {}))
-        self.model = CenterNetSmall(cfg)
-        self.model.load_state_dict(ck["state_dict"])
-        self.model.eval().to(self.device)
-        self.threshold = float(ck.get("threshold", 0.3))
+        self.model = model_from_checkpoint(ck).to(self.device)
+        self.thresholds = thresholds_from(ck)
         self.tile, self.overlap, self.batch, self.bf16 = tile, overlap, batch, bf16
         self.weights_path = path
 
     @classmethod
-    def from_model(cls, model: CenterNetSmall, threshold: float = 0.3, **kw) -> "Detector":
+    def from_model(cls, model: CenterNetSmall, thresholds: dict[str, float] | float = 0.3, **kw) -> "Detector":
         self = cls.__new__(cls)
         self.device = next(model.parameters()).device
         self.model = model.eval()
-        self.threshold = threshold
+        self.thresholds = thresholds_from({"thresholds": thresholds} if isinstance(thresholds, dict)
+                                          else {"threshold": thresholds})
         self.tile, self.overlap = kw.get("tile", 1024), kw.get("overlap", 96)
         self.batch, self.bf16 = kw.get("batch", 2), kw.get("bf16", False)
         self.weights_path = None
@@ -179,6 +189,7 @@ class Detector:
         tiles = tile_grid(w, h, self.tile, self.overlap)
         cores = _cores(tiles, w, h)
         keep_cls = {CLASSES.index(c) for c in (classes or CLASSES)}
+        m = self.overlap / 6
         dets: list[Det] = []
         for start in range(0, len(tiles), self.batch):
             group = tiles[start:start + self.batch]
@@ -200,26 +211,50 @@ class Detector:
                         continue
                     bx = b + np.array([x0, y0, x0, y0], np.float32)
                     cx, cy = (bx[0] + bx[2]) / 2, (bx[1] + bx[3]) / 2
-                    if not (cx0 <= cx < cx1 and cy0 <= cy < cy1):
-                        continue  # the neighbouring tile owns it
+                    # the neighbouring tile owns it; the margin keeps an object whose
+                    # centre two tiles estimate on either side of the split (the NMS
+                    # below merges the two)
+                    if not (cx0 - m <= cx < cx1 + m and cy0 - m <= cy < cy1 + m):
+                        continue
                     bx = np.clip(bx, 0, [w, h, w, h])
                     dets.append(Det(CLASSES[cid], s, *map(float, bx)))
         return nms(dets)
 
+    @property
+    def threshold(self) -> float:
+        """The boards' operating threshold."""
+        return self.thresholds["target"]
+
     def detect(self, img: np.ndarray, gsd_m: float | None = None, score_min: float | None = None) -> list[Det]:
         """All detections in a BGR image whose ground sampling distance is ``gsd_m``
         (metres per pixel; default: the full-resolution camera's 1.8 cm when the image
-        is wider than 2600 px, else the simulator's coarse scale)."""
-        thr = self.threshold if score_min is None else score_min
+        is wider than 2600 px, else the simulator's coarse scale), above each class's
+        operating threshold, or above ``score_min`` for every class when given."""
+        if score_min is None:
+            dets = self._detect(img, gsd_m, min(self.thresholds.values()))
+            return [d for d in dets if d.score >= self.thresholds[d.cls]]
+        return self._detect(img, gsd_m, score_min)
+
+    def _detect(self, img: np.ndarray, gsd_m: float | None, thr: float) -> list[Det]:
         h, w = img.shape[:2]
         if gsd_m is None or not math.isfinite(gsd_m) or gsd_m <= 0:
             gsd_m = 95.0 / w if w > 2600 else COARSE_GSD_M
-        if gsd_m >= FINE_MAX_GSD_M:
-            return self.run_tiles(img, thr)
-        fine = self.run_tiles(img, thr, SMALL_CLASSES)
-        f = gsd_m / COARSE_GSD_M
-        small = cv2.resize(img, (max(16, round(w * f)), max(16, round(h * f))), interpolation=cv2.INTER_AREA)
-        sx, sy = w / small.shape[1], h / small.shape[0]
-        coarse = [Det(d.cls, d.score, d.x_min * sx, d.y_min * sy, d.x_max * sx, d.y_max * sy)
-                  for d in self.run_tiles(small, thr, ("boat",))]
+        if gsd_m > FINE_MAX_GSD_M:
+            return self._pass(img, gsd_m, COARSE_BAND_M, COARSE_GSD_M, thr, None)
+        fine = self._pass(img, gsd_m, FINE_BAND_M, FINE_GSD_M, thr, SMALL_CLASSES)
+        coarse = self._pass(img, gsd_m, COARSE_BAND_M, COARSE_GSD_M, thr, ("boat",))
         return sorted(fine + coarse, key=lambda d: -d.score)
+
+    def _pass(self, img: np.ndarray, gsd_m: float, band: tuple[float, float], target_gsd_m: float, thr: float,
+              classes: tuple[str, ...] | None) -> list[Det]:
+        """One tiled pass at native size when the image's scale is inside the band the
+        network was trained on, else on the image resampled to ``target_gsd_m``."""
+        if band[0] <= gsd_m <= band[1]:
+            return self.run_tiles(img, thr, classes)
+        h, w = img.shape[:2]
+        f = gsd_m / target_gsd_m
+        interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
+        small = cv2.resize(img, (max(16, round(w * f)), max(16, round(h * f))), interpolation=interp)
+        sx, sy = w / small.shape[1], h / small.shape[0]
+        return [Det(d.cls, d.score, d.x_min * sx, d.y_min * sy, d.x_max * sx, d.y_max * sy)
+                for d in self.run_tiles(small, thr, classes)]

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from services.detector.data import Sample, random_crop, read_yolo, render_tile
-from services.detector.model import CLASSES, STRIDE, CenterNetSmall, ModelConfig, n_parameters
+from services.detector.model import CLASSES, STRIDE, CenterNetSmall, model_from_checkpoint, n_parameters
 
 log = logging.getLogger("valun.detector.train")
 
@@ -104,7 +104,7 @@ def detection_loss(out: dict[str, torch.Tensor], t: dict[str, torch.Tensor]) -> 
     n_reg = reg.sum().clamp(min=1.0)
     size_loss = (F.l1_loss(out["size"].float(), t["size"], reduction="none") * reg).sum() / n_reg
     off_loss = (F.l1_loss(out["offset"].float(), t["off"], reduction="none") * reg).sum() / n_reg
-    total = hm_loss + 0.5 * size_loss + off_loss
+    total = hm_loss + size_loss + off_loss
     return total, {"hm": float(hm_loss.detach()), "size": float(size_loss.detach()), "off": float(off_loss.detach())}
 
 
@@ -180,7 +180,7 @@ def train(camera, cfg: TrainConfig, out_path: str | Path | None = None, model: C
         if done >= 1.0:
             log.warning("time budget %.0f s reached at step %d/%d", cfg.time_budget_s, step, cfg.steps)
             break
-        warm = min(1.0, (step + 1) / 50)
+        warm = min(1.0, (step + 1) / max(1, min(50, cfg.steps // 10)))
         for g in opt.param_groups:
             g["lr"] = cfg.lr * warm * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * done)))
         items = []
@@ -210,19 +210,18 @@ def train(camera, cfg: TrainConfig, out_path: str | Path | None = None, model: C
     return model, losses
 
 
-def save(model: CenterNetSmall, path: str | Path, meta: dict | None = None, threshold: float | None = None) -> None:
+def save(model: CenterNetSmall, path: str | Path, meta: dict | None = None,
+         thresholds: dict[str, float] | None = None) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     ck = {"config": asdict(model.cfg), "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
           "classes": list(CLASSES), "n_parameters": n_parameters(model), "meta": meta or {}}
-    if threshold is not None:
-        ck["threshold"] = float(threshold)
+    if thresholds is not None:
+        ck["thresholds"] = {c: float(t) for c, t in thresholds.items()}
+        ck["threshold"] = float(thresholds["target"])
     torch.save(ck, path)
 
 
 def load_model(path: str | Path) -> tuple[CenterNetSmall, dict]:
     ck = torch.load(path, map_location="cpu", weights_only=False)
-    cfg = ck.get("config", {})
-    model = CenterNetSmall(ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}))
-    model.load_state_dict(ck["state_dict"])
-    return model.eval(), ck
+    return model_from_checkpoint(ck), ck

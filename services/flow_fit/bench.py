@@ -33,12 +33,21 @@ def _jsonable(o):
     if isinstance(o, (list, tuple)):
         return [_jsonable(v) for v in o]
     if isinstance(o, (np.floating, float)):
-        return None if not math.isfinite(float(o)) else round(float(o), 6)
+        return None if not math.isfinite(float(o)) else float(f"{float(o):.6g}")
     if isinstance(o, np.integer):
         return int(o)
     if isinstance(o, np.ndarray):
         return _jsonable(o.tolist())
     return o
+
+
+def _load() -> float | None:
+    """1-minute load average: wall times on a shared machine need it beside them."""
+    try:
+        import os
+        return os.getloadavg()[0]
+    except OSError:
+        return None
 
 
 # --------------------------------------------------------------------------------------
@@ -50,7 +59,7 @@ def solver_main(argv: list[str]) -> int:
     ap.add_argument("--n", type=int, default=128, help="cavity cells per side")
     ap.add_argument("--scenario", default="valun_bay")
     args = ap.parse_args(argv)
-    out: dict = {"bench": "solver", "reference": "Ghia, Ghia & Shin 1982, Tables I-II", "cavity": []}
+    out: dict = {"bench": "solver", "load_average_1min_at_start": _load(), "reference": "Ghia, Ghia & Shin 1982, Tables I-II", "cavity": []}
     for re, cont in ((100, ()), (1000, (400,))):
         r = run_cavity(args.n, re, cont)
         out["cavity"].append({"re": re, "n": r.n, "max_dev_u": r.max_dev_u, "max_dev_v": r.max_dev_v,
@@ -77,6 +86,7 @@ def solver_main(argv: list[str]) -> int:
                           "warm_iterations": warm_sol.iterations,
                           "max_divergence_per_s": float(np.abs(m.ns.divergence(sol.x)).max())}
     out["base_models"] = models
+    out["load_average_1min_at_end"] = _load()
     print(json.dumps(_jsonable(out), indent=2))
     return 0
 
@@ -166,20 +176,24 @@ def main(argv: list[str]) -> int:
             "field_rms_error_vs_truth_mps": float(np.sqrt(np.mean((u - tu)[region] ** 2 + (v - tv)[region] ** 2))),
         }
 
-    out: dict = {"bench": "flowfit", "scenario": scenario.name, "deployment": args.deployment,
+    out: dict = {"bench": "flowfit", "load_average_1min_at_start": _load(), "scenario": scenario.name, "deployment": args.deployment,
                  "t_valid": scenario.unix_to_clock(t), "n_fit": int(fit_sel.sum()), "n_validation": int(val_sel.sum()),
                  "fixes": len(fit_fixes), "fix_generation_s": gen_s}
     # zero-current reference: what "no model" scores
     out["zero_flow"] = score(np.zeros(grid.shape), np.zeros(grid.shape))
     # surrogate-accelerated fit (cold: no previous window)
+    c0 = time.process_time()
     res = fit_flow(scenario, fit_fixes, budget_s=args.budget_s, seed=args.seed)
+    cpu = time.process_time() - c0
     sur = score(res.u_mps, res.v_mps)
-    sur.update(wall_s=res.wall_s, evaluations=res.evaluations, surrogate_evaluations=res.surrogate_evaluations,
+    sur.update(wall_s=res.wall_s, cpu_s=cpu, evaluations=res.evaluations, surrogate_evaluations=res.surrogate_evaluations,
                E_d_model_mps=res.E_d_mps, history=[[round(a, 2), n, e] for a, n, e in res.history])
     out["surrogate"] = sur
     # warm start from the same window (as the service does window after window)
+    c0 = time.process_time()
     res2 = fit_flow(scenario, fit_fixes, previous=res, budget_s=args.budget_s, seed=args.seed + 1)
-    out["surrogate_warm"] = {"wall_s": res2.wall_s, "evaluations": res2.evaluations, "E_d_model_mps": res2.E_d_mps}
+    out["surrogate_warm"] = {"wall_s": res2.wall_s, "cpu_s": time.process_time() - c0,
+                             "evaluations": res2.evaluations, "E_d_model_mps": res2.E_d_mps}
     # base model solve times at the fitted b
     solve = {}
     for m, bm in zip(fm.models, fm.split(res.b)):
@@ -189,8 +203,10 @@ def main(argv: list[str]) -> int:
     out["base_model_solve"] = solve
     if not args.skip_plain:
         budget = 600.0 if args.full else args.plain_budget_s
+        c0 = time.process_time()
         pl = fit_plain_pso(scenario, fit_fixes, budget_s=budget, seed=args.seed)
         ps = score(pl.u_mps, pl.v_mps)
+        ps["cpu_s"] = time.process_time() - c0
         # E_d vs time, thinned
         hist = pl.history
         marks = sorted({0, len(hist) - 1, *[int(k) for k in np.linspace(0, len(hist) - 1, 12)]})
@@ -212,5 +228,8 @@ def main(argv: list[str]) -> int:
     out["surrogate_beats_baselines_on_validation_velocity"] = bool(sur["validation_error_mps"] < best_base)
     best_pos = min(out["idw"]["validation_position_error_10min_m"], out["rbf"]["validation_position_error_10min_m"])
     out["surrogate_beats_baselines_on_validation_position"] = bool(sur["validation_position_error_10min_m"] < best_pos)
+    if "plain_pso" in out:
+        out["surrogate_E_d_not_worse_than_plain_pso"] = bool(res.E_d_mps <= out["plain_pso"]["E_d_model_mps"])
+    out["load_average_1min_at_end"] = _load()
     print(json.dumps(_jsonable(out), indent=2))
     return 0

@@ -37,7 +37,8 @@ from services.flow_fit.ns import NotConverged, Solution
 from services.flow_fit.pso import pso
 
 log = logging.getLogger("valun.flow-fit.fit")
-MAX_SPEED_MPS = 3.0   # faster than any surface current here: a bad fix
+MAX_SPEED_MPS = 3.0
+DELTA0_COLD, DELTA0_WARM = 0.1, 0.1   # faster than any surface current here: a bad fix
 
 
 class FlowFitError(RuntimeError):
@@ -165,6 +166,12 @@ class FlowModel:
                 out.append(m.ns.solve(q, tol=self.tol, u_ref_mps=self.u_ref))
                 continue
             x_pred = st.x + m.sensitivity(st) @ (bm - b0) if b0 is not None else st.x
+            try:   # chord steps with the start's LU: no factorisation unless accepted
+                out.append(m.ns.solve_chord(q, x_pred, m.ns.finalize(st).lu, tol=self.tol, max_iter=8,
+                                                 u_ref_mps=self.u_ref))
+                continue
+            except NotConverged:
+                pass
             try:
                 out.append(m.ns.solve(q, x0=x_pred, tol=self.tol, u_ref_mps=self.u_ref, tau0_s=np.inf, max_iter=8))
                 continue
@@ -347,7 +354,10 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     evaluations, surrogate_evals = 1, 0
     E_c = fit_obj.E(sols)
     history = [(time.perf_counter() - t0, evaluations, E_c)]
-    delta = 0.25
+    # trust region in z = b / bound; from rest the first steps stay short so Newton
+    # from the tangent prediction converges (a long first step falls back to
+    # pseudo-transient solves costing 5-10x more)
+    delta = DELTA0_WARM if previous is not None else DELTA0_COLD
     gains: list[float] = []
     for _ in range(max_rounds):
         if time.perf_counter() > deadline or delta < 1e-3:

@@ -88,6 +88,7 @@ class BaseModel:
         """dx/db [n, n_b] at ``sol``: -(dF/dx)^-1 (dF/dq) (dq/db), by back-substitution
         with the Newton LU factors (no new factorisation)."""
         if getattr(sol, "_dxdb", None) is None:
+            self.ns.finalize(sol)
             rhs = -(sol.dFdq @ self.dq_db)
             sol._dxdb = sol.lu.solve(np.asarray(rhs))
         return sol._dxdb

@@ -117,14 +117,17 @@ class Lin:
 class _Assembler:
     """Accumulates residual = sum of linear terms + sum of products, and its Jacobian."""
 
-    def __init__(self, n_eq: int, n_var: int, zpad: np.ndarray) -> None:
+    def __init__(self, n_eq: int, n_var: int, zpad: np.ndarray, with_jacobian: bool = True) -> None:
         self.n_eq, self.n_var, self.zpad = n_eq, n_var, zpad
+        self.with_jacobian = with_jacobian
         self.F = np.zeros(n_eq)
         self.rows: list[np.ndarray] = []
         self.cols: list[np.ndarray] = []
         self.vals: list[np.ndarray] = []
 
     def _jac(self, eq: np.ndarray, e: Lin, scale: np.ndarray) -> None:
+        if not self.with_jacobian:
+            return
         r = np.broadcast_to(eq[:, None], e.cols.shape)
         c = e.cols
         v = e.coefs * scale[:, None]
@@ -386,17 +389,26 @@ class NavierStokes:
         asm.add(eq, Lin.var(d.vidx[J, I]), 1.0 / h)
         asm.add(eq, Lin.var(d.vidx[J - 1, I]), -1.0 / h)
 
-    def residual_and_jacobian(self, x: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, sp.csc_matrix]:
+    def residual(self, x: np.ndarray, q: np.ndarray) -> np.ndarray:
+        return self.residual_and_jacobian(x, q, with_jacobian=False)[0]
+
+    def residual_and_jacobian(self, x: np.ndarray, q: np.ndarray,
+                              with_jacobian: bool = True) -> tuple[np.ndarray, sp.csc_matrix | None]:
         d = self.dom
         z = np.concatenate([x, q, [0.0]])
-        asm = _Assembler(d.n, self.n_var, z)
+        asm = _Assembler(d.n, self.n_var, z, with_jacobian)
         no = d.n_open
         qo = (d.n, d.n + no, d.n + 2 * no)
         self._momentum_x(d, z, None, qo, asm)
         self._momentum_x(self._domT, z, self._mapT, (qo[0], qo[2], qo[1]), asm)
         self._continuity(asm)
-        Jfull = asm.jacobian()
         F = asm.F
+        if not with_jacobian:
+            if self._closed:
+                F = F.copy()
+                F[d.n_u + d.n_v] = x[d.n_u + d.n_v]
+            return F, None
+        Jfull = asm.jacobian()
         if self._closed:  # pressure defined up to a constant: pin the first cell
             r = d.n_u + d.n_v
             F = F.copy()
@@ -421,6 +433,7 @@ class NavierStokes:
         q = np.zeros(3 * d.n_open) if q is None else np.asarray(q, float)
         x = np.zeros(d.n) if x0 is None else np.array(x0, float)
         nvel = d.n_u + d.n_v
+        f_tol = tol * self.residual_scale(u_ref_mps)
         tau = d.h_m / u_ref_mps if tau0_s is None else float(tau0_s)
         shift = np.zeros(d.n)
         F, Jz = self.residual_and_jacobian(x, q)
@@ -450,9 +463,54 @@ class NavierStokes:
                     tau = np.inf
             rnorm = r_new
             newton_like = not np.isfinite(tau) or tau * u_ref_mps / d.h_m > 1e6 or r_new <= 1e-10 * r_first
-            if np.abs(dx[:nvel]).max(initial=0.0) <= tol * scale + 1e-15 and newton_like:
+            small_step = np.abs(dx[:nvel]).max(initial=0.0) <= tol * scale + 1e-15
+            # converged: a Newton-sized step that is small, or a residual at the noise
+            # floor (near-null directions, e.g. at open corners, can keep steps from
+            # shrinking while the equations are already satisfied)
+            if (small_step and newton_like) or np.abs(F).max(initial=0.0) <= f_tol:
                 return Solution(x, q, it, float(np.abs(F).max(initial=0.0)), lu, Jz[:, d.n:].tocsc())
         raise NotConverged(f"Newton: no convergence in {max_iter} iterations (residual {rnorm:.3g})")
+
+    def residual_scale(self, u_ref_mps: float) -> float:
+        """Size of the momentum terms (m/s^2) at velocity u_ref: viscous + convective."""
+        h = self.dom.h_m
+        return self.nu * u_ref_mps / (h * h) + u_ref_mps * u_ref_mps / h
+
+    def solve_chord(self, q: np.ndarray, x0: np.ndarray, lu, tol: float = 1e-9, max_iter: int = 15,
+                    u_ref_mps: float = 1.0) -> Solution:
+        """Chord (simplified Newton) iterations reusing the LU factors ``lu`` of a nearby
+        solution's Jacobian: each step is one residual and one back-substitution, no
+        factorisation. For the small steps of the fit's trust region from a tangent
+        prediction it converges in a few steps; raises NotConverged when the residual
+        stops falling. The result carries no LU (see ``finalize``)."""
+        d = self.dom
+        nvel = d.n_u + d.n_v
+        x = np.array(x0, float)
+        F = self.residual(x, q)
+        r = np.linalg.norm(F[:nvel])
+        f_tol = tol * self.residual_scale(u_ref_mps)
+        slow = 0
+        for it in range(1, max_iter + 1):
+            dx = lu.solve(-F)
+            x = x + dx
+            F = self.residual(x, q)
+            r_new = np.linalg.norm(F[:nvel])
+            slow = slow + 1 if r_new > 0.7 * r else 0
+            if not np.isfinite(r_new) or r_new > 3.0 * r or slow >= 3:
+                raise NotConverged(f"chord iterations stalled (residual {r_new:.3g})")
+            r = r_new
+            scale = max(np.abs(x[:nvel]).max(initial=0.0), 1e-12)
+            if np.abs(dx[:nvel]).max(initial=0.0) <= tol * scale + 1e-15 or np.abs(F).max(initial=0.0) <= f_tol:
+                return Solution(x, np.asarray(q, float), it, float(np.abs(F).max(initial=0.0)), None, None)
+        raise NotConverged(f"chord: no convergence in {max_iter} iterations")
+
+    def finalize(self, sol: Solution) -> Solution:
+        """Attach the LU factors of dF/dx and dF/dq at the solution (one factorisation)."""
+        if sol.lu is None:
+            _, Jz = self.residual_and_jacobian(sol.x, sol.q)
+            sol.lu = spla.splu(Jz[:, : self.dom.n].tocsc(), permc_spec="COLAMD")
+            sol.dFdq = Jz[:, self.dom.n:].tocsc()
+        return sol
 
     # ---------------------------------------------------------------------------------
     def cell_velocity(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -11,10 +11,11 @@ of the fitted field over [t_end - T_u, t_end] (drifters integrated from their po
 at t_end - T_u) and D follows from it; otherwise S and D are null.
 
 Writes in DIR:
-- flow.nc: CF-1.8, the fused current on scenario.grid: ``eastward_sea_water_velocity``
-  and ``northward_sea_water_velocity`` (m/s) on (time, y, x), projected x/y coordinates
-  (the mission's transverse Mercator, grid mapping ``crs``) and 2D lat/lon auxiliary
-  coordinates, readable by xarray and by OpenDrift's generic CF reader;
+- flow.nc: CF-1.8 (services.flow_fit.cf), the fused current on scenario.grid:
+  ``eastward_sea_water_velocity`` and ``northward_sea_water_velocity`` (m/s) on
+  (time, y, x), projected x/y coordinates (the mission's transverse Mercator, grid
+  mapping ``crs``) and 2D lat/lon auxiliary coordinates, readable by xarray and by
+  OpenDrift's generic CF reader;
 - fit.json: E_d, validation error, S, D, evaluations, wall time, the fitted b, drifters;
 - flow.png: the fused field as a quiver plot on the coastline with the measured and
   fitted vectors at the drifters.
@@ -37,7 +38,7 @@ from shared.messages import DrifterFix
 from shared.scenario import load_scenario
 
 from services.flow_fit.drift import diffusion_from_scenario, drift_error, endpoints
-from services.flow_fit.fit import FitResult, FlowFitError, fit_flow, flow_model
+from services.flow_fit.fit import FitResult, FlowFitError, fit_flow, flow_model, grid_spec
 
 log = logging.getLogger("valun.flowfit")
 
@@ -85,64 +86,14 @@ def read_fixes_csv(path: Path, scenario) -> tuple[list[DrifterFix], list[str]]:
     return fixes, errors
 
 
-def write_netcdf(path: Path, scenario, u: np.ndarray, v: np.ndarray, t_valid_s: float, attrs: dict) -> None:
-    """CF-1.8 NetCDF of the current on scenario.grid (see module docstring)."""
-    import netCDF4
+def write_netcdf(path: Path, scenario, res: FitResult, t_valid_s: float, S_m: float = math.nan,
+                 D_m2s: float = math.nan) -> None:
+    """flow.nc: the fitted field as CF-1.8 (services.flow_fit.cf)."""
+    from services.flow_fit.cf import write_flows_netcdf
 
-    g = scenario.grid
-    lon0, lat0 = scenario.frame.lon0_deg, scenario.frame.lat0_deg
-    X, Y = g.meshgrid()
-    lat, lon = scenario.frame.to_latlon(X, Y)
-    with netCDF4.Dataset(path, "w", format="NETCDF4") as nc:
-        nc.Conventions = "CF-1.8"
-        nc.title = f"Valun fused surrogate surface current, scenario {scenario.name}"
-        nc.institution = "Valun"
-        nc.source = "steady Navier-Stokes surrogate (bounded + open base models) fitted to drifters"
-        nc.history = f"{dt.datetime.now(dt.timezone.utc).isoformat()} valun flowfit"
-        for k, val in attrs.items():
-            setattr(nc, k, val)
-        nc.createDimension("time", 1)
-        nc.createDimension("y", g.ny)
-        nc.createDimension("x", g.nx)
-        tv = nc.createVariable("time", "f8", ("time",))
-        tv.standard_name = "time"
-        tv.units = "seconds since 1970-01-01 00:00:00"
-        tv.calendar = "standard"
-        tv[:] = [t_valid_s]
-        xv = nc.createVariable("x", "f8", ("x",))
-        xv.standard_name = "projection_x_coordinate"
-        xv.units = "m"
-        xv[:] = g.x_centers_m
-        yv = nc.createVariable("y", "f8", ("y",))
-        yv.standard_name = "projection_y_coordinate"
-        yv.units = "m"
-        yv[:] = g.y_centers_m
-        crs = nc.createVariable("crs", "i4")
-        crs.grid_mapping_name = "transverse_mercator"
-        crs.scale_factor_at_central_meridian = 1.0
-        crs.longitude_of_central_meridian = lon0
-        crs.latitude_of_projection_origin = lat0
-        crs.false_easting = 0.0
-        crs.false_northing = 0.0
-        crs.reference_ellipsoid_name = "WGS 84"
-        crs.semi_major_axis = 6378137.0
-        crs.inverse_flattening = 298.257223563
-        crs.proj4 = scenario.frame.proj4
-        la = nc.createVariable("lat", "f8", ("y", "x"))
-        la.standard_name = "latitude"
-        la.units = "degrees_north"
-        la[:] = lat
-        lo = nc.createVariable("lon", "f8", ("y", "x"))
-        lo.standard_name = "longitude"
-        lo.units = "degrees_east"
-        lo[:] = lon
-        for name, std, data in (("u", "eastward_sea_water_velocity", u), ("v", "northward_sea_water_velocity", v)):
-            var = nc.createVariable(name, "f4", ("time", "y", "x"), zlib=True, fill_value=np.float32(np.nan))
-            var.standard_name = std
-            var.units = "m s-1"
-            var.coordinates = "lon lat"
-            var.grid_mapping = "crs"
-            var[0] = np.where(g.sea, data, np.nan).astype(np.float32)
+    msg = res.to_message(t_valid_s, grid_spec(scenario), S_m=S_m, D_m2s=D_m2s)
+    write_flows_netcdf(path, scenario, [msg], {"E_d_mps": float(res.E_d_mps),
+                                               "validation_error_mps": float(res.validation_error_mps)})
 
 
 def write_plot(path: Path, scenario, res: FitResult, title: str = "") -> None:
@@ -231,8 +182,7 @@ def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_
         "rejected": {str(k): v for k, v in res.samples.rejected.items()},
     }
     summary = {k: _nan_to_none(v) for k, v in summary.items()}
-    write_netcdf(out / "flow.nc", scenario, res.u_mps, res.v_mps, t_end,
-                 {"E_d_mps": float(res.E_d_mps), "validation_error_mps": float(res.validation_error_mps)})
+    write_netcdf(out / "flow.nc", scenario, res, t_end, S, D)
     (out / "fit.json").write_text(json.dumps(summary, indent=2))
     write_plot(out / "flow.png", scenario, res,
                f"{scenario.name} {scenario.unix_to_clock(t_end)}: E_d {res.E_d_mps:.3f} m/s, "

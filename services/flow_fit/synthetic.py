@@ -21,7 +21,7 @@ def truth_fixes(scenario, truth, deployment: str, t_start_s: float, t_end_s: flo
     rng = np.random.default_rng(seed)
     gps = float(scenario.truth.get("gps_noise_m", 3.0) if gps_noise_m is None else gps_noise_m)
     dep = next(d for d in scenario.drifter_deployments if d.name == deployment)
-    times = np.arange(t_start_s, t_end_s + 1e-9, interval_s)
+    times = t_start_s + np.arange(0.0, (t_end_s - t_start_s) + 1e-6, interval_s)
     ids, tracks = truth.drifter_tracks(deployment, times)
     specs = {d.id: d for d in dep.drifters}
     fixes: list[DrifterFix] = []

@@ -26,10 +26,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     steps = max(100, args.steps)
 
-    from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, advance_dubins, m_centroid
+    from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, advance_dubins, m_centroid
     from services.gcs.sensing import Sensor, capture_footprint
     from shared.scenario import load_scenario
-    from simulators.mission.run import UavState, default_cache_dir, prepare
+    from simulators.mission.run import default_cache_dir, prepare
 
     sc = load_scenario(args.scenario)
     g = sc.grid

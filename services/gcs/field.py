@@ -192,9 +192,14 @@ class ProbabilityField:
             return 0
         n = max(1, math.ceil(dt_s / self.max_substep_s() - 1e-9))
         sub = dt_s / n
-        j0, j1, i0, i1 = self._window(n)
-        for _ in range(n):
-            self._substep(sub, j0, j1, i0, i1)
+        # long steps re-fit the window every few sub-steps so it stays tight
+        done = 0
+        while done < n:
+            chunk = min(8, n - done)
+            j0, j1, i0, i1 = self._window(chunk)
+            for _ in range(chunk):
+                self._substep(sub, j0, j1, i0, i1)
+            done += chunk
         self.t_s += dt_s
         self.substeps_done += n
         return n

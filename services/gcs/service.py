@@ -30,7 +30,7 @@ from services.gcs.station import Station, StationConfig
 from shared.bus import Bus
 from shared.clock import MissionClock
 from shared.keys import Keys
-from shared.messages import (ActionAck, ClockState, FlowField, ImageCapture, OperatorAction, ServiceStatus,
+from shared.messages import (ClockState, FlowField, ImageCapture, OperatorAction, ServiceStatus,
                              UavTelemetry)
 from shared.scenario import load_scenario
 

@@ -120,6 +120,7 @@ class Journal:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
         self.corrupt = 0
+        self.last_by_key: dict[str, Any] = {}   # the newest record per key in the file
         entries, acked, last_seq = self._read_back()
         self.q = DeliveryQueue(ack_grace_s, late_after_s, next_seq=last_seq + 1)
         self.q.acked_upto = acked
@@ -147,6 +148,7 @@ class Journal:
                     try:
                         entries.append(Entry(int(rec["seq"]), str(rec["key"]), float(rec["t"]), decode(rec["msg"])))
                         last = max(last, int(rec["seq"]))
+                        self.last_by_key[entries[-1].key] = entries[-1].msg
                     except (KeyError, TypeError, ValueError, DecodeError) as exc:
                         self.corrupt += 1
                         log.warning("journal %s: skipping a bad record: %s", self.path, exc)

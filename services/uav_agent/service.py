@@ -3,7 +3,7 @@
 
 - runs the mission state machine (services.uav_agent.statemachine): GUIDED, arm, take
   off, camera on, follow the GCS's UavCommand (keys.uav_command(id)) by velocity+yaw
-  targets streamed at 5 Hz (mission time; capped at ``--max-setpoint-wall-hz``), return
+  targets streamed at 8 Hz (mission time; capped at ``--max-setpoint-wall-hz``), return
   on the GCS's order, the operator's ``send_home`` (keys.operator_action("uav-<id>")) or
   its own safety rules (battery, geofence), hold or continue when the GCS goes silent;
 - publishes UavTelemetry on keys.uav_telemetry(id) and one ImageCapture per
@@ -121,7 +121,8 @@ class UavAgent:
         self.missing: dict[int, list[float]] = {}   # image index -> [last request t, requests]
         self.hold_xy: tuple[float, float] | None = None
         self.last_setpoint: Setpoint | None = None
-        self.telemetry_seq = 0
+        last_tel = self.journal.last_by_key.get(self.keys.uav_telemetry(uav_id))
+        self.telemetry_seq = int(getattr(last_tel, "seq", 0))   # numbering goes on after a restart
         self.setpoint_rate = Rate(8.0, max_setpoint_wall_hz)   # >= 5 Hz with loop jitter
         self.heartbeat_rate = Rate(1.0, 20.0)
         self.telemetry_rate = Rate(2.0, 10.0)
@@ -521,6 +522,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--command-timeout-s", type=float, default=10.0, help="mission seconds without a command = lost")
     ap.add_argument("--vehicle-sysid", type=int, default=None, help="vehicle's MAVLink system id, default --id")
     ap.add_argument("--fence-margin-m", type=float, default=50.0)
+    ap.add_argument("--max-setpoint-wall-hz", type=float, default=150.0,
+                    help="cap on the guided-target stream in wall time (8 Hz mission time below it)")
     ap.add_argument("--ack-grace-s", type=float, default=12.0,
                     help="wall seconds the GCS must stay alive after a record for it to count as delivered")
     return ap
@@ -547,7 +550,8 @@ def main(argv: list[str]) -> int:
     agent = UavAgent(scenario, args.id, url, Path(args.state_dir), clock, bus, signing_key=key,
                      on_gcs_loss=args.on_gcs_loss, vehicle_sysid=args.vehicle_sysid,
                      command_timeout_s=args.command_timeout_s, fence_margin_m=args.fence_margin_m,
-                     ack_grace_s=args.ack_grace_s, baud=args.baud)
+                     ack_grace_s=args.ack_grace_s, max_setpoint_wall_hz=args.max_setpoint_wall_hz,
+                     baud=args.baud)
     bus.subscribe(keys.uav_command(args.id), agent.on_command, expect=UavCommand, maxsize=100)
     bus.subscribe(keys.operator_action(f"uav-{args.id}"), agent.on_operator, expect=OperatorAction, maxsize=100)
     bus.subscribe(keys.clock, lambda _k, st: clock.update(st), expect=ClockState, maxsize=10)

@@ -42,11 +42,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import shapely
 
 from services.gcs.baselines import WaypointFollower, expanding_square, parallel_track
 from services.gcs.field import ProbabilityField, initial_uniform_disc
-from services.gcs.hedac import (GuidanceConfig, HedacController, HedacPotential, UavState, advance_dubins,  # noqa: F401
+from services.gcs.hedac import (GuidanceConfig, HedacController, HedacPotential, UavState, advance_dubins,
                                 limited_turn, m_centroid, needs_return, probability_area, wrap_deg)
 from services.gcs.sensing import Sensor, capture_footprint
 from services.gcs.station import estimate_D
@@ -269,13 +268,17 @@ def prepare(scenario: Scenario, mission_id: int, flow: str = "auto", leeway: boo
         fld = ProbabilityField(g, m0, t_s=dep.time_s, scheme=scheme)
         evolve(fld, windows, mission.start_s)
         if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp.npz")
-            np.savez(tmp, m=fld.m, t_s=fld.t_s, mass_out=fld.mass_out, substeps=fld.substeps_done,
-                     n_windows=len(windows), w_t=np.array([w.t_start_s for w in windows]),
-                     w_u=np.stack([w.u_mps for w in windows]), w_v=np.stack([w.v_mps for w in windows]),
-                     w_D=np.array([w.D_m2s for w in windows]), w_S=np.array([w.S_m for w in windows]), label=label)
-            os.replace(tmp, path)
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+                np.savez(tmp, m=fld.m, t_s=fld.t_s, mass_out=fld.mass_out, substeps=fld.substeps_done,
+                         n_windows=len(windows), w_t=np.array([w.t_start_s for w in windows]),
+                         w_u=np.stack([w.u_mps for w in windows]), w_v=np.stack([w.v_mps for w in windows]),
+                         w_D=np.array([w.D_m2s for w in windows]), w_S=np.array([w.S_m for w in windows]),
+                         label=label)
+                os.replace(tmp, path)
+            except OSError as exc:  # a read-only home: run without the disk cache
+                log.warning("presearch cache not written to %s: %s", path, exc)
     pot = None
     if need_potential:
         pot = HedacPotential(g, float(scenario.hedac.get("alpha", 5000.0)), float(scenario.hedac.get("beta", 0.1)))
@@ -318,7 +321,7 @@ def _draw_targets(scenario: Scenario, deployment: str, mode: str, rng: np.random
 
 
 def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "uniform", sensing_model: str | None = None,
-             capture_success: float = 1.0, timeline_dt_s: float = 30.0, drift_compensation: bool = True,
+             capture_success: float | dict[int, float] = 1.0, timeline_dt_s: float = 30.0, drift_compensation: bool = True,
              duration_s: float | None = None) -> dict:
     """One deterministic mission run; returns its JSON-able record."""
     if strategy not in STRATEGIES:
@@ -441,7 +444,8 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
                 continue
             last_capture[uav.uav_id] = t
             images[uav.uav_id] += 1
-            ok = capture_success >= 1.0 or rng.random() < capture_success
+            p_ok = capture_success.get(uav.uav_id, 1.0) if isinstance(capture_success, dict) else capture_success
+            ok = p_ok >= 1.0 or rng.random() < p_ok
             if not ok:
                 images_failed[uav.uav_id] += 1
                 continue
@@ -494,6 +498,21 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
 # --------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------
+
+def _parse_capture_success(text: str) -> float | dict[int, float]:
+    if ":" not in text:
+        p = float(text)
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"--capture-success {text!r} outside 0..1")
+        return p
+    out = {}
+    for part in text.split(","):
+        uid, _, p = part.partition(":")
+        out[int(uid)] = float(p)
+        if not 0.0 <= out[int(uid)] <= 1.0:
+            raise ValueError(f"--capture-success {part!r} outside 0..1")
+    return out
+
 
 def _parse_seeds(args) -> list[int]:
     if args.seeds:
@@ -558,7 +577,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--flow", choices=("auto", "fit", "truth"), default="auto")
     ap.add_argument("--targets", choices=("uniform", "plus"), default="uniform")
     ap.add_argument("--sensing", choices=("per_image", "per_pass"), default=None)
-    ap.add_argument("--capture-success", type=float, default=1.0, help="probability an image capture succeeds")
+    ap.add_argument("--capture-success", default="1.0",
+                    help="probability an image capture succeeds: P for every UAV, or UAV:P,UAV:P "
+                         "(the paper's mission 1: 2:0.1)")
     ap.add_argument("--no-leeway", action="store_true", help="m drifts with the current only")
     ap.add_argument("--no-drift-compensation", action="store_true", help="baseline patterns fixed on the map")
     ap.add_argument("--scheme", choices=("tvd", "upwind"), default="tvd")
@@ -574,6 +595,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         seeds = _parse_seeds(args)
+        capture_success = _parse_capture_success(args.capture_success)
         sc = load_scenario(args.scenario)
         sc.mission(args.mission)
     except (ValueError, KeyError, FileNotFoundError) as exc:
@@ -584,7 +606,7 @@ def main(argv: list[str] | None = None) -> int:
                    need_potential=args.strategy == "hedac", fit_budget_s=args.fit_budget_s)
     runs = []
     for s in seeds:
-        r = run_seed(prep, args.strategy, s, args.targets, args.sensing, args.capture_success, args.timeline_dt,
+        r = run_seed(prep, args.strategy, s, args.targets, args.sensing, capture_success, args.timeline_dt,
                      not args.no_drift_compensation, args.duration_s)
         if args.no_tracks:
             for u in r["uavs"]:
@@ -606,6 +628,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(text)
     else:
+        tl = out["timeline_mean"]
+        every = max(1, len(tl["t_rel_s"]) // 10)
+        for t_rel, e, f in list(zip(tl["t_rel_s"], tl["eta"], tl["detected_fraction"]))[::every]:
+            print(f"  t+{t_rel:6.0f} s  eta {e:.3f}  detected fraction {f:.3f}")
         print(f"{args.strategy}: mean detected {out['targets_detected']:.2f}/{out['targets_total']} "
               f"eta_final {out['eta_final']:.3f} detected fraction {out['detected_fraction']:.3f} "
               f"flow {out['flow_source']}")

@@ -228,7 +228,7 @@ def _sea(rng: np.random.Generator, cond: SeaConditions, w: int, h: int, gsd: flo
     if k > 1:
         lum = cv2.resize(lum, (ws * k, hs * k), interpolation=cv2.INTER_LINEAR)[:h, :w]
         zone = cv2.resize(zone, (ws * k, hs * k), interpolation=cv2.INTER_LINEAR)[:h, :w]
-    img = cv2.merge([lum * np.float32(c) for c in cond.sea_bgr])
+    img = lum[..., None] * np.asarray(cond.sea_bgr, np.float32).reshape(1, 1, 3)
     return img, np.ascontiguousarray(zone)
 
 
@@ -465,9 +465,10 @@ def _finish(rng: np.random.Generator, img: np.ndarray, cond: SeaConditions, scal
     col = rng.standard_normal((-(-h // k), -(-w // k), 3), dtype=np.float32) * np.float32(cond.noise_dn * 0.4)
     if k > 1:
         col = cv2.resize(col, (col.shape[1] * k, col.shape[0] * k), interpolation=cv2.INTER_NEAREST)[:h, :w]
-    out = cv2.multiply(img, cv2.merge([gain, gain, gain]))
-    out = cv2.add(out, cv2.merge([lum_noise, lum_noise, lum_noise]))
-    out = cv2.add(out, np.ascontiguousarray(col))
+    out = img if img.flags.writeable else img.copy()
+    out *= gain[..., None]
+    out += lum_noise[..., None]
+    out += col
     img8 = np.clip(out, 0, 255, out=out).astype(np.uint8)
     ok, buf = cv2.imencode(".jpg", img8, [cv2.IMWRITE_JPEG_QUALITY, cond.jpeg_quality])
     return cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else img8

@@ -1,0 +1,245 @@
+"""The whole mission over the distributed system (``valun demo``, ``make demo``).
+
+Every service runs as its own process under the supervisor of ``valun up``, talking over
+the Zenoh router: sea simulator, drifter gateway, flow-fit, GCS, the UAV simulators with
+their agents, the detector and the web map. The mission clock starts when the drifters
+go into the water and runs fast (``drift_scale``) through the drift period; a minute
+before the search it slows to ``search_scale`` so the UAVs, the cameras and the detector
+keep up. Every message is recorded (services.mission.record) and the run's outputs are
+written by services.mission.report into ``runs/<id>/``.
+"""
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+import math
+import shutil
+import socket
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from services.mission import report
+from services.mission.record import BusRecorder
+from services.supervisor import Network, ProcessSupervisor, mission_start, service_plan
+from shared.clock import MissionClock
+from shared.keys import Keys
+from shared.scenario import REPO_ROOT, Scenario, load_scenario, resolve_scenario_path
+
+log = logging.getLogger("valun.mission")
+
+
+@dataclass
+class MissionOptions:
+    scenario: str = "valun_bay"
+    mission_id: int = 1
+    n_uavs: int | None = None            # None: the mission's UAVs
+    strategy: str = "hedac"              # hedac | lawnmower | expanding_square
+    drift_scale: float = 60.0            # mission s per wall s before the search
+    search_scale: float = 6.0            # ... during the search
+    search_minutes: float | None = None  # shorten the search (tests, benchmarks)
+    capture_fail: dict[int, float] = field(default_factory=dict)  # uav id -> failure rate
+    detector: bool = True
+    web: bool = True
+    run_dir: Path | None = None
+    drain_wall_s: float = 60.0           # wait for the detector's queue after the search
+    progress_s: float = 10.0             # print progress every ... wall seconds
+    extra_args: dict[str, list[str]] = field(default_factory=dict)  # service name -> extra argv
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def derived_scenario(opts: MissionOptions, run_dir: Path) -> Path:
+    """Write the scenario the run uses into the run folder: the mission's UAV list cut
+    to ``n_uavs`` and the search shortened to ``search_minutes`` (the services read it
+    like any scenario), so a run is reproducible from its own folder."""
+    src = resolve_scenario_path(opts.scenario)
+    text = src.read_text()
+    raw = tomllib.loads(text)
+    changed = False
+    for m in raw.get("missions", []):
+        if int(m["id"]) != opts.mission_id:
+            continue
+        if opts.n_uavs is not None:
+            ids = [u["id"] for u in raw["uavs"]][: opts.n_uavs]
+            m["uavs"] = ids
+            changed = True
+        if opts.search_minutes is not None:
+            h, mi = (int(x) for x in m["start"].split(":")[:2])
+            end = dt.datetime(2000, 1, 1, h, mi) + dt.timedelta(minutes=opts.search_minutes)
+            m["end"] = end.strftime("%H:%M:%S")
+            changed = True
+    dst = run_dir / "scenario.toml"
+    if not changed:
+        shutil.copy(src, dst)
+    else:
+        dst.write_text(_to_toml(raw))
+    # the coastline travels with it
+    coast = Path(raw["domain"]["coastline"])
+    (run_dir / coast.parent).mkdir(parents=True, exist_ok=True)
+    shutil.copy(src.parent / coast, run_dir / coast)
+    return dst
+
+
+def _to_toml(d: dict) -> str:
+    """A small TOML writer for the scenario's shapes (tables, arrays of tables, inline
+    tables of scalars, arrays of scalars/inline tables)."""
+    def val(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + " }"
+        raise TypeError(type(v))
+
+    out: list[str] = []
+    for name, table in d.items():
+        if isinstance(table, list) and table and all(isinstance(t, dict) for t in table):
+            for t in table:
+                out.append(f"[[{name}]]")
+                out += [f"{k} = {val(x)}" for k, x in t.items()]
+                out.append("")
+        elif isinstance(table, dict):
+            out.append(f"[{name}]")
+            out += [f"{k} = {val(x)}" for k, x in table.items()]
+            out.append("")
+        else:
+            out.insert(0, f"{name} = {val(table)}")
+    return "\n".join(out)
+
+
+def build_plan(scenario: Scenario, scenario_arg: str, opts: MissionOptions, state_dir: Path, net: Network):
+    plan = service_plan(scenario, scenario_arg, opts.mission_id, state_dir, net)
+    keep = []
+    for spec in plan:
+        if spec.name == "detector" and not opts.detector:
+            continue
+        if spec.name == "web" and not opts.web:
+            continue
+        argv = list(spec.argv)
+        if spec.name == "gcs" and "--strategy" in argv:
+            argv[argv.index("--strategy") + 1] = opts.strategy
+        if spec.command == "sim-uav":
+            uid = int(spec.alive_instance)
+            if uid in opts.capture_fail:
+                argv += ["--capture-fail-rate", str(opts.capture_fail[uid])]
+        argv += opts.extra_args.get(spec.name, [])
+        keep.append(type(spec)(**{**spec.__dict__, "argv": tuple(argv)}))
+    return keep
+
+
+def _progress_line(scenario: Scenario, clock: MissionClock, rec) -> str:
+    r = rec.record
+    ok = [f for f in r.flows if f.status == "ok"]
+    fit = (f"fits {len(ok)} (E_d {ok[-1].E_d_mps:.3f} m/s, D {ok[-1].D_m2s:.2f} m2/s)" if ok else "fits 0")
+    eta = f"eta {r.last_snapshot.eta:.3f}" if r.last_snapshot is not None else "eta -"
+    caps = list(r.captures.values())
+    dets = sum(1 for d in r.detections if d.cls == "target")
+    return (f"  {scenario.unix_to_clock(clock.now())}  x{clock.scale:g}  fixes {len(r.fixes)}  {fit}  {eta}  "
+            f"captures {sum(c.success for c in caps)}/{len(caps)}  target detections {dets}")
+
+
+def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> dict[str, Any]:
+    """Run one mission end to end; returns the metrics (also in ``run_dir/metrics.json``)."""
+    wall0 = time.time()
+    stop = stop or threading.Event()
+    run_dir = Path(opts.run_dir or REPO_ROOT / "runs" / dt.datetime.now().strftime("%Y%m%d-%H%M%S")).resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    scen_path = derived_scenario(opts, run_dir)
+    scenario = load_scenario(scen_path)
+    mission = scenario.mission(opts.mission_id)
+    keys = Keys(scenario.name)
+    t0 = mission_start(scenario, opts.mission_id, "deployment")
+    slow_at = mission.start_s - 60.0
+    lead_s = 8.0
+    clock = MissionClock(t0, opts.drift_scale, t0_wall_s=time.time() + lead_s)
+    net = Network.local(_free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM), "127.0.0.1",
+                        web_port=_free_port(socket.SOCK_STREAM))
+    plan = build_plan(scenario, str(scen_path), opts, run_dir / "state", net)
+    sup = ProcessSupervisor(plan, keys, clock, net.router_connect, run_dir / "state", status_interval_s=15.0)
+    print(f"valun demo: {scenario.name} mission {mission.id} ({scenario.unix_to_clock(mission.start_s)}-"
+          f"{scenario.unix_to_clock(mission.end_s)}), {len(mission.uavs)} UAV(s), strategy {opts.strategy}; "
+          f"drift from {scenario.unix_to_clock(t0)} at x{opts.drift_scale:g}, search at x{opts.search_scale:g}; "
+          f"-> {run_dir}", flush=True)
+    from shared.bus import Bus
+
+    bus = rec = None
+    wall_search = [None, None]
+    try:
+        sup.start()
+        bus = Bus(mode="client", connect=[net.router_connect])
+        rec = BusRecorder(bus, keys)
+        rec.record.search_start_s = mission.start_s
+        web = next((s for s in plan if s.name == "web"), None)
+        if web is not None:
+            print(f"valun demo: live map at http://127.0.0.1:{net.web_port}/", flush=True)
+        last = time.monotonic()
+        slowed = False
+        while not stop.is_set() and clock.now() < mission.end_s:
+            sup.poll()
+            if not slowed and clock.now() >= slow_at:
+                st = clock.set_scale(opts.search_scale)
+                sup.status_bus.publish_state(keys.clock, st)
+                slowed = True
+                wall_search[0] = time.time()
+                print(f"valun demo: search phase, clock x{opts.search_scale:g}", flush=True)
+            if time.monotonic() - last >= opts.progress_s:
+                print(_progress_line(scenario, clock, rec), flush=True)
+                last = time.monotonic()
+            stop.wait(0.1)
+        wall_search[1] = time.time()
+        # the detector works through the captures still queued
+        if opts.detector and not stop.is_set():
+            t_end = time.monotonic() + opts.drain_wall_s
+            n_last, quiet_since = -1, time.monotonic()
+            while time.monotonic() < t_end and not stop.is_set():
+                sup.poll()
+                n = len(rec.record.detections)
+                pending = _detector_backlog(rec)
+                if n != n_last:
+                    n_last, quiet_since = n, time.monotonic()
+                if pending == 0 or time.monotonic() - quiet_since > 15.0:
+                    break
+                stop.wait(0.5)
+        print(_progress_line(scenario, clock, rec), flush=True)
+        restarts = {c.spec.name: c.restarts for c in sup.children}
+    finally:
+        if rec is not None:
+            rec.close()
+        if bus is not None:
+            bus.close()
+        sup.stop()
+    record = rec.record
+    wall = time.time() - wall0
+    extra = {"strategy": opts.strategy, "wall_s": round(wall, 1), "restarts": restarts,
+             "time_scale": {"drift": opts.drift_scale, "search": opts.search_scale},
+             "search_wall_s": None if wall_search[0] is None else round(wall_search[1] - wall_search[0], 1),
+             "interrupted": stop.is_set(), "run_dir": str(run_dir)}
+    gcs = record.statuses.get("gcs")
+    if gcs is not None:
+        extra["gcs_status"] = {k: v for k, v in gcs.detail.items() if k != "uavs"}
+    metrics = report.write_outputs(run_dir, scenario, mission, record, extra)
+    return metrics
+
+
+def _detector_backlog(rec) -> int:
+    st = rec.record.statuses.get("detector")
+    if st is None:
+        return 0
+    try:
+        return int(st.detail.get("queue", st.counters.get("queue", 0)))
+    except (TypeError, ValueError):
+        return 0
