@@ -73,22 +73,22 @@ def test_fit_recovers_a_field_the_model_produced(scenario):
     pts = sea_points(scenario, 46, seed=2)
     roles = ["fit"] * 40 + ["validation"] * 6
     fixes = fixes_from_field(scenario, fm, sols_true, pts, roles=roles)
-    res = fit_flow(scenario, fixes, budget_s=45)
+    res = fit_flow(scenario, fixes, budget_s=40, rel_tol=0.05)
     speed = np.sqrt(np.mean(u_true[scenario.grid.sea] ** 2 + v_true[scenario.grid.sea] ** 2))
     assert res.n_fit == 40 and res.n_validation == 6
     print("E_d", res.E_d_mps, "validation", res.validation_error_mps, "speed", speed, "evaluations", res.evaluations)
+    # measured: E_d ~0.2 %, validation and field ~2-3 % of the speed; the margins allow
+    # for a different path of the stochastic search (the budget, not the tolerance, may
+    # end it on a loaded machine)
     assert res.E_d_mps < 0.05 * speed, (res.E_d_mps, speed)
-    # 32 control values seen through 80 velocity components leave directions the
-    # drifters barely see: validation points between them are matched far less tightly
-    # than the fitting points, but much better than no model (error = speed)
-    assert res.validation_error_mps < 0.4 * speed
+    assert res.validation_error_mps < 0.15 * speed
     # the recovered boundary values reproduce the field (b itself is defined up to the
     # pressure level of each model: compare what b determines, the flow)
     X, Y = scenario.grid.meshgrid()
     sea = scenario.grid.sea & (np.abs(X) < 2500) & (Y > -3000) & (Y < 3500)   # where the drifters are
     err = np.sqrt(np.mean((res.u_mps - u_true)[sea] ** 2 + (res.v_mps - v_true)[sea] ** 2))
     print("field error near the drifters", err)
-    assert err < 0.4 * speed, (err, speed)
+    assert err < 0.15 * speed, (err, speed)
     # the boundary values themselves: the open model's (all round the drifters) are
     # recovered -- total pressure up to its constant level, and the tangential velocity
     # where the flow enters (at outlets w_t has no effect: zero-gradient there); the
@@ -101,10 +101,11 @@ def test_fit_recovers_a_field_the_model_produced(scenario):
     assert inlet.sum() > 20
     assert np.corrcoef(p_f, p_t)[0, 1] > 0.9
     assert np.corrcoef(wt_f[inlet], wt_t[inlet])[0, 1] > 0.6
-    # the reported field is a true Navier-Stokes solution of the returned b
-    sols_check = fm.solve(res.b, (None, None))
-    u_c, v_c = fm.grid_field(sols_check)
-    assert np.abs(u_c - res.u_mps).max() < 1e-4 and np.abs(v_c - res.v_mps).max() < 1e-4
+    # the reported field is a true Navier-Stokes solution of the returned b: the
+    # discrete equations hold for it (residual at round-off against their magnitude)
+    for m, bm, x in zip(fm.models, fm.split(res.b), (res.x_bounded, res.x_open)):
+        F = m.ns.residual(x, m.q_of(bm))
+        assert np.abs(F).max() < 1e-5 * m.ns.residual_scale(fm.u_ref)
     msg = res.to_message(2000.0, grid_spec(scenario), S_m=12.0, D_m2s=0.06, window=3)
     back = decode(encode(msg), FlowField)
     assert back.u_mps.dtype == np.float32 and back.u_mps.shape == scenario.grid.shape

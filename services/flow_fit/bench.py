@@ -138,9 +138,20 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--full", action="store_true", help="give the plain PSO the paper's 600 s")
     ap.add_argument("--skip-plain", action="store_true")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--open-centre", choices=("box", "search"), default="box",
+                    help="centre of the open model: box centre (default) or the deployment's search area")
+    ap.add_argument("--open-radius-m", type=float, default=None)
+    ap.add_argument("--regularization-mps", type=float, default=None, help="flow.fit_regularization_mps")
     args = ap.parse_args(argv)
     scenario = load_scenario(args.scenario)
     fl = scenario.flow
+    if args.open_centre == "search":
+        dep = next((d for d in scenario.deployments if d.name == args.deployment), scenario.deployments[0])
+        fl["open_centre_m"] = list(scenario.frame.to_enu(dep.center.lat, dep.center.lon))
+    if args.open_radius_m is not None:
+        fl["open_radius_m"] = args.open_radius_m
+    if args.regularization_mps is not None:
+        fl["fit_regularization_mps"] = args.regularization_mps
     T_u = float(fl.get("T_u_s", 600.0))
     window_s = float(fl.get("averaging_window_s", 120.0))
     t = scenario.clock_to_unix(args.t) if args.t else scenario.missions[0].start_s
@@ -176,7 +187,9 @@ def main(argv: list[str]) -> int:
             "field_rms_error_vs_truth_mps": float(np.sqrt(np.mean((u - tu)[region] ** 2 + (v - tv)[region] ** 2))),
         }
 
-    out: dict = {"bench": "flowfit", "load_average_1min_at_start": _load(), "scenario": scenario.name, "deployment": args.deployment,
+    out: dict = {"bench": "flowfit", "load_average_1min_at_start": _load(), "scenario": scenario.name,
+                 "open_centre": args.open_centre, "open_radius_m": fl.get("open_radius_m"),
+                 "regularization_mps": fl.get("fit_regularization_mps", 0.0), "deployment": args.deployment,
                  "t_valid": scenario.unix_to_clock(t), "n_fit": int(fit_sel.sum()), "n_validation": int(val_sel.sum()),
                  "fixes": len(fit_fixes), "fix_generation_s": gen_s}
     # zero-current reference: what "no model" scores

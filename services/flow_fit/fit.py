@@ -21,11 +21,11 @@ The reported field is always the true Navier-Stokes solution at the returned b.
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -203,15 +203,19 @@ class FlowModel:
         return np.where(grid.sea, u, 0.0), np.where(grid.sea, v, 0.0)
 
 
-@lru_cache(maxsize=4)
-def _flow_model_cached(path: str) -> FlowModel:
-    from shared.scenario import load_scenario
-    return FlowModel(load_scenario(path))
+_MODELS: dict[tuple[str, str], FlowModel] = {}
 
 
 def flow_model(scenario) -> FlowModel:
-    """The scenario's FlowModel (built once per scenario file: a few hundred ms)."""
-    return _flow_model_cached(str(scenario.path))
+    """The scenario's FlowModel, built once per scenario file and [flow] settings (a few
+    hundred ms)."""
+    key = (str(scenario.path), json.dumps(scenario.flow, sort_keys=True, default=str))
+    fm = _MODELS.get(key)
+    if fm is None:
+        if len(_MODELS) >= 4:
+            _MODELS.pop(next(iter(_MODELS)))
+        fm = _MODELS[key] = FlowModel(scenario)
+    return fm
 
 
 @dataclass
@@ -329,7 +333,8 @@ def _finish(model: FlowModel, s: DrifterSamples, fit_obj: _Objective, val_obj: _
 
 
 def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = None, budget_s: float | None = None,
-             min_fit: int | None = None, seed: int = 0, max_rounds: int = 40, rel_tol: float = 0.01) -> FitResult:
+             min_fit: int | None = None, seed: int = 0, max_rounds: int = 40, rel_tol: float = 0.01,
+             regularization_mps: float | None = None) -> FitResult:
     """Fit the fused surrogate to the drifter fixes of one window (see module docstring).
 
     ``fixes``: the window's DrifterFix messages (averaged per drifter over
@@ -340,6 +345,12 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     rejected (the region shrinks); the result is always the best true solution found.
     Stops at the budget, or when three accepted steps together gained less than
     ``rel_tol`` of E_d (the remaining valley is flat: further gains overfit the noise).
+
+    ``regularization_mps`` (default flow.fit_regularization_mps, 0 = the paper's plain
+    E_d) adds lambda^2 mean(z^2), z = b / bound, to E_d^2: with 32 control values and
+    18 velocity components from 9 drifters the plain fit is under-determined, and a
+    small lambda keeps unobserved boundary forcing weak. The reported E_d is always the
+    plain one.
     """
     t0 = time.perf_counter()
     budget_s = float(scenario.flow.get("fit_budget_s", 30.0) if budget_s is None else budget_s)
@@ -350,10 +361,16 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     val_obj = _Objective(model, val_s) if len(val_s) else None
     rng = np.random.default_rng(seed)
     scale = model.hi.copy()                  # work in z = b / bound, z in [-1, 1]
+    lam = float(scenario.flow.get("fit_regularization_mps", 0.0) if regularization_mps is None else regularization_mps)
+    n_d, n_b = len(fit_s), model.n_b
+
+    def objective(sols_, z_) -> float:
+        return math.sqrt(fit_obj.E(sols_) ** 2 + lam * lam * float(np.mean(z_ * z_)))
+
     b_c, sols = _start(previous, model)
     evaluations, surrogate_evals = 1, 0
-    E_c = fit_obj.E(sols)
-    history = [(time.perf_counter() - t0, evaluations, E_c)]
+    E_c = objective(sols, b_c / scale)
+    history = [(time.perf_counter() - t0, evaluations, fit_obj.E(sols))]
     # trust region in z = b / bound; from rest the first steps stay short so Newton
     # from the tangent prediction converges (a long first step falls back to
     # pseudo-transient solves costing 5-10x more)
@@ -368,9 +385,13 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
         lo = np.maximum(-1.0, z_c - delta)
         hi = np.minimum(1.0, z_c + delta)
         r_c = w_c - G @ z_c - fit_obj.w_meas          # linear model: w = r_c + G z + w_meas
-        lsq = lsq_linear(G, -r_c, bounds=(lo, hi), method="bvls")
-        res = pso(lambda Z: np.sqrt(2 * np.mean((Z @ G.T + r_c) ** 2, axis=1)), lo, hi, n_particles=40,
-                  max_iter=150, seeds=[z_c, lsq.x], rng=rng, deadline=deadline, stall_iter=20)
+        # objective^2 = |G z + r_c|^2 / n_d + lam^2 |z|^2 / n_b: a bounded least-squares
+        A = np.vstack([G / math.sqrt(n_d), lam / math.sqrt(n_b) * np.eye(n_b)])
+        rhs = np.concatenate([-r_c / math.sqrt(n_d), np.zeros(n_b)])
+        lsq = lsq_linear(A, rhs, bounds=(lo, hi), method="bvls")
+        res = pso(lambda Z: np.sqrt(np.sum((Z @ G.T + r_c) ** 2, axis=1) / n_d + lam * lam * np.mean(Z * Z, axis=1)),
+                  lo, hi, n_particles=40, max_iter=150, seeds=[z_c, lsq.x], rng=rng, deadline=deadline,
+                  stall_iter=20)
         surrogate_evals += res.evaluations
         E_pred = res.f
         if E_c - E_pred < rel_tol * 0.2 * max(E_c, 1e-6):
@@ -378,7 +399,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
         z_new = res.x
         try:
             sols_new = model.solve(z_new * scale, sols, b_c)
-            E_new = fit_obj.E(sols_new)
+            E_new = objective(sols_new, z_new)
         except NotConverged:
             sols_new, E_new = None, math.inf
         evaluations += 1
@@ -388,7 +409,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
             gains.append(E_c - E_new)
             b_c, sols, E_c = z_new * scale, sols_new, E_new
             if len(gains) >= 3 and sum(gains[-3:]) < rel_tol * E_c:
-                history.append((time.perf_counter() - t0, evaluations, E_c))
+                history.append((time.perf_counter() - t0, evaluations, fit_obj.E(sols)))
                 break   # three accepted steps gained less than rel_tol together: converged
             if rho > 0.5 and step > 0.9 * delta:
                 delta = min(2.0 * delta, 2.0)
@@ -396,9 +417,9 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
                 delta = 0.5 * step
         else:
             delta = 0.4 * max(step, 1e-3)
-        history.append((time.perf_counter() - t0, evaluations, E_c))
-        log.debug("trust region: E %.5f predicted %.5f true %.5f rho %.2f step %.3f delta %.3f",
-                  history[-2][2] if len(history) > 1 else E_c, E_pred, E_new, rho, step, delta)
+        history.append((time.perf_counter() - t0, evaluations, fit_obj.E(sols)))
+        log.debug("trust region: objective %.5f predicted %.5f true %.5f rho %.2f step %.3f delta %.3f",
+                  E_c, E_pred, E_new, rho, step, delta)
     return _finish(model, s, fit_obj, val_obj, b_c, sols, evaluations, surrogate_evals, t0, history)
 
 

@@ -386,18 +386,50 @@ def run_demo(scenario_arg: str = "valun_bay", mission_id: int = 1, duration_s: f
 
 
 def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="valun demo", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="valun demo", description="Run the Valun Bay search mission end to end "
+                                 "(every service a process over the Zenoh router); --drifters-only runs only "
+                                 "the drifter pipeline for --duration-s.")
     ap.add_argument("--scenario", default="valun_bay")
-    ap.add_argument("--mission-id", type=int, default=1)
-    ap.add_argument("--duration-s", type=float, default=3600.0, help="simulated seconds (default one hour)")
-    ap.add_argument("--time-scale", type=float, default=60.0, help="mission seconds per wall second")
-    ap.add_argument("--start", default="deployment", help="deployment | mission | HH:MM[:SS] (default deployment)")
+    ap.add_argument("--mission-id", type=int, default=1, help="1: 11:20-11:45, 2: 12:00-12:10, 3: 14:45-15:05")
+    ap.add_argument("--uavs", type=int, default=None, help="number of UAVs (default: the mission's)")
+    ap.add_argument("--strategy", default="hedac", choices=["hedac", "lawnmower", "expanding_square"])
+    ap.add_argument("--drift-scale", type=float, default=60.0, help="clock speed before the search")
+    ap.add_argument("--search-scale", type=float, default=6.0, help="clock speed during the search")
+    ap.add_argument("--search-minutes", type=float, default=None, help="shorten the search")
+    ap.add_argument("--camera-fail", action="append", default=[], metavar="UAV:RATE",
+                    help="camera failure rate of a UAV (the paper's first mission: 2:0.9)")
+    ap.add_argument("--no-detector", action="store_true")
+    ap.add_argument("--no-web", action="store_true")
     ap.add_argument("--run-dir", default=None, help="output folder (default runs/<timestamp>)")
-    ap.add_argument("--lead-s", type=float, default=6.0, help="wall seconds for the services to start")
+    ap.add_argument("--drifters-only", action="store_true", help="only the drifter pipeline (router, sea-sim, gateway)")
+    ap.add_argument("--duration-s", type=float, default=3600.0, help="--drifters-only: simulated seconds")
+    ap.add_argument("--time-scale", type=float, default=60.0, help="--drifters-only: mission s per wall s")
+    ap.add_argument("--start", default="deployment", help="--drifters-only: deployment | mission | HH:MM[:SS]")
+    ap.add_argument("--lead-s", type=float, default=6.0, help="--drifters-only: wall seconds for start-up")
     args = ap.parse_args(argv)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if not args.drifters_only:
+        from services.mission.mission import MissionOptions, run_mission
+
+        fails = {}
+        for item in args.camera_fail:
+            uid, rate = item.split(":")
+            fails[int(uid)] = float(rate)
+        opts = MissionOptions(args.scenario, args.mission_id, args.uavs, args.strategy, args.drift_scale,
+                              args.search_scale, args.search_minutes, fails, not args.no_detector, not args.no_web,
+                              Path(args.run_dir) if args.run_dir else None)
+        try:
+            m = run_mission(opts, stop)
+        except (RuntimeError, TimeoutError, ValueError, KeyError) as exc:
+            print(f"valun demo: {exc}")
+            return 1
+        print(f"valun demo: {m['targets_detected']}/{m['targets_total']} targets detected, eta {m['eta_final']}, "
+              f"search {m['search_s']} s, transit {m['transit_s']} s, {m['wall_s']:.0f} s wall")
+        print(f"valun demo: wrote {m['run_dir']} (report.html, metrics.json, detections.geojson, tracks.geojson, "
+              f"tracks.kml, flows.nc)")
+        return 0 if not m["interrupted"] else 1
     try:
         s = run_demo(args.scenario, args.mission_id, args.duration_s, args.time_scale, args.start,
                      Path(args.run_dir) if args.run_dir else None, args.lead_s, stop=stop)
