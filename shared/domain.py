@@ -19,7 +19,7 @@ import numpy as np
 import shapely
 from scipy import ndimage
 from shapely.geometry import Polygon, box, shape
-from shapely.ops import transform, unary_union
+from shapely.ops import unary_union
 
 from shared.geo import LocalFrame
 
@@ -123,7 +123,7 @@ class SeaDomain:
         lon_min, lat_min, lon_max, lat_max = bbox_lonlat
         clip = box(lon_min - 0.02, lat_min - 0.02, lon_max + 0.02, lat_max + 0.02)
         land = land.intersection(clip)
-        land_m = transform(lambda lon, lat, z=None: frame.to_enu(lat, lon), land)
+        land_m = shapely.transform(land, lambda c: np.column_stack(frame.to_enu(c[:, 1], c[:, 0])))
         xs, ys = frame.to_enu(np.array([lat_min, lat_min, lat_max, lat_max]),
                               np.array([lon_min, lon_max, lon_min, lon_max]))
         box_m = box(float(xs.min()), float(ys.min()), float(xs.max()), float(ys.max()))

@@ -196,7 +196,8 @@ def test_position_fallback_hold_and_continue():
 # -------------------------------------------------------------------- state machine ----
 def obs(t, **kw) -> Observation:
     base = dict(t_s=t, vehicle_seen=True, gps_ok=True, armed=False, mode="STABILIZE", alt_m=0.0,
-                battery_remaining_s=1500.0, dist_home_m=0.0, camera_on=False, gcs_alive=True, command=None)
+                battery_remaining_s=1500.0, dist_home_m=0.0, camera_on=False, gcs_alive=True,
+                command=UavCommand(1, t, 1, "search", 0.0, 8.0, 75.0), command_age_s=0.0)
     base.update(kw)
     return Observation(**base)
 
@@ -204,6 +205,10 @@ def obs(t, **kw) -> Observation:
 def test_state_machine_mission_sequence_and_safety():
     sm = MissionStateMachine(AgentConfig(retry_s=3.0))
     assert sm.update(obs(0, vehicle_seen=False)) == [] and sm.state == State.WAIT_VEHICLE
+    # no launch before the GCS orders the search
+    waiting = MissionStateMachine(AgentConfig(retry_s=3.0))
+    assert waiting.update(obs(0, command=None)) == [] and waiting.state == State.PREFLIGHT
+    assert waiting.update(obs(1, command=UavCommand(1, 1, 1, "hold"))) == [] and waiting.state == State.PREFLIGHT
     assert [a.mode for a in sm.update(obs(1))] == ["GUIDED"] and sm.state == State.PREFLIGHT
     assert sm.update(obs(2)) == []                                   # retry only after 3 s
     assert [a.mode for a in sm.update(obs(4.5))] == ["GUIDED"]

@@ -20,7 +20,7 @@ from shared.camera import footprint_enu, nadir_quaternion  # noqa: E402
 from shared.keys import Keys  # noqa: E402
 from shared.messages import ActionAck, OperatorAction, SeaTruth, ServiceStatus  # noqa: E402
 from shared.scenario import load_scenario  # noqa: E402
-from uav_support import CommandStream, Gcs, angle_diff, mission_now, start_pair  # noqa: E402
+from uav_support import CommandStream, Gcs, angle_diff, launch, mission_now, start_pair  # noqa: E402
 
 pytestmark = pytest.mark.integration
 
@@ -39,7 +39,7 @@ def test_guided_flight_camera_outage_and_tlog(services, router, tmp_path):
     sim, agent, clock = start_pair(services, tmp_path, SCALE, sim_args=["--capture-fail-rate", "0.3", "--seed", "5"])
     try:
         # take-off to 75 m, camera on, waiting for commands
-        t = gcs.wait(lambda t: t.state in ("MISSION", "GCS_LOST") and t.alt_m > 73, 30, "take-off to 75 m")
+        t = launch(gcs, clock)
         assert t.armed and t.mode == "GUIDED" and abs(t.alt_m - 75.0) < 2.0
         # the sea simulator's truth: a target and a drifter under the hovering UAV
         x0, y0 = frame.to_enu(t.lat, t.lon)
@@ -201,7 +201,7 @@ def test_router_outage_nothing_lost(tmp_path):
     try:
         gcs = Gcs(endpoint)
         sim, agent, clock = start_pair(services, tmp_path, SCALE)
-        gcs.wait(lambda t: t.state in ("MISSION", "GCS_LOST") and t.alt_m > 73, 30, "take-off")
+        launch(gcs, clock)
         stream = CommandStream(gcs, clock)
         time.sleep(1.0)
         router.kill()

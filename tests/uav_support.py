@@ -127,3 +127,13 @@ def dist_m(lat1, lon1, lat2, lon2) -> float:
     return float(haversine_m(lat1, lon1, lat2, lon2))
 
 
+
+
+def launch(gcs: Gcs, env: str, timeout_s: float = 30.0) -> UavTelemetry:
+    """Order the search (the agent launches on the GCS's order only) and wait for the
+    take-off to 75 m; the launch command stream stops once the UAV is up."""
+    stream = CommandStream(gcs, env)
+    try:
+        return gcs.wait(lambda t: t.state in ("MISSION", "GCS_LOST") and t.alt_m > 73, timeout_s, "take-off to 75 m")
+    finally:
+        stream.stop()

@@ -273,6 +273,10 @@ class Station:
     def control_step(self, t_s: float) -> list[UavCommand]:
         """Advance m, solve the potential, and command every active UAV."""
         self.advance(t_s)
+        if t_s < self.mission.start_s:
+            # the drift period: m evolves, the UAVs wait on the ground for the search
+            self.counters["steps_before_search"] += 1
+            return []
         active = self.active_uavs(t_s)
         if t_s >= self.mission.end_s:
             for uav in active:

@@ -129,6 +129,10 @@ class MissionStateMachine:
                 return self.update(o)
             self._go(t, S.PREFLIGHT)
         if self.state == S.PREFLIGHT:
+            # a UAV launches on the GCS's order only: before the search starts (the GCS
+            # sends no command) it stays on the ground with its battery full
+            if self.gcs_lost(o) or o.command.action not in ("search", "resume"):
+                return []
             if o.mode == "GUIDED":
                 self._go(t, S.ARMING)
             else:
