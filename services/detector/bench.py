@@ -37,7 +37,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--scenario", default="valun_bay")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--tile", type=int, default=1024)
+    ap.add_argument("--tile", type=int, default=1056)
     ap.add_argument("--weights", default="")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)

@@ -159,7 +159,7 @@ class Detector:
     """The trained network with tiled, two-scale inference."""
 
     def __init__(self, weights: str | Path | None = None, device: str | None = None, threads: int | None = None,
-                 tile: int = 1024, overlap: int = 96, batch: int = 2, bf16: bool = False) -> None:
+                 tile: int = 1056, overlap: int = 96, batch: int = 2, bf16: bool = False) -> None:
         if threads:
             torch.set_num_threads(threads)
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -177,7 +177,7 @@ class Detector:
         self.model = model.eval()
         self.thresholds = thresholds_from({"thresholds": thresholds} if isinstance(thresholds, dict)
                                           else {"threshold": thresholds})
-        self.tile, self.overlap = kw.get("tile", 1024), kw.get("overlap", 96)
+        self.tile, self.overlap = kw.get("tile", 1056), kw.get("overlap", 96)
         self.batch, self.bf16 = kw.get("batch", 2), kw.get("bf16", False)
         self.weights_path = None
         return self

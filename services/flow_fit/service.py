@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from shared.bus import Bus
-from shared.clock import MissionClock
+from shared.clock import MissionClock, follow_clock
 from shared.keys import Keys
 from shared.messages import DrifterFix, FlowField, ServiceStatus
 from shared.scenario import load_scenario
@@ -270,6 +270,7 @@ def main(argv: list[str]) -> int:
     signal.signal(signal.SIGINT, on_signal)
     status_key = svc.keys.status(SERVICE)
     try:
+        follow_clock(clock, bus, svc.keys)
         bus.subscribe(svc.keys.drifter_fix("*"), svc.on_fix, expect=DrifterFix)
         bus.alive(svc.keys.alive(SERVICE, args.instance))
         svc.restore()
