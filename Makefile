@@ -20,6 +20,7 @@ demo: $(STAMP)
 	$(VENV)/bin/valun demo $(ARGS)
 
 test: $(STAMP)
+	bash deploy/install_system_deps.sh
 	$(PY) -m pytest -q -p no:cacheprovider $(ARGS)
 
 clean:

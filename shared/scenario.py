@@ -197,17 +197,40 @@ class Scenario:
 
     @property
     def detector_recall(self) -> float:
-        """The detector's recall r used by the sensing model: the shipped model's measured
-        recall when its metrics file exists, else the configured value."""
+        """The detector's recall r used by the sensing model.
+
+        With the shipped model's metrics file: the lower end of the 95 % Wilson interval
+        of its measured board recall (tp of n_gt), so a small held-out set that found
+        every board does not make the sensing model treat one image as certain (r = 1
+        would zero m under every footprint); the measured recall itself when the counts
+        are missing. Without the file: the configured value (the paper's 0.68)."""
         src = self.detector.get("recall_source")
         if src:
             p = REPO_ROOT / src
             if p.exists():
                 try:
-                    return float(json.loads(p.read_text())["boards"]["recall"])
+                    metrics = json.loads(p.read_text())
+                    boards = metrics["boards"]
+                    per_class = metrics.get("per_class", {}).get("target", {})
+                    tp = boards.get("tp", per_class.get("tp"))
+                    n = boards.get("n_gt", per_class.get("n_gt"))
+                    if tp is not None and n:
+                        return wilson_lower(int(tp), int(n))
+                    return float(boards["recall"])
                 except (KeyError, ValueError, TypeError):
                     pass
         return float(self.detector["recall"])
+
+
+def wilson_lower(successes: int, n: int, z: float = 1.96) -> float:
+    """Lower bound of the Wilson score interval of a binomial proportion."""
+    if n <= 0:
+        raise ValueError("n must be positive")
+    p = successes / n
+    den = 1 + z * z / n
+    centre = p + z * z / (2 * n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (centre - half) / den
 
 
 def _latlon(d: dict[str, Any]) -> LatLon:

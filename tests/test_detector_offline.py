@@ -89,3 +89,30 @@ def test_tlog_telemetry(tmp_path, monkeypatch):
     assert match_pose("IMG_0002.jpg", by_name, by_index) is poses[2]
     assert match_pose("DJI_0001.JPG", by_name, by_index) is poses[1]   # by the number in the name
     assert match_pose("IMG_0042.jpg", by_name, by_index) is None
+
+
+def test_agent_journal_telemetry(tmp_path):
+    """The UAV agent's msgpack journal: ImageCapture entries (telemetry and failed
+    captures skipped, re-sent duplicates merged)."""
+    import msgpack
+
+    from services.detector.offline import read_telemetry
+    from shared.messages import UavTelemetry, encode
+
+    q = nadir_quaternion(10.0)
+    recs = [UavTelemetry(1, 0.0, 44.9, 14.3, 75.0, 10.0, 8.0, 1.0, 900.0, "GUIDED", True)]
+    for i in range(2):
+        recs.append(ImageCapture(1, f"1-{i}", i, float(i), 44.93, 14.37 + i * 1e-4, 75.0, q, 10.0, True,
+                                 file_url=f"file:///imgs/IMG_{i:04d}.jpg"))
+    recs.append(recs[-1])   # re-sent after an outage
+    recs.append(ImageCapture(1, "1-2", 2, 2.0, 44.93, 14.37, 75.0, q, 10.0, False))
+    path = tmp_path / "uav1-journal.msgpack"
+    with open(path, "wb") as fh:
+        for k, m in enumerate(recs):
+            fh.write(msgpack.packb({"seq": k + 1, "key": "valun/x/uav/1/capture", "t": 0.0, "msg": encode(m)},
+                                   use_bin_type=True))
+        fh.write(msgpack.packb({"ack": 2}))
+        fh.write(b"\x85\xa3seq")  # torn last record
+    poses = read_telemetry(path)
+    assert [(p.image_index, p.name) for p in poses] == [(0, "IMG_0000.jpg"), (1, "IMG_0001.jpg")]
+    assert poses[1].lon == pytest.approx(14.3701) and poses[1].q_wxyz.shape == (4,)

@@ -55,9 +55,11 @@ def _train(argv: list[str]) -> int:
     if a.no_eval:
         return 0
     metrics = evaluate.measure(sc.camera, model, n_frames=a.eval_frames, progress=print)
-    metrics["training"] = {"command": "valun detector train " + " ".join(argv), "steps": len(losses),
-                           "final_loss": float(sum(losses[-50:]) / max(len(losses[-50:]), 1))}
-    save(model, a.out, {"train": vars(a)}, thresholds=metrics["thresholds"])
+    import torch
+    meta = dict(torch.load(a.out, map_location="cpu", weights_only=False).get("meta", {}))
+    meta["command"] = "valun detector train " + " ".join(argv)
+    metrics["training"] = meta
+    save(model, a.out, meta, thresholds=metrics["thresholds"])
     out_metrics = Path(a.out).with_name(METRICS_PATH.name)
     out_metrics.write_text(json.dumps(metrics, indent=2) + "\n")
     print(json.dumps({k: metrics[k] for k in ("boards", "per_class", "thresholds")}, indent=2))
@@ -73,7 +75,12 @@ def _eval(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="valun detector eval")
     ap.add_argument("--scenario", default="valun_bay")
     ap.add_argument("--weights", default=str(WEIGHTS_PATH))
-    ap.add_argument("--frames", type=int, default=evaluate.DEFAULT_FRAMES, help="held-out frames per split")
+    ap.add_argument("--frames", type=int, default=evaluate.DEFAULT_FRAMES,
+                    help="populated full-resolution frames per split (x3 at the simulator width)")
+    ap.add_argument("--empty-per-full", type=int, default=evaluate.EMPTY_PER_FULL,
+                    help="empty-sea frames per populated full-resolution frame")
+    ap.add_argument("--empty-per-sim", type=int, default=evaluate.EMPTY_PER_SIM,
+                    help="empty-sea frames per populated simulator-width frame")
     ap.add_argument("--yolo", default="", help="evaluate on a labelled folder (images/ + labels/) instead")
     ap.add_argument("--threshold", type=float, default=None, help="score threshold (default: the weights')")
     ap.add_argument("--write-metrics", action="store_true", help=f"write {METRICS_PATH.name} beside the weights")
@@ -90,10 +97,12 @@ def _eval(argv: list[str]) -> int:
         res = evaluate.evaluate_yolo(model, a.yolo, thr)
         print(json.dumps(res, indent=2))
         return 0
-    metrics = evaluate.measure(sc.camera, model, n_frames=a.frames, progress=print, threshold=a.threshold)
+    metrics = evaluate.measure(sc.camera, model, n_frames=a.frames, progress=print, threshold=a.threshold,
+                               empty_per_full=a.empty_per_full, empty_per_sim=a.empty_per_sim)
     print(json.dumps(metrics, indent=2))
     if a.write_metrics:
         metrics["training"] = ck.get("meta", {})
+        metrics["command"] = "valun detector eval " + " ".join(argv)
         Path(a.weights).with_name(METRICS_PATH.name).write_text(json.dumps(metrics, indent=2) + "\n")
         # the operating threshold travels with the weights
         ck["threshold"] = float(metrics["threshold"])

@@ -7,6 +7,13 @@ scales are measured: the camera's full resolution (5280 px wide, 1.8 cm/px, the 
 setting and the offline mode's) and the UAV simulator's rendering width
 (``camera.render_w_px``, 7.2 cm/px, what the onboard detector sees in simulation).
 
+Both splits mix *populated* frames (``heldout_scene``: 3-9 boards, drifters, sometimes a
+boat) with *empty-sea* frames (``render_empty``: sea, glint, whitecaps/foam, debris and
+yellowish hard negatives, no labelled object), as a real search sees mostly empty sea:
+the thresholds are chosen where false positives on empty frames count against the
+precision, and every class reports its false positives per empty frame. (The renderer
+draws wakes only behind boats, so there are no boat-less wakes among the empty frames.)
+
 Matching: per class, detections by falling score take the unmatched ground-truth box of
 highest IoU when it is >= 0.5 (true positive), else count as false positives. Objects
 mostly outside the frame (< 50 % of the box inside) are "don't care": a detection on
@@ -14,6 +21,7 @@ them is neither a true nor a false positive, and they are not counted as missed.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -24,11 +32,16 @@ from services.detector.model import CLASSES
 from services.detector.tiling import Detector, iou
 from shared.camera import ground_sampling_distance_m, image_size_px, nadir_quaternion, pixel_to_ground_enu
 from shared.scenario import CameraSpec
-from simulators.uav.render import Label, SceneObject, render_capture
+from simulators.uav.render import Label, SceneObject, SeaConditions, render_capture
 
 VAL_SEED0 = 10_000_000
 TEST_SEED0 = 20_000_000
-DEFAULT_FRAMES = 12
+DEFAULT_FRAMES = 8        # populated full-resolution frames per split
+SIM_FRAMES_PER_FULL = 3   # populated simulator-width frames per full-resolution one
+EMPTY_PER_FULL = 2        # empty-sea frames per populated frame at full resolution
+EMPTY_PER_SIM = 3         # ... and at the simulator width (cheap: 1320 px)
+# seed offsets inside a split (VAL_SEED0 / TEST_SEED0 + offset + i)
+FULL_OFF, SIM_OFF, FULL_EMPTY_OFF, SIM_EMPTY_OFF = 0, 1000, 2000, 3000
 IOU_MIN = 0.5
 MIN_PRECISION = 0.9
 
@@ -37,6 +50,7 @@ MIN_PRECISION = 0.9
 class FrameResult:
     labels: list[Label]
     dets: list            # tiling.Det, all above the low scoring floor
+    empty: bool = False   # an empty-sea frame (no labelled object)
 
 
 @dataclass
@@ -81,16 +95,41 @@ def render_heldout(camera: CameraSpec, seed: int, width_px: int | None = None, a
     return img, labels, ground_sampling_distance_m(camera, alt_m, width_px)
 
 
+def render_empty(camera: CameraSpec, seed: int, width_px: int | None = None, alt_m: float = 75.0):
+    """An empty-sea frame (same pose distribution as ``heldout_scene``, no objects);
+    every other seed gets a hard sea (much debris, strong warm glint: the yellowish
+    blobs that look like boards). Returns (image, [] labels, gsd m/px)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xE3E7]))
+    q = nadir_quaternion(float(rng.uniform(0, 360)), -90 + rng.normal(0, 1.5), rng.normal(0, 1.5))
+    cond = SeaConditions.draw(rng)
+    if seed % 2:
+        cond = dataclasses.replace(cond, debris=float(rng.uniform(0.6, 1.0)), glint=float(rng.uniform(0.5, 1.0)),
+                                   glint_warm=float(rng.uniform(0.5, 1.0)), whitecaps=float(rng.uniform(0.2, 0.8)))
+    img, labels = render_capture(camera, 0.0, 0.0, alt_m, q, [], seed=seed, width_px=width_px, conditions=cond)
+    return img, labels, ground_sampling_distance_m(camera, alt_m, width_px)
+
+
 def run_frames(camera: CameraSpec, detector: Detector, seeds, width_px: int | None, score_floor: float = 0.05,
-               progress=None) -> list[FrameResult]:
+               progress=None, empty: bool = False) -> list[FrameResult]:
     out = []
     t0 = time.perf_counter()
+    render = render_empty if empty else render_heldout
     for k, s in enumerate(seeds):
-        img, labels, gsd = render_heldout(camera, s, width_px)
-        out.append(FrameResult(labels, detector.detect(img, gsd_m=gsd, score_min=score_floor)))
-        if progress and (k + 1) % 4 == 0:
-            progress(f"  {k + 1}/{len(seeds)} frames at {img.shape[1]} px ({time.perf_counter() - t0:.0f} s)")
+        img, labels, gsd = render(camera, s, width_px)
+        out.append(FrameResult(labels, detector.detect(img, gsd_m=gsd, score_min=score_floor), empty=empty))
+        if progress and (k + 1) % 8 == 0:
+            progress(f"  {k + 1}/{len(seeds)} {'empty' if empty else 'populated'} frames at {img.shape[1]} px "
+                     f"({time.perf_counter() - t0:.0f} s)")
     return out
+
+
+def fp_per_empty_frame(frames: list[FrameResult], cls: str, threshold: float) -> float | None:
+    """Detections of ``cls`` at or above ``threshold`` per empty-sea frame (all false)."""
+    empties = [fr for fr in frames if fr.empty]
+    if not empties:
+        return None
+    n = sum(1 for fr in empties for d in fr.dets if d.cls == cls and d.score >= threshold)
+    return n / len(empties)
 
 
 def match(frames: list[FrameResult], threshold: float = 0.0) -> dict[str, ClassStats]:
@@ -170,56 +209,104 @@ def choose_threshold(st: ClassStats, min_precision: float = MIN_PRECISION) -> fl
     return float(max(rows, key=lambda x: x[3])[0])
 
 
-def summarize(stats: dict[str, ClassStats], thresholds: dict[str, float]) -> dict[str, dict]:
+def summarize(stats: dict[str, ClassStats], thresholds: dict[str, float],
+              frames: list[FrameResult] | None = None) -> dict[str, dict]:
+    """Per class at its threshold; with ``frames`` also the false positives per empty
+    frame (``fp_per_empty_frame``; ``fp_empty`` and ``fp_populated`` split ``fp``)."""
     out = {}
     for c, st in stats.items():
         p, r, n_tp, n_fp = pr_at(st, thresholds[c])
         out[c] = {"precision": round(p, 4), "recall": round(r, 4) if math.isfinite(r) else None,
                   "ap50": round(average_precision(st), 4) if st.n_gt else None,
                   "n_gt": st.n_gt, "tp": n_tp, "fp": n_fp, "threshold": round(thresholds[c], 4)}
+        if frames is not None:
+            n_fp_empty = sum(1 for fr in frames if fr.empty for d in fr.dets
+                             if d.cls == c and d.score >= thresholds[c])
+            fpe = fp_per_empty_frame(frames, c, thresholds[c])
+            out[c]["fp_per_empty_frame"] = round(fpe, 4) if fpe is not None else None
+            out[c]["fp_empty"] = n_fp_empty
+            out[c]["fp_populated"] = n_fp - n_fp_empty
     return out
 
 
+def _split(camera: CameraSpec, det: Detector, seed0: int, n_full: int, n_sim: int, n_full_empty: int,
+           n_sim_empty: int, say) -> tuple[list[FrameResult], list[FrameResult]]:
+    """(full-resolution frames, simulator-width frames) of one split, populated + empty."""
+    w_sim = camera.render_w_px
+    full = run_frames(camera, det, [seed0 + FULL_OFF + i for i in range(n_full)], None, progress=say)
+    full += run_frames(camera, det, [seed0 + FULL_EMPTY_OFF + i for i in range(n_full_empty)], None,
+                       progress=say, empty=True)
+    sim = run_frames(camera, det, [seed0 + SIM_OFF + i for i in range(n_sim)], w_sim, progress=say)
+    sim += run_frames(camera, det, [seed0 + SIM_EMPTY_OFF + i for i in range(n_sim_empty)], w_sim,
+                      progress=say, empty=True)
+    return full, sim
+
+
+def _seeds(seed0: int, off: int, n: int) -> str:
+    return f"{seed0 + off}..{seed0 + off + n - 1}" if n else "none"
+
+
 def measure(camera: CameraSpec, model, n_frames: int = DEFAULT_FRAMES, threshold: float | None = None,
-            progress=None, sim_res: bool = True) -> dict:
+            progress=None, sim_res: bool = True, empty_per_full: int = EMPTY_PER_FULL,
+            empty_per_sim: int = EMPTY_PER_SIM, sim_per_full: int = SIM_FRAMES_PER_FULL) -> dict:
     """Choose the per-class thresholds on the validation split (full-resolution frames
-    and frames at the simulator's width together: one detector serves both) and report
-    the test split at full resolution (``boards`` and ``per_class``) and at the
-    simulator's width (``sim_res``). ``threshold`` forces one threshold for all."""
+    and frames at the simulator's width, populated and empty-sea, together: one detector
+    serves both) and report the test split at full resolution (``boards`` and
+    ``per_class``) and at the simulator's width (``sim_res``, ``boards_sim``).
+    ``threshold`` forces one threshold for all."""
     det = Detector.from_model(model)
     t0 = time.perf_counter()
     say = progress or (lambda *_: None)
     w_sim = camera.render_w_px
-    say(f"validation split: {n_frames} full-resolution frames + {2 * n_frames} at {w_sim} px")
-    val_full = run_frames(camera, det, [VAL_SEED0 + i for i in range(n_frames)], None, progress=say)
-    val_sim = run_frames(camera, det, [VAL_SEED0 + 1000 + i for i in range(2 * n_frames)], w_sim, progress=say)
+    n_full, n_sim = n_frames, (sim_per_full * n_frames if sim_res else 0)
+    n_full_e, n_sim_e = empty_per_full * n_full, empty_per_sim * n_sim
+    say(f"validation split: {n_full} populated + {n_full_e} empty full-resolution frames, "
+        f"{n_sim} populated + {n_sim_e} empty at {w_sim} px")
+    val_full, val_sim = _split(camera, det, VAL_SEED0, n_full, n_sim, n_full_e, n_sim_e, say)
     val_stats = match(val_full + val_sim)
     if threshold is None:
         thresholds = {c: choose_threshold(val_stats[c]) for c in CLASSES}
     else:
         thresholds = {c: float(threshold) for c in CLASSES}
-    say(f"operating thresholds {thresholds}; test split: {n_frames} full-resolution frames")
-    test = run_frames(camera, det, [TEST_SEED0 + i for i in range(n_frames)], None, progress=say)
-    per_class = summarize(match(test), thresholds)
+    t_val = time.perf_counter() - t0
+    say(f"operating thresholds {thresholds} ({t_val:.0f} s); test split")
+    test_full, test_sim = _split(camera, det, TEST_SEED0, n_full, n_sim, n_full_e, n_sim_e, say)
+
+    def describe(seed0: int, n: int, n_e: int, off: int, off_e: int, what: str) -> str:
+        return (f"{n} populated + {n_e} empty-sea {what} frames from 75 m, seeds {_seeds(seed0, off, n)} "
+                f"(populated), {_seeds(seed0, off_e, n_e)} (empty)")
+
+    per_class = summarize(match(test_full), thresholds, test_full)
     b = per_class["target"]
+    full_set = describe(TEST_SEED0, n_full, n_full_e, FULL_OFF, FULL_EMPTY_OFF,
+                        f"full-resolution {camera.image_w_px}x{camera.image_h_px}")
     metrics = {
         "boards": {"recall": b["recall"], "precision": b["precision"], "threshold": b["threshold"],
-                   "ap50": b["ap50"], "n_gt": b["n_gt"], "iou_min": IOU_MIN,
-                   "set": f"{n_frames} full-resolution {camera.image_w_px}x{camera.image_h_px} frames from 75 m, "
-                          f"seeds {TEST_SEED0}..{TEST_SEED0 + n_frames - 1}"},
+                   "ap50": b["ap50"], "n_gt": b["n_gt"], "tp": b["tp"], "fp": b["fp"],
+                   "fp_per_empty_frame": b["fp_per_empty_frame"], "iou_min": IOU_MIN, "set": full_set},
         "per_class": per_class,
+        "full_res": {"width_px": camera.image_w_px, "n_populated": n_full, "n_empty": n_full_e, "set": full_set},
         "threshold": b["threshold"],
         "thresholds": {c: round(t, 4) for c, t in thresholds.items()},
-        "validation": {"seeds": f"{VAL_SEED0}..{VAL_SEED0 + n_frames - 1} (full), "
-                                f"{VAL_SEED0 + 1000}..{VAL_SEED0 + 1000 + 2 * n_frames - 1} ({w_sim} px)",
-                       "per_class": summarize(val_stats, thresholds)},
+        "threshold_rule": f"per class on the validation split: highest recall at precision >= {MIN_PRECISION} "
+                          "(median threshold of that plateau), false positives on empty frames included",
+        "validation": {"seeds": f"full: {_seeds(VAL_SEED0, FULL_OFF, n_full)} populated, "
+                                f"{_seeds(VAL_SEED0, FULL_EMPTY_OFF, n_full_e)} empty; {w_sim} px: "
+                                f"{_seeds(VAL_SEED0, SIM_OFF, n_sim)} populated, "
+                                f"{_seeds(VAL_SEED0, SIM_EMPTY_OFF, n_sim_e)} empty",
+                       "per_class": summarize(val_stats, thresholds, val_full + val_sim),
+                       "full_res": summarize(match(val_full), thresholds, val_full),
+                       "wall_s": round(t_val, 1)},
     }
     if sim_res:
-        say(f"test split at the simulator's width ({w_sim} px)")
-        sim = run_frames(camera, det, [TEST_SEED0 + 1000 + i for i in range(n_frames * 2)], w_sim, progress=say)
-        metrics["sim_res"] = {"width_px": w_sim, "set": f"{2 * n_frames} frames from 75 m, seeds "
-                              f"{TEST_SEED0 + 1000}..{TEST_SEED0 + 1000 + 2 * n_frames - 1}",
-                              "per_class": summarize(match(sim), thresholds)}
+        sim_class = summarize(match(test_sim), thresholds, test_sim)
+        sb = sim_class["target"]
+        sim_set = describe(TEST_SEED0, n_sim, n_sim_e, SIM_OFF, SIM_EMPTY_OFF, f"{w_sim} px")
+        metrics["sim_res"] = {"width_px": w_sim, "n_populated": n_sim, "n_empty": n_sim_e, "set": sim_set,
+                              "per_class": sim_class}
+        metrics["boards_sim"] = {k: sb[k] for k in ("recall", "precision", "threshold", "ap50", "n_gt", "tp", "fp",
+                                                    "fp_per_empty_frame")} | {"width_px": w_sim, "set": sim_set}
+        metrics["validation"]["sim_res"] = summarize(match(val_sim), thresholds, val_sim)
     from services.detector.georef import error_table
     metrics["georef_error_m"] = {"note": "ground error of a pixel from 75 m for telemetry errors (nadir camera, "
                                          "over the image; exact telemetry: < 0.05 m)",

@@ -12,8 +12,10 @@ with a crop of every detection. A progress bar goes to stderr.
 Telemetry, matched to images by file name (then by image index):
 - a MAVLink ``.tlog``: its CAMERA_IMAGE_CAPTURED messages (position, relative altitude,
   attitude quaternion, image index, file URL);
-- the agent's capture journal: JSON lines of ImageCapture records (the fields of
-  shared.messages.ImageCapture, e.g. as written by shared.messages.to_jsonable).
+- the agent's journal (``uav<N>-journal.msgpack`` in its state dir: msgpack entries
+  whose ``msg`` is a shared.messages-encoded ImageCapture);
+- JSON lines of ImageCapture records (the fields of shared.messages.ImageCapture, e.g.
+  as written by shared.messages.to_jsonable).
 Bad input (an unreadable or truncated image, an image without telemetry) is reported
 per image and skipped; the run finishes.
 """
@@ -108,9 +110,45 @@ def read_journal(path: Path) -> list[Pose]:
     return out
 
 
+def _pose_of_capture(cap) -> Pose:
+    q = np.asarray(cap.q_wxyz, float).reshape(-1)
+    return Pose(cap.lat, cap.lon, cap.alt_m, q, cap.heading_deg, cap.image_index, path_from_url(cap.file_url).name)
+
+
+def read_agent_journal(path: Path) -> list[Pose]:
+    """ImageCapture records of the UAV agent's journal (services/uav_agent/journal.py: a
+    msgpack stream of {"seq", "key", "t", "msg"} entries, msg in the shared codec)."""
+    import msgpack
+
+    from shared.messages import DecodeError, ImageCapture, decode
+
+    out, bad = [], 0
+    with open(path, "rb") as fh:
+        try:
+            for rec in msgpack.Unpacker(fh, raw=False):
+                if not isinstance(rec, dict) or "msg" not in rec:
+                    continue
+                try:
+                    msg = decode(rec["msg"])
+                except DecodeError:
+                    bad += 1
+                    continue
+                if isinstance(msg, ImageCapture) and msg.success:
+                    out.append(_pose_of_capture(msg))
+        except Exception as exc:  # a torn last record: keep what was read
+            log.warning("%s: unreadable after %d captures (%s)", path, len(out), exc)
+    if bad:
+        log.warning("%s: %d undecodable records skipped", path, bad)
+    # a capture re-sent after an outage appears twice: keep one per image
+    return list({(p.image_index, p.name): p for p in out}.values())
+
+
 def read_telemetry(path: Path) -> list[Pose]:
+    """Capture poses from a MAVLink .tlog, the agent's msgpack journal or JSON lines."""
     if path.suffix.lower() in (".tlog", ".bin", ".mavlink"):
         return read_tlog(path)
+    if path.suffix.lower() in (".msgpack", ".journal"):
+        return read_agent_journal(path)
     return read_journal(path)
 
 

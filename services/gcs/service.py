@@ -23,7 +23,10 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
+
+import numpy as np
 
 from services.gcs.checkpoint import CaptureJournal, resume, save_checkpoint
 from services.gcs.station import Station, StationConfig
@@ -60,6 +63,8 @@ class GcsService:
                                                             sensing_model=args.sensing))
         self.mission = self.station.mission
         self.clock = MissionClock.from_env(default_mission_s=self.mission.start_s)
+        self.step_ms: deque[float] = deque(maxlen=5000)
+        self.capture_latency_s: deque[float] = deque(maxlen=5000)
         self.state_dir = Path(args.state_dir)
         self.inbox: queue.Queue = queue.Queue()
         self.stop = threading.Event()
@@ -111,9 +116,12 @@ class GcsService:
                 elif kind == "telemetry":
                     st.on_telemetry(msg)
                 elif kind == "capture":
-                    if msg.capture_id not in st.applied:
+                    fresh = msg.capture_id not in st.applied
+                    if fresh:
                         journal.append(msg)
-                    st.on_capture(msg)
+                    if st.on_capture(msg) and fresh and not msg.late:
+                        # capture event -> applied to m, in mission seconds (wall = / scale)
+                        self.capture_latency_s.append(self.clock.now() - msg.t_s)
                 elif kind == "alive":
                     st.on_alive(*msg)
                 elif kind == "action":
@@ -133,7 +141,21 @@ class GcsService:
                              {"eta": st.field.eta, "mass_out": st.field.mass_out, "D_m2s": st.field.D_m2s,
                               "flow": st.flow_detail, "paused": st.paused, "lost": sorted(st.lost),
                               "uavs": {str(k): u.mode for k, u in st.uavs.items()},
-                              "step_ms": round(self.last_step_ms, 2)})
+                              "step_ms": round(self.last_step_ms, 2), **self.timing()})
+
+    def timing(self) -> dict:
+        """Control-step time (wall ms) and capture-to-m latency (mission s) over the
+        recent window, for `valun bench mission`."""
+        out = {}
+        if self.step_ms:
+            a = np.asarray(self.step_ms)
+            out.update(step_ms_median=round(float(np.median(a)), 2), step_ms_p90=round(float(np.percentile(a, 90)), 2),
+                       steps_measured=int(a.size))
+        if self.capture_latency_s:
+            a = np.asarray(self.capture_latency_s)
+            out.update(capture_latency_mission_s_median=round(float(np.median(a)), 3),
+                       capture_latency_wall_s_median=round(float(np.median(a)) / max(self.clock.scale, 1e-9), 3))
+        return out
 
     def run(self) -> int:
         self.restore()
@@ -171,6 +193,8 @@ class GcsService:
                 for c in cmds:
                     bus.publish(k.uav_command(c.uav_id), c)
                 self.last_step_ms = (time.perf_counter() - t0) * 1e3
+                if now >= self.mission.start_s:
+                    self.step_ms.append(self.last_step_ms)
                 steps += 1
                 wall = time.monotonic()
                 if wall - last_snap >= 1.0 / self.args.snapshot_hz:

@@ -21,7 +21,7 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from services.mission import report
 from services.mission.record import BusRecorder
@@ -49,6 +49,22 @@ class MissionOptions:
     drain_wall_s: float = 60.0           # wait for the detector's queue after the search
     progress_s: float = 10.0             # print progress every ... wall seconds
     extra_args: dict[str, list[str]] = field(default_factory=dict)  # service name -> extra argv
+    # fault tests: called with the MissionContext on every loop pass (~10 Hz wall)
+    # while the mission runs, and once after the search with every service still up
+    on_tick: Callable[["MissionContext"], None] | None = None
+    on_end: Callable[["MissionContext"], None] | None = None
+
+
+@dataclass
+class MissionContext:
+    """What a hook sees of a running mission (services.mission.mission.run_mission)."""
+
+    sup: ProcessSupervisor
+    clock: MissionClock
+    rec: BusRecorder
+    scenario: Scenario
+    keys: Keys
+    run_dir: Path
 
 
 def _free_port(kind: int) -> int:
@@ -182,14 +198,18 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
         sup.start()
         bus = Bus(mode="client", connect=[net.router_connect])
         rec = BusRecorder(bus, keys)
+        rec_t0 = time.time()
         rec.record.search_start_s = mission.start_s
         web = next((s for s in plan if s.name == "web"), None)
         if web is not None:
             print(f"valun demo: live map at http://127.0.0.1:{net.web_port}/", flush=True)
+        ctx = MissionContext(sup, clock, rec, scenario, keys, run_dir)
         last = time.monotonic()
         slowed = False
         while not stop.is_set() and clock.now() < mission.end_s:
             sup.poll()
+            if opts.on_tick is not None:
+                opts.on_tick(ctx)
             if not slowed and clock.now() >= slow_at:
                 st = clock.set_scale(opts.search_scale)
                 sup.status_bus.publish_state(keys.clock, st)
@@ -215,6 +235,8 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
                     break
                 stop.wait(0.5)
         print(_progress_line(scenario, clock, rec), flush=True)
+        if opts.on_end is not None:
+            opts.on_end(ctx)
         restarts = {c.spec.name: c.restarts for c in sup.children}
     finally:
         if rec is not None:
@@ -224,10 +246,13 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
         sup.stop()
     record = rec.record
     wall = time.time() - wall0
+    rec_wall = max(1e-6, time.time() - rec_t0)
     extra = {"strategy": opts.strategy, "wall_s": round(wall, 1), "restarts": restarts,
              "time_scale": {"drift": opts.drift_scale, "search": opts.search_scale},
              "search_wall_s": None if wall_search[0] is None else round(wall_search[1] - wall_search[0], 1),
-             "interrupted": stop.is_set(), "run_dir": str(run_dir)}
+             "interrupted": stop.is_set(), "run_dir": str(run_dir),
+             # payload bytes per wall second on each stream (ids folded), as one client sees them
+             "bytes_per_s": {k: round(v / rec_wall, 1) for k, v in sorted(record.bytes_by_key.items())}}
     gcs = record.statuses.get("gcs")
     if gcs is not None:
         extra["gcs_status"] = {k: v for k, v in gcs.detail.items() if k != "uavs"}

@@ -69,9 +69,23 @@ def score_detections(scenario: Scenario, mission: MissionSpec, record: MissionRe
 _TRANSIT_STATES = {"takeoff", "transit", "return", "returning", "rtl", "landing", "land", "climb"}
 
 
-def uav_times(record: MissionRecord) -> dict[str, dict[str, float]]:
+TRANSIT_DISTANCE_M = 900.0  # farther than this from the centre of m, HEDAC flies straight at it
+
+
+def _m_centroid_m(snap) -> tuple[float, float] | None:
+    if snap is None or snap.m.sum() <= 0:
+        return None
+    g = grid_of(snap.grid)
+    X, Y = g.meshgrid()
+    w = snap.m / snap.m.sum()
+    return float((X * w).sum()), float((Y * w).sum())
+
+
+def uav_times(record: MissionRecord, frame=None) -> dict[str, dict[str, float]]:
     """search_s / transit_s per UAV: the GCS's own accounting when it reports one,
-    else from telemetry (GUIDED at altitude and not returning = search)."""
+    else from telemetry: armed time flying GUIDED at altitude within
+    TRANSIT_DISTANCE_M of the centre of m (at the search start) is search; the way out,
+    the way back and take-off and landing are transit."""
     gcs = record.statuses.get("gcs")
     if gcs is not None and isinstance(gcs.detail.get("uavs"), dict):
         out = {}
@@ -80,6 +94,7 @@ def uav_times(record: MissionRecord) -> dict[str, dict[str, float]]:
                 out[str(uid)] = {"search_s": float(d.get("search_s", 0.0)), "transit_s": float(d.get("transit_s", 0.0))}
         if out:
             return out
+    centre = _m_centroid_m(record.snapshot_at_search_start or record.last_snapshot)
     out = {}
     for uid, tel in record.telemetry.items():
         search = transit = 0.0
@@ -88,7 +103,11 @@ def uav_times(record: MissionRecord) -> dict[str, dict[str, float]]:
             if not a.armed:
                 continue
             returning = a.mode in ("RTL", "LAND") or a.state.lower() in _TRANSIT_STATES
-            if a.mode == "GUIDED" and a.alt_m > 50 and not returning:
+            far = False
+            if centre is not None and frame is not None:
+                x, y = frame.to_enu(a.lat, a.lon)
+                far = math.hypot(x - centre[0], y - centre[1]) > TRANSIT_DISTANCE_M
+            if a.mode == "GUIDED" and a.alt_m > 50 and not returning and not far:
                 search += dt
             else:
                 transit += dt
@@ -113,7 +132,7 @@ def mission_metrics(scenario: Scenario, mission: MissionSpec, record: MissionRec
     snap = record.last_snapshot
     m["eta_final"] = None if snap is None else round(float(snap.eta), 5)
     m["expected_found_final"] = None if snap is None else round(float(snap.expected_found), 4)
-    m["uavs"] = uav_times(record)
+    m["uavs"] = uav_times(record, scenario.frame)
     m["search_s"] = {k: v["search_s"] for k, v in m["uavs"].items()}
     m["transit_s"] = {k: v["transit_s"] for k, v in m["uavs"].items()}
     m["flow_windows"] = flow_windows(record)
@@ -252,7 +271,9 @@ def figure_m(scenario: Scenario, mission: MissionSpec, record: MissionRecord, sn
     fig, ax = plt.subplots(figsize=(7, 7))
     g = grid_of(snap.grid)
     x0, x1, y0, y1 = g.extent_m
-    m = np.ma.masked_less_equal(snap.m / g.cell_area_m2, 0)
+    dens = snap.m / g.cell_area_m2
+    # below a thousandth of the peak is numerical dust of the active window, not belief
+    m = np.ma.masked_less_equal(dens, 1e-3 * float(dens.max()) if dens.size and dens.max() > 0 else 0.0)
     im = ax.imshow(m, origin="lower", extent=(x0 / 1000, x1 / 1000, y0 / 1000, y1 / 1000), cmap="magma_r",
                    zorder=2, interpolation="nearest")
     fig.colorbar(im, ax=ax, shrink=0.7, label="m (probability / m²)")
@@ -273,10 +294,11 @@ def figure_m(scenario: Scenario, mission: MissionSpec, record: MissionRecord, sn
             xy = np.array([scenario.frame.to_enu(t.lat, t.lon) for t in tel if t.t_s <= snap.t_s + 1])
             if len(xy):
                 ax.plot(xy[:, 0] / 1000, xy[:, 1] / 1000, "-", lw=0.8, zorder=7, label=f"UAV {uid}")
-        dets = [d for d in record.detections if math.isfinite(d.lat) and d.t_s <= snap.t_s + 1]
+        dets = [d for d in record.detections if d.cls == "target" and math.isfinite(d.lat) and d.t_s <= snap.t_s + 1]
         if dets:
             dxy = np.array([scenario.frame.to_enu(d.lat, d.lon) for d in dets])
-            ax.plot(dxy[:, 0] / 1000, dxy[:, 1] / 1000, "x", color="red", ms=7, mew=2, zorder=10, label="detections")
+            ax.plot(dxy[:, 0] / 1000, dxy[:, 1] / 1000, "x", color="red", ms=5, mew=1.5, zorder=10,
+                    label="target detections")
         ax.legend(loc="lower left", fontsize=8)
     ax.set_title(f"{title} {scenario.unix_to_clock(snap.t_s)}  eta={snap.eta:.3f}", fontsize=9)
     return _fig_png(fig)
@@ -378,7 +400,7 @@ def build_html(scenario: Scenario, mission: MissionSpec, record: MissionRecord, 
                      "target paths (black) and positions (yellow squares)",
                      figure_m(scenario, mission, record, start_snap, "m at search start", est_s, tr_s, False)))
     if record.last_snapshot is not None:
-        figs.append(("m at the end of the search with UAV tracks and detections (red crosses)",
+        figs.append(("m at the end of the search with UAV tracks and target detections (red crosses)",
                      figure_m(scenario, mission, record, record.last_snapshot, "m at end", est, truth_all, True)))
     figs.append(("UAV tracks, detections against the true target positions",
                  figure_zoom(scenario, mission, record, true_target_paths(record, t0=mission.start_s))))

@@ -17,7 +17,7 @@ shared.camera); boxes are ``x_min, y_min, x_max, y_max`` in those coordinates.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -79,7 +79,6 @@ class SeaConditions:
     jpeg_quality: int
     exposure: float
     washed_prob: float          # chance that a board is partly washed over
-    extras: dict = field(default_factory=dict)
 
     @staticmethod
     def draw(rng: np.random.Generator) -> "SeaConditions":
