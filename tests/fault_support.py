@@ -17,7 +17,7 @@ def short_mission(run_dir: Path, **kw) -> MissionOptions:
     extra = {"flow-fit": ["--budget-s", "2"]}
     extra.update(kw.pop("extra_args", {}))
     opts = dict(n_uavs=1, search_minutes=4, detector=False, web=False, drift_scale=150.0, search_scale=10.0,
-                run_dir=run_dir, progress_s=5.0, extra_args=extra)
+                run_dir=run_dir, progress_s=5.0, extra_args=extra, free_mavlink_ports=True)
     opts.update(kw)
     return MissionOptions(**opts)
 

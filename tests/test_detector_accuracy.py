@@ -9,7 +9,7 @@ import pytest
 from services.detector.data import altitude_for_gsd
 from services.detector.evaluate import TEST_SEED0, FrameResult, match, pr_at, render_heldout
 from services.detector.tiling import METRICS_PATH, WEIGHTS_PATH, Detector
-from shared.scenario import load_scenario
+from shared.scenario import load_scenario, wilson_lower
 
 pytestmark = pytest.mark.skipif(not WEIGHTS_PATH.exists(), reason="no shipped weights")
 
@@ -33,6 +33,15 @@ def test_shipped_weights_reach_the_goal():
 
 def test_metrics_file_is_what_the_scenario_reads():
     m = json.loads(METRICS_PATH.read_text())
-    assert m["boards"]["recall"] >= 0.90 and m["boards"]["precision"] >= 0.90
-    assert set(m["per_class"]) == {"target", "drifter", "boat"}
-    assert load_scenario("valun_bay").detector_recall == pytest.approx(m["boards"]["recall"])
+    b = m["boards"]
+    assert b["recall"] >= 0.90 and b["precision"] >= 0.90
+    assert b["tp"] == round(b["recall"] * b["n_gt"])
+    # the sensing model takes the lower end of the Wilson interval of tp of n_gt
+    assert load_scenario("valun_bay").detector_recall == pytest.approx(wilson_lower(b["tp"], b["n_gt"]))
+    # both resolutions report every class, with false positives per empty-sea frame
+    for per_class in (m["per_class"], m["sim_res"]["per_class"]):
+        assert set(per_class) == {"target", "drifter", "boat"}
+        for c in per_class.values():
+            assert {"precision", "recall", "ap50", "fp_per_empty_frame"} <= set(c)
+            assert c["fp_per_empty_frame"] is not None
+    assert m["full_res"]["n_empty"] > 0 and m["sim_res"]["n_empty"] > 0

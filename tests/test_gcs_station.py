@@ -149,3 +149,23 @@ def test_checkpoint_restore_and_journal_replay(tmp_path, scenario, potential):
 def test_corrupt_checkpoint_is_ignored(tmp_path, scenario):
     (tmp_path / "gcs-checkpoint.npz").write_bytes(b"not a zip")
     assert load_checkpoint(tmp_path, scenario.grid) is None
+
+
+@pytest.mark.parametrize("strategy", ["lawnmower", "expanding_square"])
+def test_live_pattern_strategies_command_the_pattern(scenario, potential, strategy):
+    """The IAMSAR baselines run in the live station too: no command before the search,
+    then the pattern laid over the probability area, flown leg by leg."""
+    st = Station(scenario, StationConfig(1, strategy), potential)
+    mission = scenario.mission(1)
+    hx, hy = scenario.frame.to_enu(scenario.land_unit.lat, scenario.land_unit.lon)
+    st.on_telemetry(telemetry(scenario, 1, hx, hy, mission.start_s - 10))
+    assert st.control_step(mission.start_s - 3) == []          # UAVs wait for the search start
+    st.on_telemetry(telemetry(scenario, 1, hx, hy, mission.start_s))
+    (cmd,) = st.control_step(mission.start_s)
+    assert cmd.action == "search" and cmd.speed_mps == pytest.approx(8.0)
+    wx, wy = scenario.frame.to_enu(cmd.waypoint_lat, cmd.waypoint_lon)
+    cx, cy = scenario.frame.to_enu(st.deployment.center.lat, st.deployment.center.lon)
+    assert math.hypot(wx - cx, wy - cy) < 1500.0                # the pattern lies over the area
+    # the commanded course points at the waypoint
+    want = math.degrees(math.atan2(wx - hx, wy - hy)) % 360
+    assert abs((cmd.course_deg - want + 180) % 360 - 180) < 1.0

@@ -14,7 +14,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 def test_shortened_mission_end_to_end(tmp_path):
     opts = MissionOptions(search_minutes=7.0, drift_scale=120.0, search_scale=8.0, web=False,
-                          run_dir=tmp_path / "run", drain_wall_s=30.0, progress_s=30.0)
+                          run_dir=tmp_path / "run", drain_wall_s=90.0, progress_s=30.0)
     m = run_mission(opts)
     out = tmp_path / "run"
     assert not m["interrupted"]

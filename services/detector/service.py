@@ -104,6 +104,7 @@ class DetectorService:
         self.latency: deque[float] = deque(maxlen=50)
         self.stop = threading.Event()
         self.bus: Bus | None = None
+        self.sub = None
 
     def count(self, name: str, n: int = 1) -> None:
         with self.lock:
@@ -149,6 +150,8 @@ class DetectorService:
         lat = list(self.latency)
         return ServiceStatus(SERVICE, self.args.instance, self.clock.now(), state, counters,
                              {"mean_latency_s": round(float(np.mean(lat)), 3) if lat else None,
+                              # captures waiting for inference (an accelerated mission outruns the CPU)
+                              "queue": self.sub.queue.qsize() if self.sub is not None else 0,
                               "weights": str(self.detector.weights_path), "thresholds": self.detector.thresholds,
                               "device": str(self.detector.device)})
 
@@ -156,7 +159,7 @@ class DetectorService:
         self.bus = Bus()
         self.bus.alive(self.keys.alive(SERVICE, self.args.instance))
         # one worker thread: captures are processed in arrival order; the queue absorbs bursts
-        self.bus.subscribe(self.keys.uav_capture("*"), self.on_capture, expect=ImageCapture, maxsize=1000)
+        self.sub = self.bus.subscribe(self.keys.uav_capture("*"), self.on_capture, expect=ImageCapture, maxsize=1000)
         status_key = self.keys.status(SERVICE)
         self.bus.publish_state(status_key, self.status("running"))
         print(f"valun {SERVICE} ready", flush=True)

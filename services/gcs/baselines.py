@@ -159,3 +159,53 @@ class WaypointFollower:
 
 def pattern_needs_return(uav: UavState, dt_s: float) -> bool:
     return needs_return(uav, margin_s=dt_s)
+
+
+class PatternController:
+    """The live GCS's IAMSAR patterns: the same command interface as HEDAC's controller
+    (services.gcs.hedac.HedacController.commands), the pattern laid over the probability
+    area the first time it is asked (at the search start), track spacing the footprint
+    width, battery return and landing as for HEDAC."""
+
+    def __init__(self, strategy: str, grid: SeaGrid, spacing_m: float, control_dt_s: float,
+                 home_radius_m: float = 30.0) -> None:
+        if strategy not in ("lawnmower", "expanding_square"):
+            raise ValueError(f"unknown pattern {strategy!r}")
+        self.strategy, self.grid, self.spacing_m = strategy, grid, spacing_m
+        self.control_dt_s, self.home_radius_m = control_dt_s, home_radius_m
+        self.follower: WaypointFollower | None = None
+
+    def lay(self, m: np.ndarray, uavs: list[UavState], t_s: float) -> None:
+        ids = sorted(u.uav_id for u in uavs)
+        by_id = {u.uav_id: u for u in uavs}
+        if self.strategy == "lawnmower":
+            pats = parallel_track(m, self.grid, [by_id[i].xy for i in ids], ids, self.spacing_m, t_s)
+        else:
+            pats = expanding_square(m, self.grid, ids, self.spacing_m, t_s)
+        self.follower = WaypointFollower({p.uav_id: p for p in pats})
+
+    def commands(self, uavs: list[UavState], t_s: float, paused: bool = False):
+        from services.gcs.hedac import Command
+
+        out = []
+        for uav in uavs:
+            if uav.mode not in ("search", "return", "hold"):
+                continue
+            if uav.mode == "search" and needs_return(uav, margin_s=self.control_dt_s):
+                uav.mode = "return"
+            if uav.mode == "return" and uav.home_distance_m() <= self.home_radius_m:
+                uav.mode = "landed"
+                out.append(Command(uav.uav_id, "land", uav.heading_deg, 0.0, uav.altitude_m, uav.home_x_m,
+                                   uav.home_y_m))
+                continue
+            if uav.mode == "return":
+                out.append(Command(uav.uav_id, "return", course_to(uav.home_x_m - uav.x_m, uav.home_y_m - uav.y_m),
+                                   uav.speed_mps, uav.altitude_m, uav.home_x_m, uav.home_y_m))
+            elif paused or uav.mode == "hold" or self.follower is None or uav.uav_id not in self.follower.patterns:
+                out.append(Command(uav.uav_id, "hold", uav.heading_deg, 0.0, uav.altitude_m, uav.x_m, uav.y_m))
+            else:
+                course = self.follower.course(uav, t_s)
+                wp = self.follower.next_waypoint(uav, t_s)
+                out.append(Command(uav.uav_id, "search", course, uav.speed_mps, uav.altitude_m,
+                                   float(wp[0]), float(wp[1])))
+        return out

@@ -223,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="valun gcs", description="ground control station: m field, sensing, HEDAC")
     ap.add_argument("--scenario", default="valun_bay")
     ap.add_argument("--mission-id", type=int, default=1)
-    ap.add_argument("--strategy", choices=("hedac",), default="hedac")
+    ap.add_argument("--strategy", choices=("hedac", "lawnmower", "expanding_square"), default="hedac")
     ap.add_argument("--state-dir", default="state/gcs")
     ap.add_argument("--checkpoint-every", type=int, default=20, help="control steps between checkpoints")
     ap.add_argument("--snapshot-hz", type=float, default=1.0)

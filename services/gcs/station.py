@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.gcs.baselines import PatternController
 from services.gcs.field import ProbabilityField, initial_uniform_disc, resample_flow
 from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, m_centroid
 from services.gcs.sensing import Sensor, capture_footprint
@@ -67,8 +68,8 @@ class StationConfig:
 
 class Station:
     def __init__(self, scenario: Scenario, cfg: StationConfig, potential: HedacPotential | None = None) -> None:
-        if cfg.strategy != "hedac":
-            raise ValueError(f"the live GCS runs hedac only (baselines are for `valun simulate`), got {cfg.strategy!r}")
+        if cfg.strategy not in ("hedac", "lawnmower", "expanding_square"):
+            raise ValueError(f"unknown strategy {cfg.strategy!r}: hedac | lawnmower | expanding_square")
         self.scenario, self.cfg = scenario, cfg
         self.grid = scenario.grid
         self.mission = scenario.mission(cfg.mission_id)
@@ -79,6 +80,10 @@ class Station:
                                                      float(scenario.hedac.get("beta", 0.1)))
         self.guidance = GuidanceConfig.from_scenario(scenario)
         self.controller = HedacController(self.potential, self.guidance)
+        # the IAMSAR baselines fly through the same station (sensing, battery, commands)
+        self.pattern = (None if cfg.strategy == "hedac" else
+                        PatternController(cfg.strategy, self.grid, scenario.camera.footprint_w_m,
+                                          float(scenario.hedac.get("control_dt_s", 3.0))))
         self.sensor = Sensor(self.grid, scenario.detector_recall,
                              cfg.sensing_model or str(scenario.hedac.get("sensing", "per_image")))
         cx, cy = scenario.frame.to_enu(self.deployment.center.lat, self.deployment.center.lon)
@@ -282,8 +287,14 @@ class Station:
             for uav in active:
                 if uav.mode in ("search", "hold"):
                     uav.mode = "return"
-        self.last_u = self.potential.solve(self.field.density())
-        cmds = self.controller.commands(active, self.last_u, m_centroid(self.field.m, self.grid), paused=self.paused)
+        if self.pattern is not None:
+            if self.pattern.follower is None and active:
+                self.pattern.lay(self.field.m, active, t_s)
+            cmds = self.pattern.commands(active, t_s, paused=self.paused)
+        else:
+            self.last_u = self.potential.solve(self.field.density())
+            cmds = self.controller.commands(active, self.last_u, m_centroid(self.field.m, self.grid),
+                                            paused=self.paused)
         out = []
         for c in cmds:
             self.seq += 1

@@ -51,6 +51,9 @@ class MissionOptions:
     extra_args: dict[str, list[str]] = field(default_factory=dict)  # service name -> extra argv
     # fault tests: called with the MissionContext on every loop pass (~10 Hz wall)
     # while the mission runs, and once after the search with every service still up
+    # a free UDP port per UAV's MAVLink link instead of 14550+10N: runs side by side
+    # (tests) must not fly each other's vehicles
+    free_mavlink_ports: bool = False
     on_tick: Callable[["MissionContext"], None] | None = None
     on_end: Callable[["MissionContext"], None] | None = None
 
@@ -140,6 +143,8 @@ def _to_toml(d: dict) -> str:
 def build_plan(scenario: Scenario, scenario_arg: str, opts: MissionOptions, state_dir: Path, net: Network):
     plan = service_plan(scenario, scenario_arg, opts.mission_id, state_dir, net)
     keep = []
+    ports = {uid: _free_port(socket.SOCK_DGRAM) for uid in scenario.mission(opts.mission_id).uavs} \
+        if opts.free_mavlink_ports else {}
     for spec in plan:
         if spec.name == "detector" and not opts.detector:
             continue
@@ -152,6 +157,9 @@ def build_plan(scenario: Scenario, scenario_arg: str, opts: MissionOptions, stat
             uid = int(spec.alive_instance)
             if uid in opts.capture_fail:
                 argv += ["--capture-fail-rate", str(opts.capture_fail[uid])]
+        if spec.command in ("sim-uav", "uav-agent") and int(spec.alive_instance) in ports:
+            i = argv.index("--mavlink") + 1
+            argv[i] = argv[i].rsplit(":", 1)[0] + f":{ports[int(spec.alive_instance)]}"
         argv += opts.extra_args.get(spec.name, [])
         keep.append(type(spec)(**{**spec.__dict__, "argv": tuple(argv)}))
     return keep
@@ -231,7 +239,8 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
                 pending = _detector_backlog(rec)
                 if n != n_last:
                     n_last, quiet_since = n, time.monotonic()
-                if pending == 0 or time.monotonic() - quiet_since > 15.0:
+                # done when the detector's queue is empty (its status every 2 s), or stuck
+                if (pending == 0 and time.monotonic() - quiet_since > 3.0) or time.monotonic() - quiet_since > 20.0:
                     break
                 stop.wait(0.5)
         print(_progress_line(scenario, clock, rec), flush=True)
