@@ -72,6 +72,7 @@ class ServiceSpec:
     ports: tuple[str, ...] = ()        # host:container ports a container publishes
     share_network_with: str | None = None  # container shares this service's network (loopback MAVLink)
     needs: tuple[str, ...] = ()        # started once these are ready (a receiver before its sender)
+    prefix: tuple[str, ...] = ()       # process backend: argv before the python command (e.g. `ip netns exec NS`)
 
     @property
     def command(self) -> str:
@@ -391,11 +392,14 @@ class ProcessSupervisor:
             c._log_file = open(c.log_path, "ab", buffering=0)
         c.log_offset = c.log_path.stat().st_size
         stamp = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
-        argv = [self.python, "-m", "shared.cli", *c.spec.argv]
+        argv = [*c.spec.prefix, self.python, "-m", "shared.cli", *c.spec.argv]
         c._log_file.write(f"=== {stamp} start {c.starts + 1}: valun {shlex.join(c.spec.argv)}\n".encode())
         c.log_offset = c.log_path.stat().st_size
         try:
-            c.proc = subprocess.Popen(argv, env=self.env, stdin=subprocess.DEVNULL, stdout=c._log_file,
+            # the clock as it is now: a child restarted after a change of time scale
+            # must not start from the anchor of the first start (it would run ahead)
+            env = {**self.env, "VALUN_CLOCK": self.clock.to_env()}
+            c.proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stdout=c._log_file,
                                       stderr=subprocess.STDOUT, start_new_session=True)
         except OSError as exc:
             c.proc, c.state, c.restart_at_mono = None, "backoff", time.monotonic() + self.max_backoff_s

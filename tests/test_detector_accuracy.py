@@ -7,7 +7,8 @@ import json
 import pytest
 
 from services.detector.data import altitude_for_gsd
-from services.detector.evaluate import TEST_SEED0, FrameResult, match, pr_at, render_heldout
+from services.detector.evaluate import (TEST_SEED0, FrameResult, fp_per_empty_frame, match, pr_at,
+                                        render_empty, render_heldout)
 from services.detector.tiling import METRICS_PATH, WEIGHTS_PATH, Detector
 from shared.scenario import load_scenario, wilson_lower
 
@@ -29,6 +30,20 @@ def test_shipped_weights_reach_the_goal():
     p, r, tp, fp = pr_at(st, det.threshold)
     assert st.n_gt >= 50
     assert r >= 0.90 and p >= 0.90, f"boards: recall {r:.3f} precision {p:.3f} ({tp} tp, {fp} fp of {st.n_gt})"
+
+
+def test_few_false_boards_on_empty_sea():
+    """Empty-sea frames at the simulator's width (what the onboard detector sees on
+    almost every capture of a search): hardly any board detections at the threshold."""
+    cam = load_scenario("valun_bay").camera
+    det = Detector(threads=1)
+    frames = []
+    for i in range(16):
+        img, labels, gsd = render_empty(cam, TEST_SEED0 + 6000 + i, cam.render_w_px)
+        assert labels == []
+        frames.append(FrameResult(labels, det.detect(img, gsd_m=gsd), empty=True))
+    # measured on 72 held-out empty frames: 0.125 per frame (metrics.json sim_res)
+    assert fp_per_empty_frame(frames, "target", det.threshold) <= 0.5
 
 
 def test_metrics_file_is_what_the_scenario_reads():

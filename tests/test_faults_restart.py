@@ -21,6 +21,7 @@ def test_gcs_and_flow_fit_killed_mid_mission_resume_from_their_checkpoints(tmp_p
         c = ctx.sup.child(name)
         assert c is not None and c.state == "ready", (name, c and c.state)
         s["killed"][name] = (ctx.clock.now(), c.pid)
+        s[f"commands_at_{name}_kill"] = ctx.rec.record.commands[1]
         os.killpg(c.pid, signal.SIGKILL)
 
     def on_tick(ctx):
@@ -41,6 +42,7 @@ def test_gcs_and_flow_fit_killed_mid_mission_resume_from_their_checkpoints(tmp_p
     def on_end(ctx):
         s["statuses"] = dict(ctx.rec.record.statuses)
         s["flows"] = list(ctx.rec.record.flows)
+        s["commands_end"] = ctx.rec.record.commands[1]
 
     metrics = run_mission(short_mission(run, search_minutes=5, on_tick=on_tick, on_end=on_end))
     assert set(s["killed"]) == {"flow-fit", "gcs"}, s["killed"]
@@ -68,10 +70,16 @@ def test_gcs_and_flow_fit_killed_mid_mission_resume_from_their_checkpoints(tmp_p
     gcs = s["statuses"]["gcs"]
     assert gcs.counters.get("restored", 0) >= 1, gcs.counters
     log_gcs = (run / "state" / "logs" / "gcs.log").read_text().split("start 2:")[1]
+    assert "Traceback" not in log_gcs
     assert "restored checkpoint" in log_gcs
-    # the mission completed: the search went on after the restart and m kept being sensed
-    assert restarted[-1][1] > first[1] and restarted[-1][2] > first[2]
-    assert restarted[-1][0] >= ctx_end(run) - 30.0
+    # on the mission clock as it is now (the search's scale), not the first start's
+    end_s = ctx_end(run)
+    assert all(t <= end_s + 120.0 for t, _, _ in restarted), [t - end_s for t, _, _ in restarted]
+    # the mission completed: the restarted GCS commanded the UAV again, the search went
+    # on to its end and m kept being sensed
+    assert s["commands_end"] >= s["commands_at_gcs_kill"] + 10, s
+    assert restarted[-1][1] > first[1] and restarted[-1][2] > first[2] + 0.01, (first, restarted[-1])
+    assert restarted[-1][0] >= end_s - 30.0
     assert metrics["eta_final"] > eta_before
 
 

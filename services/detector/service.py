@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import threading
 import time
 from collections import Counter, deque
@@ -33,6 +32,7 @@ from shared.bus import Bus
 from shared.camera import ground_sampling_distance_m
 from shared.clock import MissionClock
 from shared.keys import Keys
+from shared.lifecycle import stop_on_signals
 from shared.messages import Detection, ImageCapture, ServiceStatus
 from shared.scenario import load_scenario
 
@@ -191,10 +191,5 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     svc = DetectorService(args)
-
-    def on_signal(signum, frame):
-        svc.stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop_on_signals(svc.stop)
     return svc.run()

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
 import sys
 import threading
 import time
@@ -28,6 +27,7 @@ from collections import Counter
 from shared.bus import Bus
 from shared.clock import MissionClock
 from shared.keys import Keys
+from shared.lifecycle import stop_on_signals
 from shared.messages import ClockState, ServiceStatus
 from shared.scenario import load_scenario
 
@@ -211,12 +211,7 @@ class Gateway:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     gw = Gateway(args)
-
-    def on_signal(signum, frame):
-        gw.stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop_on_signals(gw.stop)
     return gw.run()
 
 

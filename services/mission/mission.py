@@ -54,6 +54,9 @@ class MissionOptions:
     # a free UDP port per UAV's MAVLink link instead of 14550+10N: runs side by side
     # (tests) must not fly each other's vehicles
     free_mavlink_ports: bool = False
+    prefix: dict[str, list[str]] = field(default_factory=dict)  # service name -> command prefix (netns tests)
+    router_host: str = "127.0.0.1"      # the router listens here (0.0.0.0: reachable from namespaces)
+    router_port: int | None = None      # None: a free one
     on_tick: Callable[["MissionContext"], None] | None = None
     on_end: Callable[["MissionContext"], None] | None = None
 
@@ -161,7 +164,8 @@ def build_plan(scenario: Scenario, scenario_arg: str, opts: MissionOptions, stat
             i = argv.index("--mavlink") + 1
             argv[i] = argv[i].rsplit(":", 1)[0] + f":{ports[int(spec.alive_instance)]}"
         argv += opts.extra_args.get(spec.name, [])
-        keep.append(type(spec)(**{**spec.__dict__, "argv": tuple(argv)}))
+        keep.append(type(spec)(**{**spec.__dict__, "argv": tuple(argv),
+                                  "prefix": tuple(opts.prefix.get(spec.name, spec.prefix))}))
     return keep
 
 
@@ -190,7 +194,8 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
     slow_at = mission.start_s - 60.0
     lead_s = 8.0
     clock = MissionClock(t0, opts.drift_scale, t0_wall_s=time.time() + lead_s)
-    net = Network.local(_free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM), "127.0.0.1",
+    net = Network.local(_free_port(socket.SOCK_DGRAM), opts.router_port or _free_port(socket.SOCK_STREAM),
+                        opts.router_host,
                         web_port=_free_port(socket.SOCK_STREAM))
     plan = build_plan(scenario, str(scen_path), opts, run_dir / "state", net)
     sup = ProcessSupervisor(plan, keys, clock, net.router_connect, run_dir / "state", status_interval_s=15.0)

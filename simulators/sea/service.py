@@ -32,7 +32,6 @@ import itertools
 import json
 import logging
 import math
-import signal
 import socket
 import sys
 import threading
@@ -45,6 +44,7 @@ from shared.bus import Bus
 from shared.clock import MissionClock
 from shared.geo import enu_to_course_speed
 from shared.keys import Keys
+from shared.lifecycle import stop_on_signals
 from shared.messages import ClockState, FlowField, GridSpec, SeaTruth, ServiceStatus, decode, encode
 from shared.scenario import load_scenario
 
@@ -361,12 +361,7 @@ class SeaSim:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     sim = SeaSim(args)
-
-    def on_signal(signum, frame):
-        sim.stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop_on_signals(sim.stop)
     return sim.run()
 
 
