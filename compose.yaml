@@ -65,7 +65,7 @@ services:
 
   web:
     <<: *valun
-    command: ["valun", "web", "--scenario", "valun_bay", "--port", "8080", "--host", "0.0.0.0"]
+    command: ["valun", "web", "--scenario", "valun_bay", "--mission-id", "1", "--port", "8080", "--state-dir", "/data/web", "--host", "0.0.0.0"]
     ports: ["8080:8080"]
     depends_on: [router]
 

@@ -144,7 +144,8 @@ def service_plan(scenario: Scenario, scenario_arg: str | None = None, mission_id
         ServiceSpec("gcs", ("gcs", "--scenario", s, "--mission-id", str(mission_id), "--strategy", "hedac",
                             "--state-dir", d("gcs")), "land unit", "gcs"),
         ServiceSpec("detector", ("detector", "serve", "--scenario", s), "onboard", "detector"),
-        ServiceSpec("web", ("web", "--scenario", s, "--port", str(net.web_port))
+        ServiceSpec("web", ("web", "--scenario", s, "--mission-id", str(mission_id), "--port", str(net.web_port),
+                            "--state-dir", d("web"))
                     + (("--host", net.web_host) if net.web_host else ()), "land unit", "web",
                     ports=(f"{net.web_port}:{net.web_port}",)),
     ]

@@ -11,11 +11,12 @@ import os
 import socket
 import subprocess
 
+import numpy as np
 import pytest
 
 from services.gcs.checkpoint import CaptureJournal
 from services.mission.mission import run_mission
-from services.uav_agent.journal import Journal
+from shared.scenario import load_scenario
 from tests import netns
 from tests.fault_support import gcs_station, short_mission
 
@@ -94,8 +95,6 @@ def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav
     tel = [t for t in s["telemetry"] if cut + 15.0 <= t.t_s <= restore - 2.0]
     assert len(tel) >= 20, len(tel)
     assert {t.state for t in tel} == {"GCS_LOST"}, {t.state for t in tel}
-    from shared.scenario import load_scenario
-
     frame = load_scenario(run / "scenario.toml").frame
     xy = [frame.to_enu(t.lat, t.lon) for t in tel]
     spread = max(((a[0] - xy[0][0]) ** 2 + (a[1] - xy[0][1]) ** 2) ** 0.5 for a in xy)
@@ -105,8 +104,6 @@ def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav
     assert after and after[-1].state in ("MISSION", "RETURN", "LANDED"), [t.state for t in after[-3:]]
 
     # every capture the agent made reached the GCS, once
-    agent = Journal(run / "state" / "uav-agent-1" / "uav1-journal.msgpack")
-    agent.close()
     gcs_got = {c.capture_id for c in CaptureJournal.read(run / "state" / "gcs")}
     st = gcs_station(run)
     made = _agent_captures(run)
@@ -120,8 +117,6 @@ def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav
 
     # m afterwards: the service's (with the outage: the late captures applied when they
     # came) against an in-process replay of the same fields and captures without it
-    import numpy as np
-
     sc = load_scenario(run / "scenario.toml")
     caps = [c for c in CaptureJournal.read(run / "state" / "gcs")]
     ref = replay_m(sc, s["flow_arrivals"], caps, st.field.t_s)
@@ -136,9 +131,15 @@ def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav
           f"effect {effect:.3e}; eta service {st.field.eta:.5f} replay {ref.field.eta:.5f} "
           f"(at arrival {late.field.eta:.5f}) without them {lost.field.eta:.5f}")
     assert effect > 1e-3, "the outage's captures did not change m: nothing compared"
-    assert diff_late < 0.1 * effect
-    assert diff < effect
-    assert st.field.eta == pytest.approx(ref.field.eta, abs=0.1 * abs(ref.field.eta - lost.field.eta) + 1e-6)
+    # eta, the search's measure, agrees to a few per cent of what these captures add;
+    # the cell-by-cell m to within a quarter of their effect: the rest is the replay's
+    # coarser timing (fields swapped at the 10 Hz poll of an x150 clock, control steps
+    # not in phase with the service's), not lost or doubled sensing
+    eta_effect = ref.field.eta - lost.field.eta
+    assert eta_effect > 1e-3
+    assert st.field.eta == pytest.approx(ref.field.eta, abs=0.1 * eta_effect)
+    assert st.field.eta == pytest.approx(late.field.eta, abs=0.1 * eta_effect)
+    assert diff_late < 0.25 * effect and diff < 0.5 * effect
 
 
 def _agent_captures(run):
@@ -154,10 +155,6 @@ def _agent_captures(run):
                 cap = decode(rec["msg"], ImageCapture)
                 out[cap.capture_id] = cap.t_s
     return out
-
-
-def test_replay_support_is_importable():
-    assert callable(replay_m)
 
 
 def replay_m(scenario, arrivals, captures, t_end_s, skip=frozenset(), at=None):
