@@ -173,7 +173,7 @@ def _progress_line(scenario: Scenario, clock: MissionClock, rec) -> str:
     r = rec.record
     ok = [f for f in r.flows if f.status == "ok"]
     fit = (f"fits {len(ok)} (E_d {ok[-1].E_d_mps:.3f} m/s, D {ok[-1].D_m2s:.2f} m2/s)" if ok else "fits 0")
-    eta = f"eta {r.last_snapshot.eta:.3f}" if r.last_snapshot is not None else "eta -"
+    eta = f"eta {max(r.last_snapshot.eta, 0.0):.3f}" if r.last_snapshot is not None else "eta -"
     caps = list(r.captures.values())
     dets = sum(1 for d in r.detections if d.cls == "target")
     return (f"  {scenario.unix_to_clock(clock.now())}  x{clock.scale:g}  fixes {len(r.fixes)}  {fit}  {eta}  "

@@ -165,18 +165,21 @@ def estimated_paths(scenario: Scenario, flows: list[FlowField], start_xy_m: np.n
     grids = [grid_of(f.grid) for f in ok]
     times = np.array([f.t_valid_s for f in ok])
 
-    def vel(p, t):
-        k = max(0, int(np.searchsorted(times, t, side="right")) - 1)
+    def vel(p, k):
         g, f = grids[k], ok[k]
         return np.stack([g.bilinear(f.u_mps, p[:, 0], p[:, 1]), g.bilinear(f.v_mps, p[:, 0], p[:, 1])], axis=1)
 
     t = t0_s
     while t < t1_s - 1e-6:
+        # each step stays inside one steady window (steps end at the next field's start)
+        k = max(0, int(np.searchsorted(times, t, side="right")) - 1)
         h = min(dt_s, t1_s - t)
-        k1 = vel(xy, t)
-        k2 = vel(xy + 0.5 * h * k1, t + 0.5 * h)
-        k3 = vel(xy + 0.5 * h * k2, t + 0.5 * h)
-        k4 = vel(xy + h * k3, t + h)
+        if k + 1 < len(times) and times[k + 1] > t:
+            h = min(h, times[k + 1] - t)
+        k1 = vel(xy, k)
+        k2 = vel(xy + 0.5 * h * k1, k)
+        k3 = vel(xy + 0.5 * h * k2, k)
+        k4 = vel(xy + h * k3, k)
         xy = xy + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         t += h
         out.append(xy.copy())
@@ -300,7 +303,7 @@ def figure_m(scenario: Scenario, mission: MissionSpec, record: MissionRecord, sn
             ax.plot(dxy[:, 0] / 1000, dxy[:, 1] / 1000, "x", color="red", ms=5, mew=1.5, zorder=10,
                     label="target detections")
         ax.legend(loc="lower left", fontsize=8)
-    ax.set_title(f"{title} {scenario.unix_to_clock(snap.t_s)}  eta={snap.eta:.3f}", fontsize=9)
+    ax.set_title(f"{title} {scenario.unix_to_clock(snap.t_s)}  eta={max(snap.eta, 0.0):.3f}", fontsize=9)
     return _fig_png(fig)
 
 
