@@ -3,6 +3,16 @@ corrupt payloads counted."""
 import threading
 import time
 
+
+def eventually(pred, timeout_s=10.0):
+    """Poll ``pred`` until true (loaded CI machines deliver late, never wrongly)."""
+    t_end = time.time() + timeout_s
+    while time.time() < t_end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return pred()
+
 import numpy as np
 
 from shared.bus import Bus
@@ -22,18 +32,16 @@ def test_pubsub_latest_and_liveliness(router):
 
         b.subscribe(keys.status("*"), on, expect=ServiceStatus)
         b.subscribe(keys.status("*"), lambda k, m: None)  # a second subscriber on the same key
-        time.sleep(0.3)
+        time.sleep(0.5)
         a.put_raw(keys.status("junk"), b"\x93garbage")  # corrupt: counted, not delivered
         a.publish_state(keys.status("x"), ServiceStatus("x", "1", 1.0, "running", {"n": 3}))
-        assert ev.wait(5)
+        assert ev.wait(15)
         assert got[0].counters == {"n": 3}
-        time.sleep(0.2)
-        assert b.counters["decode_errors"] >= 1
+        assert eventually(lambda: b.counters["decode_errors"] >= 1)
         latest = b.get_latest(keys.status("*"), ServiceStatus)
         assert [m.service for m in latest] == ["x"]
         a.alive(keys.alive("svc", "1"))
-        time.sleep(0.3)
-        assert b.alive_now(keys.alive("svc", "*")) == [keys.alive("svc", "1")]
+        assert eventually(lambda: b.alive_now(keys.alive("svc", "*")) == [keys.alive("svc", "1")])
         snap = FieldSnapshot(2.0, GridSpec(0, 0, 20, 4, 3), np.ones((3, 4), np.float32), 0.1, 0.0, 0.4, 1.0)
         a.publish_state(keys.field_snapshot, snap)
         (late,) = b.get_latest(keys.field_snapshot)
