@@ -38,13 +38,16 @@ def test_pubsub_latest_and_liveliness(router):
         assert ev.wait(15)
         assert got[0].counters == {"n": 3}
         assert eventually(lambda: b.counters["decode_errors"] >= 1)
-        latest = b.get_latest(keys.status("*"), ServiceStatus)
+        latest = []
+        assert eventually(lambda: latest.extend(b.get_latest(keys.status("*"), ServiceStatus)) or latest)
         assert [m.service for m in latest] == ["x"]
         a.alive(keys.alive("svc", "1"))
         assert eventually(lambda: b.alive_now(keys.alive("svc", "*")) == [keys.alive("svc", "1")])
         snap = FieldSnapshot(2.0, GridSpec(0, 0, 20, 4, 3), np.ones((3, 4), np.float32), 0.1, 0.0, 0.4, 1.0)
         a.publish_state(keys.field_snapshot, snap)
-        (late,) = b.get_latest(keys.field_snapshot)
+        replies = []
+        assert eventually(lambda: replies.extend(b.get_latest(keys.field_snapshot)) or replies)
+        late = replies[0]
         assert late.m.shape == (3, 4) and late.eta == 0.1
     finally:
         a.close()

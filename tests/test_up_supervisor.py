@@ -37,7 +37,7 @@ def test_plan_has_the_agreed_command_lines():
     assert argv["sim-uav-2"] == "sim-uav --scenario valun_bay --id 2 --mavlink udpout:127.0.0.1:14570 --image-dir /st/sim-uav-2/images"
     assert argv["uav-agent-1"] == "uav-agent --scenario valun_bay --id 1 --mavlink udpin:127.0.0.1:14560 --state-dir /st/uav-agent-1"
     assert argv["detector"] == "detector serve --scenario valun_bay"
-    assert argv["web"] == "web --scenario valun_bay --port 8080"
+    assert argv["web"] == "web --scenario valun_bay --mission-id 1 --port 8080 --state-dir /st/web"
     assert plan["sea-sim"].needs == ("gateway",) and plan["sim-uav-1"].needs == ("uav-agent-1",)
     # every command is a registered valun subcommand
     for s in plan.values():
