@@ -18,6 +18,17 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 
 
+def eventually(pred, timeout_s: float = 10.0) -> bool:
+    """Poll ``pred`` until true or ``timeout_s`` (loaded CI machines deliver late, never
+    wrongly); returns the last result."""
+    t_end = time.time() + timeout_s
+    while time.time() < t_end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return bool(pred())
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))

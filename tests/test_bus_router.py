@@ -3,17 +3,8 @@ corrupt payloads counted."""
 import threading
 import time
 
-
-def eventually(pred, timeout_s=10.0):
-    """Poll ``pred`` until true (loaded CI machines deliver late, never wrongly)."""
-    t_end = time.time() + timeout_s
-    while time.time() < t_end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()
-
 import numpy as np
+from conftest import eventually
 
 from shared.bus import Bus
 from shared.keys import Keys

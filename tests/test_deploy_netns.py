@@ -13,6 +13,7 @@ import time
 import pytest
 
 import netns
+from conftest import eventually
 
 pytestmark = pytest.mark.integration
 
@@ -33,14 +34,6 @@ def _received(proc: netns.HostProc) -> list[tuple[int, float]]:
             out.append((int(parts[1]), float(parts[2])))
     return out
 
-
-def _wait_until(pred, timeout_s: float) -> bool:
-    t_end = time.time() + timeout_s
-    while time.time() < t_end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()
 
 
 def test_namespaces_are_removed_on_failure():
@@ -102,7 +95,7 @@ def _start_stream(net: netns.Network, tmp_path, lease_ms: int | None = None) -> 
     sub.wait_for("probe ready", 30)
     pub = net.popen("pub", [sys.executable, PROBE, "pub", "valun/t/probe", "--period", "0.05"],
                     tmp_path / "pub.log", env)
-    assert _wait_until(lambda: len(_received(sub)) >= 10, 30), sub.output()[-2000:]
+    assert eventually(lambda: len(_received(sub)) >= 10, 30), sub.output()[-2000:]
     return pub, sub
 
 
@@ -132,7 +125,7 @@ def test_cutting_a_link_stops_delivery_and_restoring_resumes_it(tmp_path):
                             if line.startswith("sent") and t_cut < float(line.split()[2]) < t_restore)
         assert n_sent_in_cut >= 20
         # delivery resumes, the messages published during the outage included
-        assert _wait_until(lambda: any(r[1] > t_restore for r in _received(sub)), 15), "no delivery after restore"
+        assert eventually(lambda: any(r[1] > t_restore for r in _received(sub)), 15), "no delivery after restore"
         time.sleep(1.0)
         _assert_complete(pub, sub)
 
@@ -147,7 +140,7 @@ def test_an_outage_longer_than_the_lease_closes_the_session_and_the_client_recon
         with net.outage("pub"):
             time.sleep(4.0)
         t_restore = time.time()
-        assert _wait_until(lambda: any(r[1] > t_restore for r in _received(sub)), 10), \
+        assert eventually(lambda: any(r[1] > t_restore for r in _received(sub)), 10), \
             f"the client did not reconnect:\n{pub.output()[-1500:]}"
         resumed = min(r[1] for r in _received(sub) if r[1] > t_restore) - t_restore
         assert resumed < 8.0

@@ -103,6 +103,33 @@ def face_velocities(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray) -> tupl
 def _van_leer(r: np.ndarray) -> np.ndarray:
     return (r + np.abs(r)) / (1.0 + np.abs(r))
 
+def _advective_flux(m: np.ndarray, c: np.ndarray, scheme: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Advective mass crossing each face along axis 1 in one sub-step.
+
+    ``m`` [ny, nx] probability per cell, ``c`` [ny, nx+1] Courant numbers (u dt / h) on
+    the faces, positive towards +axis. Returns (F [ny, nx+1], m_left, m_right): the flux
+    and the cells either side of each face (zero outside). ``tvd`` is van Leer-limited
+    second order, otherwise first-order upwind."""
+    ny, nx = m.shape
+    mp = np.zeros((ny, nx + 2))  # m padded with one zero column each side
+    mp[:, 1:-1] = m
+    m_left, m_right = mp[:, :-1], mp[:, 1:]
+    if scheme != "tvd":
+        return np.where(c > 0, c * m_left, c * m_right), m_left, m_right
+    mp2 = np.zeros((ny, nx + 4))
+    mp2[:, 2:-2] = m
+    # upwind-side slope ratios for positive and negative face velocity
+    d = np.diff(mp2, axis=1)  # [ny, nx+3]; d[:, k] = mp2[k+1] - mp2[k]
+    dc = d[:, 1:-1]  # across the face
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r_pos = np.where(dc != 0, d[:, :-2] / dc, 0.0)
+        r_neg = np.where(dc != 0, d[:, 2:] / dc, 0.0)
+    a = np.abs(c)
+    face_pos = m_left + 0.5 * _van_leer(r_pos) * (1 - a) * dc
+    face_neg = m_right - 0.5 * _van_leer(r_neg) * (1 - a) * dc
+    return np.where(c > 0, c * face_pos, c * face_neg), m_left, m_right
+
+
 
 @dataclass
 class ProbabilityField:
@@ -224,49 +251,17 @@ class ProbabilityField:
         uf = self._uf[j0:j1, i0:i1 + 1]
         vf = self._vf[j0:j1 + 1, i0:i1]
         h = self.grid.cell_m
-        ny, nx = m.shape
         # x faces: Fx[:, i] = mass crossing the face west of cell i eastward in dt
         cx = uf * (dt / h)
-        mp = np.zeros((ny, nx + 2))  # m padded with one zero column each side
-        mp[:, 1:-1] = m
-        m_left, m_right = mp[:, :-1], mp[:, 1:]  # [ny, nx+1] cells either side of each face
-        if self.scheme == "tvd":
-            mp2 = np.zeros((ny, nx + 4))
-            mp2[:, 2:-2] = m
-            # upwind-side slope ratios for positive and negative face velocity
-            d = np.diff(mp2, axis=1)  # [ny, nx+3]; d[:, k] = mp2[k+1] - mp2[k]
-            dc = d[:, 1:-1]  # across the face
-            with np.errstate(divide="ignore", invalid="ignore"):
-                r_pos = np.where(dc != 0, d[:, :-2] / dc, 0.0)
-                r_neg = np.where(dc != 0, d[:, 2:] / dc, 0.0)
-            a = np.abs(cx)
-            face_pos = m_left + 0.5 * _van_leer(r_pos) * (1 - a) * dc
-            face_neg = m_right - 0.5 * _van_leer(r_neg) * (1 - a) * dc
-            Fx = np.where(cx > 0, cx * face_pos, cx * face_neg)
-        else:
-            Fx = np.where(cx > 0, cx * m_left, cx * m_right)
+        Fx, m_left, m_right = _advective_flux(m, cx, self.scheme)
         # open box edges: upwind-only, nothing flows in; inner window edges: closed
         Fx[:, 0] = np.minimum(cx[:, 0], 0.0) * m[:, 0] if i0 == 0 else 0.0
         Fx[:, -1] = np.maximum(cx[:, -1], 0.0) * m[:, -1] if i1 == nx_all else 0.0
 
         cy = vf * (dt / h)
-        mq = np.zeros((ny + 2, nx))
-        mq[1:-1, :] = m
-        m_below, m_above = mq[:-1, :], mq[1:, :]
-        if self.scheme == "tvd":
-            mq2 = np.zeros((ny + 4, nx))
-            mq2[2:-2, :] = m
-            d = np.diff(mq2, axis=0)
-            dc = d[1:-1, :]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                r_pos = np.where(dc != 0, d[:-2, :] / dc, 0.0)
-                r_neg = np.where(dc != 0, d[2:, :] / dc, 0.0)
-            a = np.abs(cy)
-            face_pos = m_below + 0.5 * _van_leer(r_pos) * (1 - a) * dc
-            face_neg = m_above - 0.5 * _van_leer(r_neg) * (1 - a) * dc
-            Fy = np.where(cy > 0, cy * face_pos, cy * face_neg)
-        else:
-            Fy = np.where(cy > 0, cy * m_below, cy * m_above)
+        # y faces: the same scheme along axis 0 (transposed views, no copies)
+        Fy_t, m_below_t, m_above_t = _advective_flux(m.T, cy.T, self.scheme)
+        Fy, m_below, m_above = Fy_t.T, m_below_t.T, m_above_t.T
         Fy[0, :] = np.minimum(cy[0, :], 0.0) * m[0, :] if j0 == 0 else 0.0
         Fy[-1, :] = np.maximum(cy[-1, :], 0.0) * m[-1, :] if j1 == ny_all else 0.0
 
