@@ -20,6 +20,19 @@ Every child gets ``VALUN_CLOCK`` (one mission clock anchor for all) and
 ``keys.clock`` and its own ServiceStatus (per-service state in ``detail``) on
 ``keys.status("supervisor")``, both as state streams, and writes the same status to
 ``<state-dir>/supervisor.json``.
+
+Secure deployment (how the land unit runs): ``valun up --credentials DIR`` with DIR
+the output (or install dir) of deploy/make_credentials.py. The router runs the
+``land-router`` bundle's configuration (TLS listener, users, access control); each child
+gets ``VALUN_ZENOH_CONFIG=DIR/<bundle>/zenoh.json5`` of its own user and no
+``VALUN_ZENOH_CONNECT``/``MODE`` (they would replace the TLS endpoint); the supervisor's
+own session uses the ``supervisor`` bundle. The bundle of a service is the one whose
+MANIFEST.json service and instance (deploy/topology.py) are the service's liveliness
+name. Clients of the remote workstation's router (flow-fit) get that router started
+too (``workstation-router``, joining the land router over TLS as user ``workstation``,
+as in the paper); ``--no-remote`` leaves them out where the workstation runs them. A
+planned service without a bundle, a bundle of another mission or a port clash is an
+error before anything starts. Process backend only.
 """
 from __future__ import annotations
 
@@ -37,7 +50,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -53,6 +66,7 @@ WEB_PORT = 8080
 MAVLINK_BASE_PORT = 14550
 COMPOSE_DATA_DIR = "/data"
 READY_RE = re.compile(rb"valun [\w-]+ ready")
+REMOTE = "remote workstation"  # ServiceSpec.where of the services the paper runs off the land unit
 
 
 # ======================================================================================
@@ -73,6 +87,7 @@ class ServiceSpec:
     share_network_with: str | None = None  # container shares this service's network (loopback MAVLink)
     needs: tuple[str, ...] = ()        # started once these are ready (a receiver before its sender)
     prefix: tuple[str, ...] = ()       # process backend: argv before the python command (e.g. `ip netns exec NS`)
+    zenoh_config: str | None = None    # secure deployment: its bundle's zenoh.json5 (VALUN_ZENOH_CONFIG)
 
     @property
     def command(self) -> str:
@@ -140,7 +155,7 @@ def service_plan(scenario: Scenario, scenario_arg: str | None = None, mission_id
         ServiceSpec("gateway", ("gateway", "--scenario", s, "--udp", net.ais_listen, "--log-dir", d("gateway", "nmea")),
                     "land unit", "gateway", ports=(f"{net.ais_listen.rsplit(':', 1)[1]}:{net.ais_listen.rsplit(':', 1)[1]}/udp",)),
         ServiceSpec("flow-fit", ("flow-fit", "--scenario", s, "--state-dir", d("flow-fit")),
-                    "remote workstation", "flow-fit"),
+                    REMOTE, "flow-fit"),
         ServiceSpec("gcs", ("gcs", "--scenario", s, "--mission-id", str(mission_id), "--strategy", "hedac",
                             "--state-dir", d("gcs")), "land unit", "gcs"),
         ServiceSpec("detector", ("detector", "serve", "--scenario", s), "onboard", "detector"),
@@ -197,11 +212,153 @@ def mission_start(scenario: Scenario, mission_id: int, start: str) -> float:
     raise ValueError(f"bad --start {start!r}: deployment | mission | now | HH:MM[:SS]")
 
 
-def child_env(clock: MissionClock, connect: str, base: dict[str, str] | None = None) -> dict[str, str]:
+def child_env(clock: MissionClock, connect: str, base: dict[str, str] | None = None,
+              zenoh_config: str | None = None) -> dict[str, str]:
+    """A child's environment: the mission clock, and either the router's endpoint
+    (``VALUN_ZENOH_CONNECT``) or, in a secure deployment, its own client configuration
+    (``VALUN_ZENOH_CONFIG``) without ``VALUN_ZENOH_CONNECT``/``MODE``, which would
+    replace the configuration's TLS endpoint."""
     env = dict(os.environ if base is None else base)
-    env.update({"VALUN_CLOCK": clock.to_env(), "VALUN_ZENOH_CONNECT": connect, "VALUN_ZENOH_MODE": "client",
-                "PYTHONUNBUFFERED": "1", "MAVLINK20": "1"})
+    env.update({"VALUN_CLOCK": clock.to_env(), "PYTHONUNBUFFERED": "1", "MAVLINK20": "1"})
+    if zenoh_config:
+        env.pop("VALUN_ZENOH_CONNECT", None)
+        env.pop("VALUN_ZENOH_MODE", None)
+        env["VALUN_ZENOH_CONFIG"] = zenoh_config
+    else:
+        env.pop("VALUN_ZENOH_CONFIG", None)  # one from the shell would not fit the plain router
+        env.update({"VALUN_ZENOH_CONNECT": connect, "VALUN_ZENOH_MODE": "client"})
     return env
+
+
+# ======================================================================================
+# Secure deployment: the credentials bundles of deploy/make_credentials.py
+# ======================================================================================
+
+LAND_ROUTER_BUNDLE = "land-router"
+WORKSTATION_ROUTER_BUNDLE = "workstation-router"
+SUPERVISOR_BUNDLE = "supervisor"
+
+
+class CredentialsError(ValueError):
+    """The credentials folder does not fit the plan (found before anything starts)."""
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """The ``--out`` folder of deploy/make_credentials.py (or its install dir): one bundle
+    per Zenoh user, and ``MANIFEST.json``, which names each bundle's service and instance
+    as deploy/topology.py defines them. A planned service's bundle is the one with its
+    liveliness service and instance: topology.py stays the one place mapping services to
+    users."""
+
+    root: Path
+    manifest: dict
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Credentials":
+        root = Path(path).resolve()
+        mf = root / "MANIFEST.json"
+        try:
+            manifest = json.loads(mf.read_text())
+        except FileNotFoundError:
+            raise CredentialsError(f"{mf} not found: --credentials takes the --out folder of "
+                                   "deploy/make_credentials.py (or the --install-dir it was made for)") from None
+        except (OSError, ValueError) as exc:
+            raise CredentialsError(f"cannot read {mf}: {exc}") from exc
+        if not isinstance(manifest, dict) or not isinstance(manifest.get("bundles"), dict) \
+                or not manifest.get("land_router"):
+            raise CredentialsError(f"{mf} is not a manifest of deploy/make_credentials.py (no bundles/land_router)")
+        inst = Path(manifest.get("install_dir") or root)
+        # the configurations name their certificates by absolute path under the install dir
+        if inst.resolve() != root and not (inst / LAND_ROUTER_BUNDLE).is_dir():
+            raise CredentialsError(f"the bundles in {root} were made for --install-dir {inst} and their "
+                                   f"configurations name files there: copy them to {inst} and pass "
+                                   f"--credentials {inst}")
+        return cls(root, manifest)
+
+    @property
+    def bundles(self) -> dict[str, dict]:
+        return self.manifest["bundles"]
+
+    @property
+    def land_router(self) -> str:
+        """The endpoint the land unit's clients connect to (``tls/<land host>:<port>``)."""
+        return self.manifest["land_router"]
+
+    def config(self, bundle: str) -> str:
+        """Path of ``bundle``'s zenoh.json5, checked to exist and be readable."""
+        path = self.root / bundle / "zenoh.json5"
+        if bundle not in self.bundles or not path.is_file():
+            raise CredentialsError(f"no {bundle!r} bundle in {self.root} (bundles: {sorted(self.bundles)})")
+        if not os.access(path, os.R_OK):
+            raise CredentialsError(f"{path} is not readable by uid {os.getuid()}: bundles are mode 0600, "
+                                   "for the account that runs the services")
+        return str(path)
+
+    def bundle_for(self, spec: ServiceSpec) -> str:
+        """The bundle (user) of a planned service: the role with its service and instance."""
+        instance = "" if spec.alive_instance == "*" else spec.alive_instance
+        found = [name for name, b in self.bundles.items()
+                 if b.get("service") == spec.alive_service and str(b.get("instance", "")) == instance]
+        if len(found) != 1:
+            what = f"{spec.alive_service}" + (f" {instance}" if instance else "")
+            users = sorted(n for n, b in self.bundles.items() if "service" in b)
+            raise CredentialsError(
+                f"{'no' if not found else 'more than one'} bundle for {spec.name} ({what}) in {self.root} "
+                f"(service users: {users}): regenerate with deploy/make_credentials.py (--uavs/--uav-id for the "
+                "UAVs, --simulation for the simulators) or leave it out (--only, --no-sim, --no-remote)")
+        return found[0]
+
+    def workstation_router(self, land_listen: list[str]) -> ServiceSpec:
+        """The remote workstation's router (paper topology: it joins the land router over
+        TLS as one user; the workstation's services are its loopback clients)."""
+        cfg = self.config(WORKSTATION_ROUTER_BUNDLE)
+        ws_listen = self.bundles[WORKSTATION_ROUTER_BUNDLE].get("listen", [])
+        for a in ws_listen:
+            for b in land_listen:
+                if _endpoints_clash(a, b):
+                    raise CredentialsError(
+                        f"the workstation router would listen on {a}, which the land router's {b} already "
+                        "takes on this machine: regenerate the credentials with --workstation-port <other port>, "
+                        "or leave flow-fit out (--no-remote, --only)")
+        return ServiceSpec(WORKSTATION_ROUTER_BUNDLE, ("router", "--config", cfg), REMOTE,
+                           alive_service="", zenoh_config=cfg)
+
+    def secure_plan(self, plan: list[ServiceSpec], mission: str) -> list[ServiceSpec]:
+        """``plan`` with every service on its bundle's configuration, the land router on
+        the TLS/ACL configuration, and the workstation router before the services that
+        are its clients. Raises :class:`CredentialsError` for anything missing."""
+        if self.manifest.get("mission") != mission:
+            # the ACL names the mission's keys: another mission's services would be denied everything
+            raise CredentialsError(f"the credentials in {self.root} are for mission {self.manifest.get('mission')!r}, "
+                                   f"not {mission!r}: make them with --mission {mission}")
+        self.config(SUPERVISOR_BUNDLE)
+        land_cfg = self.config(LAND_ROUTER_BUNDLE)
+        land_listen = self.bundles[LAND_ROUTER_BUNDLE].get("listen", [])
+        ws_endpoints = set(self.bundles.get(WORKSTATION_ROUTER_BUNDLE, {}).get("listen", []))
+        out: list[ServiceSpec] = []
+        for spec in plan:
+            if spec.name == "router":
+                out.append(replace(spec, argv=("router", "--config", land_cfg), zenoh_config=land_cfg))
+                continue
+            bundle = self.bundle_for(spec)
+            if self.bundles[bundle].get("connect") in ws_endpoints:  # a client of the workstation router
+                if not any(s.name == WORKSTATION_ROUTER_BUNDLE for s in out):
+                    out.append(self.workstation_router(land_listen))
+                spec = replace(spec, needs=spec.needs + (WORKSTATION_ROUTER_BUNDLE,))
+            out.append(replace(spec, zenoh_config=self.config(bundle)))
+        return out
+
+
+def _endpoints_clash(a: str, b: str) -> bool:
+    """True when two listen endpoints (``proto/host:port``) cannot both bind on one host."""
+    try:
+        ha, pa = a.split("/", 1)[1].split("#")[0].rsplit(":", 1)
+        hb, pb = b.split("/", 1)[1].split("#")[0].rsplit(":", 1)
+    except (IndexError, ValueError):
+        return False
+    wildcard = ("0.0.0.0", "[::]", "::", "")
+    return pa == pb and (ha == hb or ha in wildcard or hb in wildcard)
 
 
 # ======================================================================================
@@ -211,11 +368,13 @@ def child_env(clock: MissionClock, connect: str, base: dict[str, str] | None = N
 class AliveWatch:
     """Liveliness tokens under ``keys.alive()`` seen through a bus client."""
 
-    def __init__(self, keys: Keys, connect: str) -> None:
+    def __init__(self, keys: Keys, connect: str, zenoh_config: str | None = None) -> None:
         from shared.bus import Bus  # zenoh only when a supervisor runs
 
         self.keys = keys
-        self.bus = Bus(mode="client", connect=[connect])
+        # with a configuration (the supervisor's bundle) its endpoints count, never the environment's
+        self.bus = Bus(mode="client", connect=[], config_file=zenoh_config) if zenoh_config else \
+            Bus(mode="client", connect=[connect])
         self._tokens: set[tuple[str, str]] = set()
         self._lock = threading.Lock()
         self.bus.watch_alive(keys.alive("*", "*"), self._on_change)
@@ -226,7 +385,11 @@ class AliveWatch:
         with self._lock:
             (self._tokens.add if alive else self._tokens.discard)(tok)
 
-    def is_alive(self, spec: ServiceSpec) -> bool:
+    def is_alive(self, spec: ServiceSpec) -> bool | None:
+        """Whether ``spec`` is on the bus; None when it shows nowhere on it (the
+        workstation router: the land router's clients cannot see it)."""
+        if not spec.alive_service:
+            return None
         if spec.alive_service == "router":  # the router has no token: alive while our session reaches it
             try:
                 return bool(self.bus.session.info.routers_zid())
@@ -274,8 +437,13 @@ class ProcessSupervisor:
                  state_dir: str | Path, restart_backoff_s: float = 1.0, max_backoff_s: float = 30.0,
                  stable_after_s: float = 30.0, max_restarts: int = -1, stop_timeout_s: float = 10.0,
                  status_interval_s: float = 10.0, python: str = sys.executable,
-                 on_status: Callable[[list[dict[str, Any]]], None] | None = None) -> None:
+                 on_status: Callable[[list[dict[str, Any]]], None] | None = None,
+                 zenoh_config: str | None = None) -> None:
+        """``connect``: the router's endpoint (for the children without a bundle, and
+        shown in the status); ``zenoh_config``: the supervisor's own client configuration
+        (a secure deployment's ``supervisor`` bundle), else it connects to ``connect``."""
         self.plan, self.keys, self.clock, self.connect = plan, keys, clock, connect
+        self.zenoh_config = zenoh_config
         self.state_dir = Path(state_dir).resolve()
         self.log_dir = self.state_dir / "logs"
         self.run_dir = self.state_dir / "run"
@@ -315,7 +483,7 @@ class ProcessSupervisor:
                 if time.monotonic() > t_end:
                     raise TimeoutError(f"router not ready within {router_timeout_s}s:\n{self.tail(router)}")
                 time.sleep(0.05)
-        self.watch = AliveWatch(self.keys, self.connect)
+        self.watch = AliveWatch(self.keys, self.connect, self.zenoh_config)
         self.status_bus = self.watch.bus
         self.status_bus.publish_state(self.keys.clock, self.clock.state)
         self.status_bus.alive(self.keys.alive("supervisor", socket.gethostname()))
@@ -399,7 +567,7 @@ class ProcessSupervisor:
         try:
             # the clock as it is now: a child restarted after a change of time scale
             # must not start from the anchor of the first start (it would run ahead)
-            env = {**self.env, "VALUN_CLOCK": self.clock.to_env()}
+            env = child_env(self.clock, self.connect, self.env, c.spec.zenoh_config)
             c.proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stdout=c._log_file,
                                       stderr=subprocess.STDOUT, start_new_session=True)
         except OSError as exc:
@@ -419,6 +587,8 @@ class ProcessSupervisor:
             c.state, self._dirty = "ready", True
             log.info("%s: ready", c.spec.name)
         alive = self.watch.is_alive(c.spec) if self.watch is not None else False
+        if alive is None:  # nothing to watch on the bus: alive while the process is up and ready
+            alive = c.state == "ready" and c.proc.poll() is None
         if alive != c.alive:
             c.alive, self._dirty = alive, True
         rc = c.proc.poll()
@@ -557,10 +727,11 @@ def _signal_group(pid: int | None, sig: int) -> None:
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    head = f"{'service':<14} {'state':<8} {'alive':<5} {'pid':>7} {'restarts':>8}  where"
+    w = max([14] + [len(r["name"]) for r in rows])
+    head = f"{'service':<{w}} {'state':<8} {'alive':<5} {'pid':>7} {'restarts':>8}  where"
     lines = [head]
     for r in rows:
-        lines.append(f"{r['name']:<14} {r['state']:<8} {'yes' if r['alive'] else 'no':<5} "
+        lines.append(f"{r['name']:<{w}} {r['state']:<8} {'yes' if r['alive'] else 'no':<5} "
                      f"{r['pid'] or '-':>7} {r['restarts']:>8}  {r['where']}")
     return "\n".join(lines)
 
@@ -695,12 +866,19 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--backend", choices=("process", "docker"), default="process")
     ap.add_argument("--only", default=None, help="comma-separated services to run (the router always runs)")
     ap.add_argument("--no-sim", action="store_true", help="leave out the simulators (a real deployment)")
+    ap.add_argument("--no-remote", action="store_true",
+                    help="leave out the remote workstation's services (flow-fit): the land unit of a real "
+                         "deployment, where the workstation runs them")
     ap.add_argument("--time-scale", type=float, default=1.0, help="mission seconds per wall second")
     ap.add_argument("--start", default="deployment",
                     help="mission time at start: deployment | mission | now | HH:MM[:SS] (default deployment)")
     ap.add_argument("--state-dir", default="state", help="logs, pids, service state (default ./state)")
-    ap.add_argument("--router-port", type=int, default=ROUTER_PORT)
-    ap.add_argument("--router-host", default="0.0.0.0", help="address the router listens on")
+    ap.add_argument("--router-port", type=int, default=None, help=f"router port (default {ROUTER_PORT})")
+    ap.add_argument("--router-host", default=None, help="address the router listens on (default 0.0.0.0)")
+    ap.add_argument("--credentials", default=None, metavar="DIR",
+                    help="secure deployment: the --out folder of deploy/make_credentials.py (or its install "
+                         "dir); the router runs its land-router bundle (TLS, users, ACL), each service and "
+                         "this supervisor their own bundle's zenoh.json5")
     ap.add_argument("--ais-port", type=int, default=None, help="gateway UDP port (default: the scenario's)")
     ap.add_argument("--web-port", type=int, default=WEB_PORT)
     ap.add_argument("--restart-backoff-s", type=float, default=1.0, help="first restart delay (doubles, max 30 s)")
@@ -712,7 +890,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--build", action="store_true", help="docker backend: build the image if missing")
     ap.add_argument("--list", action="store_true", help="print the plan (name, where, command) and exit")
     ap.add_argument("--print-env", action="store_true",
-                    help="print VALUN_CLOCK for `docker compose` (e.g. > .env) and exit")
+                    help="print VALUN_CLOCK for `docker compose` (e.g. > .env) and exit; with --credentials "
+                         "also each service's VALUN_ZENOH_CONFIG")
     return ap
 
 
@@ -721,22 +900,51 @@ def main(argv: list[str]) -> int:
     scenario = load_scenario(args.scenario)
     ais_port = args.ais_port or scenario.ais_udp_port
     docker_backend = args.backend == "docker"
+    if args.credentials and docker_backend:
+        # the host's supervisor and the containers would need different endpoint names
+        # in the router certificate, and the 0600 bundles the containers' uid: not done
+        print("valun up: --credentials runs with the process backend only; for containers see "
+              "deploy/README.md (6. Local simulation: the secure setup in compose)", file=sys.stderr)
+        return 2
+    if args.credentials and (args.router_port is not None or args.router_host is not None):
+        print("valun up: with --credentials the router listens where its land-router configuration says "
+              "(deploy/make_credentials.py --port/--listen-address); drop --router-port/--router-host",
+              file=sys.stderr)
+        return 2
     state_dir = COMPOSE_DATA_DIR if docker_backend else str(Path(args.state_dir).resolve())
     network = Network.compose(ais_port) if docker_backend else Network.local(
-        ais_port, args.router_port, args.router_host, args.web_port)
+        ais_port, args.router_port or ROUTER_PORT, args.router_host or "0.0.0.0", args.web_port)
+    creds: Credentials | None = None
     try:
         plan = select(service_plan(scenario, args.scenario, args.mission_id, state_dir, network, not args.no_sim),
                       args.only.split(",") if args.only else None)
+        if args.no_remote:
+            plan = [s for s in plan if s.where != REMOTE]
+        if args.credentials:
+            creds = Credentials.load(args.credentials)
+            plan = creds.secure_plan(plan, scenario.name)
         clock = MissionClock(mission_start(scenario, args.mission_id, args.start), args.time_scale)
-    except (ValueError, KeyError) as exc:
+    except (ValueError, KeyError) as exc:  # CredentialsError included
         print(f"valun up: {exc}", file=sys.stderr)
         return 2
+    sup_config = creds.config(SUPERVISOR_BUNDLE) if creds else None
+    connect = creds.land_router if creds else network.router_connect
     if args.list:
         for s in plan:
-            print(f"{s.name:<14} {s.where:<19} valun {shlex.join(s.argv)}")
+            env = f"VALUN_ZENOH_CONFIG={shlex.quote(s.zenoh_config)} " if s.zenoh_config and s.command != "router" else ""
+            print(f"{s.name:<18} {s.where:<19} {env}valun {shlex.join(s.argv)}")
+        if sup_config:
+            print(f"{'supervisor':<18} {'land unit':<19} VALUN_ZENOH_CONFIG={shlex.quote(sup_config)} (valun up itself)")
         return 0
     if args.print_env:
+        clients = [s for s in plan if s.zenoh_config and s.command != "router"]
+        if len(clients) == 1:
+            # `--only <one>`: its environment on one line, for `eval "export $(valun up ... --print-env)"`
+            print(f"VALUN_CLOCK='{clock.to_env()}' VALUN_ZENOH_CONFIG={shlex.quote(clients[0].zenoh_config)}")
+            return 0
         print(f"VALUN_CLOCK='{clock.to_env()}'")
+        for s in clients:  # one configuration per service: comments, harmless to .env files and `eval`
+            print(f"# {s.name}: VALUN_ZENOH_CONFIG={shlex.quote(s.zenoh_config)}")
         return 0
     if args.only and not docker_backend:
         missing = [s.name for s in plan if not s.implemented()]
@@ -763,9 +971,10 @@ def main(argv: list[str]) -> int:
             sup.stop()
             return 1
     else:
-        sup = ProcessSupervisor(plan, keys, clock, network.router_connect, state_dir,
+        sup = ProcessSupervisor(plan, keys, clock, connect, state_dir,
                                 restart_backoff_s=args.restart_backoff_s, max_restarts=args.max_restarts,
-                                stop_timeout_s=args.stop_timeout_s, status_interval_s=args.status_interval_s)
+                                stop_timeout_s=args.stop_timeout_s, status_interval_s=args.status_interval_s,
+                                zenoh_config=sup_config)
         try:
             sup.start()
         except (RuntimeError, TimeoutError) as exc:

@@ -5,7 +5,9 @@ machine's namespace (router, GCS, everything else) by a veth pair whose end goes
 
 The UAV keeps to its failsafe (GCS lost: hold, no commands followed), every capture
 reaches the GCS after the link returns (the agent's journal re-delivers what the GCS may
-have missed, the GCS de-duplicates by capture_id), and none is applied twice.
+have missed, the GCS de-duplicates by capture_id), none is applied twice, and m afterwards
+equals, to round-off, the m of a station that had every capture on time (the GCS puts
+each late capture at its own mission time: services.gcs.timeline).
 """
 import os
 import socket
@@ -14,7 +16,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from services.gcs.checkpoint import CaptureJournal
+from services.gcs.checkpoint import CaptureJournal, FlowJournal
 from services.mission.mission import run_mission
 from shared.scenario import load_scenario
 from tests import netns
@@ -61,16 +63,8 @@ def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav
     outage_s = 60.0
     CUT_AFTER_S = 200.0   # into the search: the UAV is over m by then, so its captures matter
 
-    arrivals = s.setdefault("flow_arrivals", [])
-    cap_arrivals = s.setdefault("capture_arrivals", {})
-
     def on_tick(ctx):
         now, start = ctx.clock.now(), ctx.scenario.mission(1).start_s
-        flows = ctx.rec.record.flows
-        while len(arrivals) < len(flows):   # when each field reached the bus (mission time)
-            arrivals.append((now, flows[len(arrivals)]))
-        for cid in list(ctx.rec.record.captures):
-            cap_arrivals.setdefault(cid, now)
         if "cut" not in s and now >= start + CUT_AFTER_S:
             s["cut"], s["commands_at_cut"] = now, ctx.rec.record.commands[1]
             _ip("link", "set", uav_host["veth"], "down")
@@ -115,31 +109,24 @@ def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav
     assert st.counters["captures_applied"] + st.counters.get("captures_failed", 0) == len(st.applied)
     assert st.counters["captures_late"] >= len(in_outage) - 2
 
-    # m afterwards: the service's (with the outage: the late captures applied when they
-    # came) against an in-process replay of the same fields and captures without it
+    # m afterwards: the service's (the outage's captures came a minute late) against an
+    # in-process station given the same flows and captures on time, and without them
     sc = load_scenario(run / "scenario.toml")
-    caps = [c for c in CaptureJournal.read(run / "state" / "gcs")]
-    ref = replay_m(sc, s["flow_arrivals"], caps, st.field.t_s)
-    lost = replay_m(sc, s["flow_arrivals"], caps, st.field.t_s, skip=in_outage)
-    # the GCS applies a late capture to m as it is when the capture arrives (m has drifted
-    # a little since): the same replay with each capture at its arrival time
-    late = replay_m(sc, s["flow_arrivals"], caps, st.field.t_s, at=s["capture_arrivals"])
-    diff = np.abs(st.field.m - ref.field.m).sum()
-    diff_late = np.abs(st.field.m - late.field.m).sum()
+    caps = CaptureJournal.read(run / "state" / "gcs")
+    flows = FlowJournal.read(run / "state" / "gcs")
+    ref = replay_m(sc, flows, caps, st.field.t_s)
+    lost = replay_m(sc, flows, caps, st.field.t_s, skip=in_outage)
+    diff = np.abs(st.field.m - ref.field.m).max()
     effect = np.abs(lost.field.m - ref.field.m).sum()      # what the outage's captures did to m
-    print(f"m L1: service vs replay {diff:.3e} (captures at arrival {diff_late:.3e}), outage captures' "
-          f"effect {effect:.3e}; eta service {st.field.eta:.5f} replay {ref.field.eta:.5f} "
-          f"(at arrival {late.field.eta:.5f}) without them {lost.field.eta:.5f}")
+    print(f"m: service vs on-time replay max |dm| {diff:.3e}, outage captures' effect (L1) {effect:.3e}; "
+          f"eta service {st.field.eta:.6f} replay {ref.field.eta:.6f} without them {lost.field.eta:.6f}; "
+          f"replays {st.counters['replays']} ({st.counters['replayed_steps']} steps)")
     assert effect > 1e-3, "the outage's captures did not change m: nothing compared"
-    # eta, the search's measure, agrees to a few per cent of what these captures add;
-    # the cell-by-cell m to well within their effect (measured 13-21 %): the rest is the replay's
-    # coarser timing (fields swapped at the 10 Hz poll of an x150 clock, control steps
-    # not in phase with the service's), not lost or doubled sensing
-    eta_effect = ref.field.eta - lost.field.eta
-    assert eta_effect > 1e-3
-    assert st.field.eta == pytest.approx(ref.field.eta, abs=0.1 * eta_effect)
-    assert st.field.eta == pytest.approx(late.field.eta, abs=0.1 * eta_effect)
-    assert diff_late < 0.4 * effect and diff < 0.6 * effect
+    assert st.counters["captures_beyond_replay"] == 0
+    assert st.counters["captures_replayed"] >= len(in_outage) - 2
+    # each late capture went in at its own mission time: the same m to round-off
+    assert diff <= 1e-12 * float(ref.field.m.max())
+    assert st.field.eta == pytest.approx(ref.field.eta, abs=1e-12)
 
 
 def _agent_captures(run):
@@ -157,24 +144,17 @@ def _agent_captures(run):
     return out
 
 
-def replay_m(scenario, arrivals, captures, t_end_s, skip=frozenset(), at=None):
-    """m from applying the recorded fields (at the mission time they reached the bus) and
-    captures (at their own time: no outage; or at ``at[capture_id]``) in-process, as the
-    GCS's core does."""
+def replay_m(scenario, flows, captures, t_end_s, skip=frozenset()):
+    """m from giving a fresh GCS station core every field and capture (but ``skip``) at
+    the start, as if each had arrived on time, then evolving it to t_end_s."""
     from services.gcs.service import parse_leeway
     from services.gcs.station import Station, StationConfig
 
     st = Station(scenario, StationConfig(1, "hedac", parse_leeway("auto", scenario)))
-    events = [(max(t, f.t_valid_s), 0, f) for t, f in arrivals if f.status in ("ok", "stale")]
-    at = at or {}
-    events += [(max(c.t_s, at.get(c.capture_id, c.t_s)), 1, c) for c in captures if c.capture_id not in skip]
-    dt = st.guidance.control_dt_s
-    for t, kind, msg in sorted(events, key=lambda e: (e[0], e[1])):
-        while st.field.t_s + dt < t:       # the GCS's control-step cadence
-            st.advance(st.field.t_s + dt)
-        st.advance(t)
-        st.on_flow(msg) if kind == 0 else st.on_capture(msg)
-    while st.field.t_s + dt < t_end_s:
-        st.advance(st.field.t_s + dt)
+    for f in flows:
+        st.on_flow(f)
+    for c in captures:
+        if c.capture_id not in skip:
+            st.on_capture(c)
     st.advance(t_end_s)
     return st

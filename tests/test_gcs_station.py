@@ -125,7 +125,7 @@ def test_checkpoint_restore_and_journal_replay(tmp_path, scenario, potential):
         journal.append(cap)
         st.on_capture(cap)
     st.on_telemetry(telemetry(scenario, 1, cx, cy, t))
-    save_checkpoint(tmp_path, st.field, st.meta())
+    save_checkpoint(tmp_path, *st.checkpoint_parts())
     # after the checkpoint: more captures journalled and applied, then a "crash"
     for cap in caps[3:]:
         journal.append(cap)
@@ -135,7 +135,7 @@ def test_checkpoint_restore_and_journal_replay(tmp_path, scenario, potential):
         f.write('{"torn": ')   # a half-written last line
     st2 = make_station(scenario, potential)
     out = resume(st2, tmp_path)
-    assert out == {"restored": 1, "reapplied": 3}
+    assert out == {"restored": 1, "reapplied": 3, "flows_retaken": 0}
     assert st2.applied == st.applied
     assert np.allclose(st2.field.m, st.field.m, rtol=0, atol=1e-15)
     assert st2.field.eta == pytest.approx(st.field.eta, abs=1e-12)

@@ -3,9 +3,10 @@
 - ``gcs-checkpoint.npz``: the ProbabilityField state (m, flow faces, mass accounts) and a
   JSON ``meta`` document (applied capture ids, UAV modes, command sequence, flow info),
   written atomically (temporary file + rename) so a crash never leaves half a file.
-- ``captures.jsonl``: every ImageCapture received, appended and flushed *before* it is
-  applied, one JSON line with the message's msgpack bytes in base64. After a restart the
-  captures in the journal that the checkpoint had not applied are applied again.
+- ``captures.jsonl`` / ``flows.jsonl``: every ImageCapture / FlowField received,
+  appended and flushed *before* it is applied, one JSON line with the message's msgpack
+  bytes in base64. After a restart the journalled captures and flows the checkpoint had
+  not taken are given to the station again (it puts each at its own mission time).
 """
 from __future__ import annotations
 
@@ -20,12 +21,13 @@ import numpy as np
 
 from services.gcs.field import ProbabilityField
 from shared.domain import SeaGrid
-from shared.messages import DecodeError, ImageCapture, decode, encode
+from shared.messages import DecodeError, FlowField, ImageCapture, decode, encode
 
 log = logging.getLogger("valun.gcs.checkpoint")
 
 CHECKPOINT = "gcs-checkpoint.npz"
 JOURNAL = "captures.jsonl"
+FLOW_JOURNAL = "flows.jsonl"
 
 
 def save_checkpoint(state_dir: Path, fld: ProbabilityField, meta: dict[str, Any]) -> Path:
@@ -55,26 +57,30 @@ def load_checkpoint(state_dir: Path, grid: SeaGrid) -> tuple[ProbabilityField, d
         return None
 
 
-class CaptureJournal:
-    """Append-only log of received captures."""
+class MessageJournal:
+    """Append-only log of one message type received (msgpack in base64, a JSON line each)."""
+
+    filename = JOURNAL
+    message_type: type = ImageCapture
 
     def __init__(self, state_dir: Path) -> None:
         state_dir.mkdir(parents=True, exist_ok=True)
-        self.path = state_dir / JOURNAL
+        self.path = state_dir / self.filename
         self._f = open(self.path, "a", encoding="ascii")
 
-    def append(self, cap: ImageCapture) -> None:
-        line = json.dumps({"id": cap.capture_id, "t_s": cap.t_s, "msg": base64.b64encode(encode(cap)).decode()})
+    def append(self, msg) -> None:
+        line = json.dumps({"t_s": float(getattr(msg, "t_s", getattr(msg, "t_valid_s", 0.0))),
+                           "msg": base64.b64encode(encode(msg)).decode()})
         self._f.write(line + "\n")
         self._f.flush()
 
     def close(self) -> None:
         self._f.close()
 
-    @staticmethod
-    def read(state_dir: Path) -> list[ImageCapture]:
-        path = state_dir / JOURNAL
-        out: list[ImageCapture] = []
+    @classmethod
+    def read(cls, state_dir: Path) -> list:
+        path = state_dir / cls.filename
+        out: list = []
         if not path.exists():
             return out
         for n, line in enumerate(path.read_text(encoding="ascii", errors="replace").splitlines()):
@@ -82,17 +88,28 @@ class CaptureJournal:
                 continue
             try:
                 rec = json.loads(line)
-                out.append(decode(base64.b64decode(rec["msg"]), ImageCapture))
+                out.append(decode(base64.b64decode(rec["msg"]), cls.message_type))
             except (ValueError, KeyError, TypeError, DecodeError) as exc:
                 # a torn last line after a crash, or damage: skip it
                 log.warning("journal %s line %d unreadable: %s", path, n + 1, exc)
         return out
 
 
+class CaptureJournal(MessageJournal):
+    """Every ImageCapture received."""
+
+
+class FlowJournal(MessageJournal):
+    """Every FlowField received."""
+
+    filename = FLOW_JOURNAL
+    message_type = FlowField
+
+
 def resume(station, state_dir: Path) -> dict[str, int]:
     """Restore a services.gcs.station.Station from ``state_dir``: the checkpoint, then the
-    journalled captures the checkpoint had not applied (oldest first)."""
-    out = {"restored": 0, "reapplied": 0}
+    journalled flows and captures the checkpoint had not taken (oldest first)."""
+    out = {"restored": 0, "reapplied": 0, "flows_retaken": 0}
     got = load_checkpoint(state_dir, station.grid)
     if got is not None:
         fld, meta = got
@@ -103,6 +120,9 @@ def resume(station, state_dir: Path) -> dict[str, int]:
                      fld.eta)
         except (ValueError, KeyError, TypeError) as exc:
             log.error("checkpoint not restored (%s): starting afresh", exc)
+    for flow in FlowJournal.read(state_dir):
+        if station.flow_identity(flow) not in station.flows_seen and station.on_flow(flow):
+            out["flows_retaken"] += 1
     missed = [c for c in CaptureJournal.read(state_dir) if c.capture_id not in station.applied]
     for cap in sorted(missed, key=lambda c: c.t_s):
         if station.on_capture(cap):

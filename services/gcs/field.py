@@ -178,6 +178,17 @@ class ProbabilityField:
             raise ValueError(f"flow shape {np.shape(u_mps)} != grid {self.grid.shape}")
         self._uf, self._vf = face_velocities(self.grid, u_mps, v_mps)
 
+    def set_face_velocities(self, uf_mps: np.ndarray, vf_mps: np.ndarray) -> None:
+        """Swap the flow given on the faces (``face_velocities``' layout), e.g. a kept one."""
+        ny, nx = self.grid.shape
+        if np.shape(uf_mps) != (ny, nx + 1) or np.shape(vf_mps) != (ny + 1, nx):
+            raise ValueError(f"face flow shapes {np.shape(uf_mps)}/{np.shape(vf_mps)} do not fit grid {self.grid.shape}")
+        self._uf, self._vf = uf_mps, vf_mps
+
+    def faces(self) -> tuple[np.ndarray, np.ndarray]:
+        """The face velocities in use (uf [ny, nx+1], vf [ny+1, nx], m/s)."""
+        return self._uf, self._vf
+
     def set_diffusion(self, D_m2s: float) -> None:
         if not (math.isfinite(D_m2s) and D_m2s >= 0):
             raise ValueError(f"bad diffusion coefficient {D_m2s!r}")

@@ -109,6 +109,13 @@ class Sensor:
         inside = shapely.contains_xy(polygon, xy[:, 0], xy[:, 1]) | shapely.intersects_xy(polygon.boundary, xy[:, 0], xy[:, 1])
         return np.where(inside, self.recall, 0.0)
 
+    def pass_memory_state(self) -> dict[int, list]:
+        """The per_pass memory (each UAV's recent footprints), to restore later."""
+        return {u: list(d) for u, d in self._recent.items()}
+
+    def restore_pass_memory(self, state: dict[int, list]) -> None:
+        self._recent = {u: deque(v, maxlen=self.pass_memory) for u, v in state.items()}
+
     def forget(self, uav_id: int) -> None:
         """End the current pass of a UAV (per_pass model)."""
         self._recent.pop(uav_id, None)

@@ -10,8 +10,9 @@ ServiceStatus on keys.status('gcs'), ActionAck on keys.action_ack.
 
 Handlers only queue messages; the control loop (main thread) applies them, so the state
 has a single writer. State dir: a checkpoint at every flow update and every
-``--checkpoint-every`` steps; every capture is journalled before it is applied. On start
-the checkpoint is restored and the journal's captures it had not applied are applied.
+``--checkpoint-every`` steps; every capture and flow field is journalled before it is
+applied. On start the checkpoint is restored and the journalled captures and flows it had
+not taken are given to the station again (each at its own mission time).
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.gcs.checkpoint import CaptureJournal, resume, save_checkpoint
+from services.gcs.checkpoint import CaptureJournal, FlowJournal, resume, save_checkpoint
 from services.gcs.station import Station, StationConfig
 from shared.bus import Bus
 from shared.clock import MissionClock
@@ -90,13 +91,13 @@ class GcsService:
 
     def checkpoint(self) -> None:
         try:
-            save_checkpoint(self.state_dir, self.station.field, self.station.meta())
+            save_checkpoint(self.state_dir, *self.station.checkpoint_parts())
             self.station.counters["checkpoints"] += 1
         except OSError as exc:
             self.station.counters["checkpoint_errors"] += 1
             log.error("checkpoint failed: %s", exc)
 
-    def drain(self, bus: Bus, journal: CaptureJournal) -> bool:
+    def drain(self, bus: Bus, journal: CaptureJournal, flow_journal: FlowJournal) -> bool:
         """Apply everything queued; True when a new flow was taken (checkpoint due)."""
         st = self.station
         new_flow = False
@@ -107,12 +108,10 @@ class GcsService:
                 return new_flow
             try:
                 if kind == "flow":
-                    if st.flow_t_valid_s is None or msg.t_valid_s >= st.flow_t_valid_s:
-                        # bring m up to the new flow's start with the old flow first
-                        st.advance(min(max(msg.t_valid_s, st.field.t_s), self.clock.now()))
-                        new_flow = st.on_flow(msg) or new_flow
-                    else:
-                        st.counters["flow_older_ignored"] += 1
+                    if st.flow_identity(msg) not in st.flows_seen:
+                        flow_journal.append(msg)
+                    # in force from its own t_valid_s: the station replays m since then
+                    new_flow = st.on_flow(msg) or new_flow
                 elif kind == "telemetry":
                     st.on_telemetry(msg)
                 elif kind == "capture":
@@ -161,7 +160,7 @@ class GcsService:
         self.restore()
         self.bus = bus = Bus()
         k = self.keys
-        journal = CaptureJournal(self.state_dir)
+        journal, flow_journal = CaptureJournal(self.state_dir), FlowJournal(self.state_dir)
         bus.subscribe(k.flow_field, self._queue("flow"), expect=FlowField, maxsize=16)
         bus.subscribe(k.uav_telemetry("*"), self._queue("telemetry"), expect=UavTelemetry)
         bus.subscribe(k.uav_capture("*"), self._queue("capture"), expect=ImageCapture)
@@ -183,7 +182,7 @@ class GcsService:
                     break
                 now = self.clock.now()
                 t0 = time.perf_counter()
-                new_flow = self.drain(bus, journal)
+                new_flow = self.drain(bus, journal, flow_journal)
                 try:
                     cmds = self.station.control_step(now)
                 except Exception:  # keep the station up; the next step tries again
@@ -208,13 +207,14 @@ class GcsService:
                 # fixed cadence in mission time; when behind, skip to now rather than burst
                 next_t = max(next_t + self.dt, self.clock.now())
         finally:
-            self.drain(bus, journal)
+            self.drain(bus, journal, flow_journal)
             self.checkpoint()
             try:
                 bus.publish_state(k.status("gcs"), self.status("stopping"))
             except Exception:
                 pass
             journal.close()
+            flow_journal.close()
             bus.close()
         return 0
 

@@ -6,14 +6,18 @@ OperatorAction messages and calls ``control_step(t_s)`` every control period; th
 station returns the UavCommand of every active UAV. Times are mission time (UTC Unix s),
 positions ENU metres (lat/lon only at the message boundary).
 
+- m lives on a lattice of control-period times (services.gcs.timeline): every flow and
+  capture goes in at its own mission time, however late it arrives, so m does not depend
+  on radio delays or outages; ``field`` is m at the last lattice time reached.
 - Flow: a FlowField on any GridSpec is interpolated to the m grid; the leeway (m/s)
   given at construction is added. D is the message's D_m2s, else estimated from its S_m.
-  If no newer flow arrives, the last one is kept and D grows linearly with the time
-  since it became valid beyond one T_u: D(t) = D * max(1, (t - t_valid) / T_u), capped
-  at D_max (the drift error S grows about linearly with time, D ~ S^2 / t).
+  It drives m from its t_valid_s on. If no newer flow arrives, the last one is kept and
+  D grows linearly with the time since it became valid beyond one T_u:
+  D(t) = D * max(1, (t - t_valid) / T_u), capped at D_max (the drift error S grows
+  about linearly with time, D ~ S^2 / t).
 - Captures: de-duplicated by capture_id; a failed one changes nothing; the footprint is
   the message's footprint_latlon when it has 4 corners, else the camera model at the
-  capture pose.
+  capture pose; it is applied at the first lattice time at or after its t_s.
 - UAVs: known from telemetry; ``lost`` when their agent's liveliness goes away (their
   footprints stay applied and the others keep searching); sent home on low endurance or
   by the operator.
@@ -28,9 +32,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.gcs.baselines import PatternController
-from services.gcs.field import ProbabilityField, initial_uniform_disc, resample_flow
+from services.gcs.field import ProbabilityField, face_velocities, initial_uniform_disc, resample_flow
 from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, m_centroid
 from services.gcs.sensing import Sensor, capture_footprint
+from services.gcs.timeline import FieldTimeline, FlowEpoch
 from shared.geo import valid_latlon
 from shared.messages import (ActionAck, FieldSnapshot, FlowField, GridSpec, ImageCapture, OperatorAction, UavCommand,
                              UavTelemetry)
@@ -87,21 +92,51 @@ class Station:
         self.sensor = Sensor(self.grid, scenario.detector_recall,
                              cfg.sensing_model or str(scenario.hedac.get("sensing", "per_image")))
         cx, cy = scenario.frame.to_enu(self.deployment.center.lat, self.deployment.center.lon)
-        self.field = ProbabilityField(self.grid, initial_uniform_disc(self.grid, cx, cy, self.deployment.radius_m),
-                                      t_s=self.deployment.time_s)
-        self.field.set_diffusion(float(scenario.flow.get("D_min_m2s", 0.05)))
-        self.D_base = self.field.D_m2s
-        self.flow_t_valid_s: float | None = None
-        self.flow_detail = "none yet"
+        self.counters: Counter[str] = Counter()
+        fld = ProbabilityField(self.grid, initial_uniform_disc(self.grid, cx, cy, self.deployment.radius_m),
+                               t_s=self.deployment.time_s)
+        D_min = float(scenario.flow.get("D_min_m2s", 0.05))
+        fld.set_diffusion(D_min)
+        self.timeline = self._timeline(fld, None, -1, D_min, "none yet")
         self.applied: set[str] = set()
+        self.flows_seen: set[tuple[float, int]] = set()   # (t_valid_s, window) taken
         self.uavs: dict[int, UavState] = {}
         self.last_telemetry_s: dict[int, float] = {}
         self.lost: set[int] = set()
         self.sent_home: set[int] = set()
         self.paused = False
         self.seq = 0
-        self.counters: Counter[str] = Counter()
         self.last_u: np.ndarray | None = None
+
+    def _timeline(self, fld: ProbabilityField, t_valid_s: float | None, window: int, D_base_m2s: float,
+                  detail: str) -> FieldTimeline:
+        """m on the mission-time lattice of the control period, anchored at the deployment."""
+        uf, vf = fld.faces()
+        start = FlowEpoch(0, t_valid_s, window, D_base_m2s, uf, vf, detail)
+        return FieldTimeline(fld, self.sensor, self.deployment.time_s, self.guidance.control_dt_s, start,
+                             T_u_s=self.T_u, D_max_m2s=self.D_max, counters=self.counters,
+                             horizon_s=float(self.scenario.hedac.get("replay_horizon_s", 7200.0)))
+
+    @property
+    def field(self) -> ProbabilityField:
+        """m now, with every flow and capture received so far at its own mission time."""
+        return self.timeline.field
+
+    @property
+    def latest_flow(self) -> FlowEpoch:
+        return self.timeline.flows[-1]
+
+    @property
+    def D_base(self) -> float:
+        return self.latest_flow.D_base_m2s
+
+    @property
+    def flow_t_valid_s(self) -> float | None:
+        return self.latest_flow.t_valid_s
+
+    @property
+    def flow_detail(self) -> str:
+        return self.latest_flow.detail
 
     # --- inputs -------------------------------------------------------------------------
     def on_flow(self, msg: FlowField) -> bool:
@@ -124,16 +159,28 @@ class Station:
             uu, vv = np.where(self.grid.sea, u, 0.0), np.where(self.grid.sea, v, 0.0)
         else:
             uu, vv = resample_flow(self.grid, g.x0_m, g.y0_m, g.cell_m, u, v)
+        if not math.isfinite(msg.t_valid_s):
+            self.counters["bad_flow"] += 1
+            log.error("flow field without a valid time (%r)", msg.t_valid_s)
+            return False
         lu, lv = self.cfg.leeway_mps
-        self.field.set_flow(np.where(self.grid.sea, uu + lu, 0.0), np.where(self.grid.sea, vv + lv, 0.0))
+        uf, vf = face_velocities(self.grid, np.where(self.grid.sea, uu + lu, 0.0), np.where(self.grid.sea, vv + lv, 0.0))
         if math.isfinite(msg.D_m2s) and msg.D_m2s >= 0:
-            self.D_base = float(min(msg.D_m2s, self.D_max))
+            D_base = float(min(msg.D_m2s, self.D_max))
         elif math.isfinite(msg.S_m):
-            self.D_base = estimate_D(self.scenario, msg.S_m, self.T_u)
-        self.flow_t_valid_s = float(msg.t_valid_s)
-        self.flow_detail = f"{msg.status} window {msg.window}"
+            D_base = estimate_D(self.scenario, msg.S_m, self.T_u)
+        else:
+            D_base = self.D_base
+        # in force from its own time: a fit that arrives late rewrites m since then
+        self.flows_seen.add(self.flow_identity(msg))
+        self.timeline.add_flow(float(msg.t_valid_s), int(msg.window), D_base, uf, vf,
+                               f"{msg.status} window {msg.window}")
         self.counters["flows"] += 1
         return True
+
+    @staticmethod
+    def flow_identity(msg: FlowField) -> tuple[float, int]:
+        return (float(msg.t_valid_s), int(msg.window))
 
     def on_telemetry(self, msg: UavTelemetry) -> bool:
         if msg.uav_id not in self.mission.uavs:
@@ -191,7 +238,7 @@ class Station:
         return corners
 
     def on_capture(self, cap: ImageCapture) -> bool:
-        """Apply a capture once; True when it changed m."""
+        """Take a capture once; True when its footprint goes into m (at its own time)."""
         if cap.capture_id in self.applied:
             self.counters["captures_duplicate"] += 1
             return False
@@ -204,7 +251,12 @@ class Station:
             self.counters["bad_capture"] += 1
             log.warning("capture %s has no usable footprint or pose", cap.capture_id)
             return False
-        self.sensor.apply(self.field, cap.uav_id, corners, True)
+        if not math.isfinite(cap.t_s):
+            self.counters["bad_capture"] += 1
+            log.warning("capture %s has no valid time", cap.capture_id)
+            return False
+        # applied at its own mission time, however late it came (services.gcs.timeline)
+        self.timeline.add_capture(float(cap.t_s), cap.capture_id, cap.uav_id, corners)
         self.applied.add(cap.capture_id)
         self.counters["captures_applied"] += 1
         if cap.late:
@@ -252,18 +304,13 @@ class Station:
 
     # --- evolution and control ------------------------------------------------------------
     def effective_D(self, t_s: float) -> float:
-        if self.flow_t_valid_s is None:
-            return self.D_base
-        age = t_s - self.flow_t_valid_s
-        return float(min(self.D_max, self.D_base * max(1.0, age / self.T_u)))
+        """D (m^2/s) at t_s from the flow in force then, grown with its age beyond T_u."""
+        return self.timeline.D_at(t_s)
 
     def advance(self, t_s: float) -> int:
-        """Evolve m to t_s (never backwards); returns the sub-steps taken."""
-        dt = t_s - self.field.t_s
-        if dt <= 0:
-            return 0
-        self.field.set_diffusion(self.effective_D(t_s))
-        return self.field.step(dt)
+        """Evolve m to the last control-lattice time <= t_s (never backwards); returns the
+        sub-steps taken."""
+        return self.timeline.advance(t_s)
 
     def active_uavs(self, t_s: float) -> list[UavState]:
         out = []
@@ -318,10 +365,25 @@ class Station:
                              self.counters["captures_applied"])
 
     # --- persistence ------------------------------------------------------------------
+    def checkpoint_parts(self) -> tuple[ProbabilityField, dict]:
+        """The field to save (its faces: the flow driving the next step) and its meta."""
+        fld = self.field
+        nxt = self.timeline.epoch_at(self.timeline.k)
+        self.timeline.install_flow(nxt)
+        meta = self.meta()
+        meta.update(D_base=nxt.D_base_m2s, flow_t_valid_s=nxt.t_valid_s, flow_window=nxt.window,
+                    flow_detail=nxt.detail)
+        return fld, meta
+
     def meta(self) -> dict:
+        pending = self.timeline.pending_captures()
         return {
             "mission_id": self.cfg.mission_id,
+            # accepted captures whose footprint is not in the saved m yet (their time is ahead)
+            "pending_captures": [{"t_s": e.t_s, "capture_id": e.capture_id, "uav_id": e.uav_id,
+                                  "corners_m": np.asarray(e.corners_m).tolist()} for e in pending],
             "applied": sorted(self.applied),
+            "flows_seen": sorted([t, w] for t, w in self.flows_seen),
             "uavs": {str(k): {"x_m": u.x_m, "y_m": u.y_m, "heading_deg": u.heading_deg, "mode": u.mode,
                               "endurance_left_s": u.endurance_left_s} for k, u in self.uavs.items()},
             "last_telemetry_s": {str(k): v for k, v in self.last_telemetry_s.items()},
@@ -331,6 +393,7 @@ class Station:
             "seq": self.seq,
             "D_base": self.D_base,
             "flow_t_valid_s": self.flow_t_valid_s,
+            "flow_window": self.latest_flow.window,
             "flow_detail": self.flow_detail,
             "counters": dict(self.counters),
         }
@@ -338,8 +401,15 @@ class Station:
     def restore(self, fld: ProbabilityField, meta: dict) -> None:
         if int(meta.get("mission_id", self.cfg.mission_id)) != self.cfg.mission_id:
             raise ValueError(f"checkpoint is for mission {meta.get('mission_id')}, not {self.cfg.mission_id}")
-        self.field = fld
+        t_valid = meta.get("flow_t_valid_s")
+        self.timeline = self._timeline(fld, None if t_valid is None else float(t_valid),
+                                       int(meta.get("flow_window", -1)),
+                                       float(meta.get("D_base", fld.D_m2s)), str(meta.get("flow_detail", "restored")))
+        for e in meta.get("pending_captures", []):
+            self.timeline.add_capture(float(e["t_s"]), str(e["capture_id"]), int(e["uav_id"]),
+                                      np.asarray(e["corners_m"], float))
         self.applied = set(meta.get("applied", []))
+        self.flows_seen = {(float(t), int(w)) for t, w in meta.get("flows_seen", [])}
         for k, d in meta.get("uavs", {}).items():
             uid = int(k)
             spec = self.scenario.uav(uid)
@@ -351,8 +421,5 @@ class Station:
         self.sent_home = set(int(x) for x in meta.get("sent_home", []))
         self.paused = bool(meta.get("paused", False))
         self.seq = int(meta.get("seq", 0))
-        self.D_base = float(meta.get("D_base", self.D_base))
-        self.flow_t_valid_s = meta.get("flow_t_valid_s")
-        self.flow_detail = str(meta.get("flow_detail", ""))
         self.counters.update(meta.get("counters", {}))
         self.counters["restored"] += 1

@@ -1,0 +1,296 @@
+"""m as a function of its inputs, not of when they arrived (core, no I/O).
+
+A capture re-delivered after a radio outage, or a flow field that took the remote
+workstation a minute to fit, belongs to the mission time it was taken for, not to the
+time it reached the GCS. ``FieldTimeline`` keeps the m field on a fixed lattice of
+mission times ``t_k = t0_s + k * step_s`` (UTC Unix s; step = the control period) and
+defines each state from the previous one:
+
+    S_k = captures with t_s in (t_{k-1}, t_k], applied in (t_s, capture_id) order, to
+          S_{k-1} advected and diffused over step_s by the flow epoch in force at t_{k-1}
+          with the diffusion D(t_k) of that epoch.
+
+A flow fitted for ``t_valid_s`` is in force from the first lattice time at or after it
+(the newest ``(t_valid_s, window)`` among those already started wins). When an input
+belongs before the current state, the timeline goes back to the newest kept state before
+it and replays the steps since; the result is bit-for-bit the state it would have had
+with the input on time, so after a link outage m equals the m of a run without it.
+
+Kept states (m inside the bounding box of its non-zero cells, the mass accounts, the
+sensor's pass memory): every step for the last ``dense_s``, every ``mid_every``-th step
+for ``mid_s``, every ``far_every``-th step up to ``horizon_s``. An input older than the
+oldest kept state cannot be placed exactly: it is applied at the oldest kept time and
+counted (``captures_beyond_replay`` / ``flows_beyond_replay``).
+"""
+from __future__ import annotations
+
+import bisect
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.gcs.field import ProbabilityField
+from services.gcs.sensing import Sensor
+
+
+@dataclass(frozen=True)
+class FlowEpoch:
+    """One flow estimate as m uses it: face velocities (ProbabilityField convention, m/s,
+    leeway included) and the base diffusion; D grows with the estimate's age beyond T_u."""
+
+    k_from: int                      # first lattice index whose step it drives
+    t_valid_s: float | None          # None: the no-flow start (D_base constant)
+    window: int
+    D_base_m2s: float
+    uf_mps: np.ndarray = field(repr=False)
+    vf_mps: np.ndarray = field(repr=False)
+    detail: str = ""
+
+    @property
+    def identity(self) -> tuple[float, int]:
+        return (-math.inf if self.t_valid_s is None else self.t_valid_s, self.window)
+
+    @property
+    def order(self) -> tuple[int, float, int]:
+        return (self.k_from, *self.identity)
+
+    def D_at(self, t_s: float, T_u_s: float, D_max_m2s: float) -> float:
+        """D(t) = D_base * max(1, (t - t_valid) / T_u), capped at D_max (m^2/s)."""
+        if self.t_valid_s is None:
+            return self.D_base_m2s
+        return float(min(D_max_m2s, self.D_base_m2s * max(1.0, (t_s - self.t_valid_s) / T_u_s)))
+
+    def same_as(self, other: "FlowEpoch") -> bool:
+        return (self.identity == other.identity and self.D_base_m2s == other.D_base_m2s
+                and np.array_equal(self.uf_mps, other.uf_mps) and np.array_equal(self.vf_mps, other.vf_mps))
+
+
+@dataclass(frozen=True)
+class CaptureEvent:
+    """A successful capture's footprint (ENU m corners [4, 2]) at its lattice index."""
+
+    k: int
+    t_s: float
+    capture_id: str
+    uav_id: int
+    corners_m: np.ndarray = field(repr=False)
+
+    @property
+    def order(self) -> tuple[float, str]:
+        return (self.t_s, self.capture_id)
+
+
+@dataclass
+class _Kept:
+    box: tuple[int, int, int, int]   # j0, j1, i0, i1 of the non-zero cells
+    m_box: np.ndarray
+    mass_out: float
+    mass_sensed: float
+    substeps_done: int
+    D_m2s: float
+    recent: dict[int, list]          # Sensor pass memory (per_pass model)
+
+
+class FieldTimeline:
+    """The m field on the mission-time lattice, with roll-back and replay (module doc)."""
+
+    def __init__(self, fld: ProbabilityField, sensor: Sensor, t0_s: float, step_s: float, start: FlowEpoch, *,
+                 T_u_s: float, D_max_m2s: float, dense_s: float = 60.0, mid_s: float = 900.0, mid_every: int = 10,
+                 horizon_s: float = 7200.0, far_every: int = 100,
+                 counters: Counter[str] | None = None) -> None:
+        if not (step_s > 0 and math.isfinite(step_s)):
+            raise ValueError(f"bad lattice step {step_s!r}")
+        self.t0_s, self.step_s = float(t0_s), float(step_s)
+        self.T_u_s, self.D_max_m2s = float(T_u_s), float(D_max_m2s)
+        self.dense_s, self.mid_s, self.mid_every = dense_s, mid_s, max(1, int(mid_every))
+        self.horizon_s, self.far_every = horizon_s, max(1, int(far_every))
+        self._field, self.sensor = fld, sensor
+        self.k = self.index_at(fld.t_s, "nearest")
+        fld.t_s = self.t_at(self.k)
+        self.flows: list[FlowEpoch] = [FlowEpoch(self.k, start.t_valid_s, start.window, start.D_base_m2s,
+                                                 start.uf_mps, start.vf_mps, start.detail)]
+        self.captures: dict[int, list[CaptureEvent]] = {}
+        self.kept: dict[int, _Kept] = {}
+        self._kept_order: list[int] = []
+        self.dirty_from: int | None = None   # the first state that must be recomputed
+        self._flow_in_field: FlowEpoch | None = None
+        self.counters: Counter[str] = Counter() if counters is None else counters
+        self.install_flow(self.flows[0])
+        self._keep()
+
+    # --- lattice ------------------------------------------------------------------------
+    def t_at(self, k: int) -> float:
+        return self.t0_s + k * self.step_s
+
+    def index_at(self, t_s: float, how: str = "floor") -> int:
+        x = (t_s - self.t0_s) / self.step_s
+        if how == "floor":
+            return math.floor(x + 1e-9)
+        if how == "ceil":
+            return math.ceil(x - 1e-9)
+        return round(x)
+
+    @property
+    def oldest_kept(self) -> int:
+        return self._kept_order[0]
+
+    # --- inputs -------------------------------------------------------------------------
+    def add_flow(self, t_valid_s: float, window: int, D_base_m2s: float, uf_mps: np.ndarray, vf_mps: np.ndarray,
+                 detail: str = "") -> int:
+        """Put a flow epoch in force from the lattice time at or after t_valid_s; returns
+        the lattice index it starts at."""
+        natural = max(self.index_at(t_valid_s, "ceil"), 0)
+        k_from = max(natural, self.oldest_kept)
+        if k_from > natural:
+            self.counters["flows_beyond_replay"] += 1
+        new = FlowEpoch(k_from, float(t_valid_s), int(window), float(D_base_m2s), uf_mps, vf_mps, detail)
+        for n, old in enumerate(self.flows):
+            if old.identity == new.identity:
+                if old.same_as(new):
+                    self.counters["flows_repeated"] += 1
+                    return old.k_from
+                del self.flows[n]          # a refit of the same window replaces the old one
+                self._mark_dirty(min(old.k_from, k_from) + 1)
+                break
+        bisect.insort(self.flows, new, key=lambda e: e.order)
+        if k_from < self.k:
+            self.counters["flows_replayed"] += 1
+        self._mark_dirty(k_from + 1)
+        return k_from
+
+    def add_capture(self, t_s: float, capture_id: str, uav_id: int, corners_m: np.ndarray) -> int:
+        """Apply a capture's footprint at the lattice time at or after t_s; returns it."""
+        natural = self.index_at(t_s, "ceil")
+        k = max(natural, self.oldest_kept + 1)
+        if k > natural:
+            self.counters["captures_beyond_replay"] += 1
+        ev = CaptureEvent(k, float(t_s), str(capture_id), int(uav_id), np.asarray(corners_m, float))
+        bisect.insort(self.captures.setdefault(k, []), ev, key=lambda e: e.order)
+        if k <= self.k:
+            self.counters["captures_replayed"] += 1
+        self._mark_dirty(k)
+        return k
+
+    def pending_captures(self) -> list[CaptureEvent]:
+        """Captures accepted for lattice times after the current state (not yet in m)."""
+        return [ev for k in sorted(self.captures) if k > self.k for ev in self.captures[k]]
+
+    # --- state --------------------------------------------------------------------------
+    @property
+    def field(self) -> ProbabilityField:
+        """The current state, with every input received so far in place."""
+        self.sync()
+        return self._field
+
+    def epoch_at(self, k: int) -> FlowEpoch:
+        """The flow epoch driving the step k -> k+1."""
+        best = self.flows[0]
+        for e in self.flows:
+            if e.k_from <= k:
+                best = e
+            else:
+                break
+        return best
+
+    def D_at(self, t_s: float) -> float:
+        return self.epoch_at(self.index_at(t_s)).D_at(t_s, self.T_u_s, self.D_max_m2s)
+
+    def advance(self, t_s: float) -> int:
+        """Evolve to the last lattice time <= t_s (never backwards); returns sub-steps."""
+        self.sync()
+        target = self.index_at(t_s)
+        n = 0
+        while self.k < target:
+            n += self._step()
+        return n
+
+    def sync(self) -> None:
+        """Roll back and replay to the current lattice time if an input landed in the past."""
+        if self.dirty_from is None:
+            return
+        first, self.dirty_from = self.dirty_from, None
+        if first > self.k:
+            return
+        base = max(k for k in self._kept_order if k < first)
+        target = self.k
+        self._restore(base)
+        self.counters["replays"] += 1
+        self.counters["replayed_steps"] += target - base
+        while self.k < target:
+            self._step()
+
+    # --- internals ----------------------------------------------------------------------
+    def _mark_dirty(self, k: int) -> None:
+        k = max(k, self.oldest_kept + 1)   # nothing before the oldest kept state can change
+        self.dirty_from = k if self.dirty_from is None else min(self.dirty_from, k)
+
+    def install_flow(self, e: FlowEpoch) -> None:
+        if self._flow_in_field is not e:
+            self._field.set_face_velocities(e.uf_mps, e.vf_mps)
+            self._flow_in_field = e
+
+    def _step(self) -> int:
+        fld, k = self._field, self.k + 1
+        epoch = self.epoch_at(self.k)
+        self.install_flow(epoch)
+        t = self.t_at(k)
+        fld.set_diffusion(epoch.D_at(t, self.T_u_s, self.D_max_m2s))
+        n = fld.step(self.step_s)
+        fld.t_s = t                       # the lattice time exactly, no accumulated round-off
+        for ev in self.captures.get(k, ()):
+            self.sensor.apply(fld, ev.uav_id, ev.corners_m, True)
+        self.k = k
+        self._keep()
+        return n
+
+    def _keep(self) -> None:
+        fld, k = self._field, self.k
+        m = fld.m
+        rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+        box = (int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1) if rows.size else (0, 0, 0, 0)
+        j0, j1, i0, i1 = box
+        self.kept[k] = _Kept(box, m[j0:j1, i0:i1].copy(), fld.mass_out, fld.mass_sensed, fld.substeps_done,
+                             fld.D_m2s, self.sensor.pass_memory_state())
+        if k not in self._kept_order:
+            bisect.insort(self._kept_order, k)
+        self._prune()
+
+    def _prune(self) -> None:
+        k_now = self.k
+        h = self.step_s
+        keep = []
+        for k in self._kept_order:
+            age = (k_now - k) * h
+            if k >= k_now or (age <= self.dense_s and age <= self.horizon_s):
+                keep.append(k)
+            elif age > self.horizon_s:
+                continue
+            elif age <= self.mid_s:
+                if k % self.mid_every == 0:
+                    keep.append(k)
+            elif k % self.far_every == 0:
+                keep.append(k)
+        if not keep:
+            keep = [k_now]
+        for k in set(self._kept_order) - set(keep):
+            del self.kept[k]
+        self._kept_order = keep
+        oldest = keep[0]
+        # inputs baked into the oldest kept state are never replayed again
+        for k in [k for k in self.captures if k <= oldest]:
+            del self.captures[k]
+        while len(self.flows) > 1 and self.flows[1].k_from <= oldest:
+            self.flows.pop(0)
+
+    def _restore(self, k: int) -> None:
+        s, fld = self.kept[k], self._field
+        m = np.zeros(fld.grid.shape)
+        j0, j1, i0, i1 = s.box
+        m[j0:j1, i0:i1] = s.m_box
+        fld.m = m
+        fld.mass_out, fld.mass_sensed, fld.substeps_done = s.mass_out, s.mass_sensed, s.substeps_done
+        fld.D_m2s, fld.t_s = s.D_m2s, self.t_at(k)
+        self.sensor.restore_pass_memory(s.recent)
+        self.k = k
