@@ -51,6 +51,13 @@ API (all on ``Network``):
   ``nft`` tool) and delay raises ``ShapingUnavailable``. ``clear(host)`` undoes it.
   ``netns.loss_unavailable()`` / ``netns.delay_unavailable()`` say beforehand.
 
+``joined_host(name)``: one namespace joined to the machine's own namespace by a veth pair
+(``10.204.<n>.2`` inside, ``10.204.<n>.1`` on the machine), for putting one service of an
+otherwise ordinary mission run (the router listening on 0.0.0.0) on the far side of a
+link: yields a ``JoinedHost`` with ``ns``, ``host_addr``, ``prefix(port, env=None)`` (argv that
+runs a command inside it connected to the router at ``host_addr:port``), ``cut()`` and
+``restore()`` (the machine's end of the veth down / up).
+
 What Zenoh does across an outage: TCP keeps retransmitting, so an outage shorter than
 the link lease (``transport/link/tx/lease``, 10 s by default) loses nothing published
 reliably with congestion control BLOCK; after a longer one both ends close the session
@@ -401,6 +408,46 @@ class Network:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class JoinedHost:
+    """A namespace reachable from the machine over one veth pair (see ``joined_host``)."""
+
+    def __init__(self, ns: str, veth: str, host_addr: str) -> None:
+        self.ns, self.veth, self.host_addr = ns, veth, host_addr
+
+    def prefix(self, router_port: int, env: dict[str, str] | None = None) -> list[str]:
+        extra = [f"{k}={v}" for k, v in (env or {}).items()]
+        return ["ip", "netns", "exec", self.ns, "env", f"VALUN_ZENOH_CONNECT=tcp/{self.host_addr}:{router_port}", *extra]
+
+    def cut(self) -> None:
+        _ip("link", "set", self.veth, "down")
+
+    def restore(self) -> None:
+        _ip("link", "set", self.veth, "up")
+
+
+@contextlib.contextmanager
+def joined_host(name: str) -> Iterator[JoinedHost]:
+    """A namespace ``vln<pid>j<n>-<name>`` joined to the machine's namespace (module doc);
+    deleted, with its veth, on exit."""
+    remove_stale()
+    n = next(_counter)
+    tag = f"{os.getpid()}j{n}"
+    ns, veth = f"{PREFIX}{tag}-{name}"[:40], f"vj{tag}"[:15]
+    subnet = (os.getpid() + 37 * n) % 200 + 20
+    _ip("netns", "add", ns)
+    try:
+        _ip("-n", ns, "link", "set", "lo", "up")
+        _ip("link", "add", veth, "type", "veth", "peer", "name", "eth0", "netns", ns)
+        _ip("addr", "add", f"10.204.{subnet}.1/30", "dev", veth)
+        _ip("link", "set", veth, "up")
+        _ip("-n", ns, "addr", "add", f"10.204.{subnet}.2/30", "dev", "eth0")
+        _ip("-n", ns, "link", "set", "eth0", "up")
+        yield JoinedHost(ns, veth, f"10.204.{subnet}.1")
+    finally:
+        _delete_namespace(ns)   # its end of the veth goes with it
+        _ip("link", "del", veth, check=False)
 
 
 @atexit.register

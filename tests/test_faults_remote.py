@@ -1,28 +1,41 @@
 """The remote workstation (flow-fit) unreachable for two flow windows, the whole
-mission as real processes: the GCS keeps evolving m on the last field with a growing D,
-and fits resume when the workstation is back.
+mission as real processes: flow-fit runs in its own network namespace (the remote
+workstation) joined to the machine's (land unit: router, gateway, GCS, ...) by a veth
+pair whose end goes down for two T_u and a minute of mission time, longer in wall time
+than the Zenoh link lease, so the session drops (its liveliness token goes) and the
+client must reconnect on its own.
 
-How the workstation is made unreachable: the flow-fit process group is stopped
-(SIGSTOP) and continued (SIGCONT): it neither receives fixes nor publishes fields, and
-its Zenoh session survives (the stop is shorter in wall time than the link lease), as
-with a network outage shorter than the lease. The cut of a real link in a network
-namespace is the UAV-link test's (tests/test_faults_uav_link.py); here the stop keeps
-the test independent of namespace permissions.
+While it is away the GCS keeps evolving m on the last field with a growing D; once it is
+back the fits resume and the GCS takes them.
 """
-import os
-import signal
+import json
+import socket
+import time
 
 import pytest
 
 from services.mission.mission import run_mission
+from tests import netns
 from tests.fault_support import short_mission
 
 pytestmark = pytest.mark.timeout(300)
 
 
-def test_flow_fit_unreachable_for_two_windows_gcs_grows_D_then_fits_resume(tmp_path):
+@pytest.fixture
+def workstation():
+    reason = netns.unavailable()
+    if reason:
+        pytest.skip(reason)
+    with netns.joined_host("ws") as host:
+        yield host
+
+
+def test_flow_fit_unreachable_for_two_windows_gcs_grows_D_then_fits_resume(tmp_path, workstation):
     run = tmp_path / "run"
     s = {"snaps": [], "gcs": []}
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
 
     def on_tick(ctx):
         sc, now, r = ctx.scenario, ctx.clock.now(), ctx.rec.record
@@ -34,22 +47,27 @@ def test_flow_fit_unreachable_for_two_windows_gcs_grows_D_then_fits_resume(tmp_p
         if gcs is not None and (not s["gcs"] or s["gcs"][-1][0] != gcs.t_s):
             s["gcs"].append((gcs.t_s, gcs.counters.get("flows", 0), gcs.detail.get("D_m2s")))
         ok = [f for f in r.flows if f.status == "ok"]
+        s.setdefault("alive", []).append((now, ctx.sup.child("flow-fit").alive))
         if "stop" not in s and len(ok) >= 2 and now >= sc.clock_to_unix("10:40") + 30.0:
-            c = ctx.sup.child("flow-fit")
-            s["pid"] = c.pid
-            s["stop"] = now
+            s["stop"], s["stop_wall"] = now, time.monotonic()
             s["last_fit"] = ok[-1].t_valid_s
-            os.killpg(c.pid, signal.SIGSTOP)
+            workstation.cut()
         elif "stop" in s and "cont" not in s and now >= s["stop"] + 2 * T_u + 60.0:
-            os.killpg(s["pid"], signal.SIGCONT)
-            s["cont"] = now
+            workstation.restore()
+            s["cont"], s["cont_wall"] = now, time.monotonic()
 
     def on_end(ctx):
-        if "cont" not in s and "pid" in s:
-            os.killpg(s["pid"], signal.SIGCONT)
+        if "cont" not in s:
+            workstation.restore()
         s["flows"] = list(ctx.rec.record.flows)
 
-    metrics = run_mission(short_mission(run, search_minutes=3, on_tick=on_tick, on_end=on_end))
+    # 100x through the drift: the 1260 s outage is 12.6 s of wall time; the workstation's
+    # session announces a 3 s lease (the router's stays at 10 s), so both ends give up on it
+    conf = tmp_path / "workstation-zenoh.json5"
+    conf.write_text(json.dumps({"mode": "client", "transport": {"link": {"tx": {"lease": 3000}}}}))
+    metrics = run_mission(short_mission(run, search_minutes=3, drift_scale=100.0, router_host="0.0.0.0",
+                                        router_port=port, on_tick=on_tick, on_end=on_end,
+                                        prefix={"flow-fit": workstation.prefix(port, {"VALUN_ZENOH_CONFIG": str(conf)})}))
     assert "cont" in s, s.keys()
     assert metrics["restarts"]["flow-fit"] == 0 and metrics["restarts"]["gcs"] == 0
     T_u = 600.0
@@ -68,6 +86,11 @@ def test_flow_fit_unreachable_for_two_windows_gcs_grows_D_then_fits_resume(tmp_p
     assert D_last > 1.8 * D_first, snaps
     assert D_last == pytest.approx(D_first * age_last / max(T_u, age_first), rel=0.1), snaps
     assert all(b[1] >= a[1] - 1e-12 for a, b in zip(snaps, snaps[1:])), snaps   # never shrinks meanwhile
+    flips = [(round(t - stop), a) for (t, a), (_, b) in zip(s["alive"][1:], s["alive"]) if a != b]
+    print(f"outage {s['cont_wall'] - s['stop_wall']:.1f} s wall; flow-fit alive changes (mission s from cut): {flips}")
+    # the outage outlasted the lease: the workstation's session dropped, then came back
+    assert not all(a for t, a in s["alive"] if stop <= t <= cont), "flow-fit's session never dropped"
+    assert [a for t, a in s["alive"] if t > cont][-1], "flow-fit did not reconnect"
     # fits resumed once it was back: a new ok field, taken by the GCS
     resumed = [f for f in s["flows"] if f.status == "ok" and f.t_valid_s > cont - T_u]
     assert resumed, [(f.t_valid_s - cont, f.status) for f in s["flows"]]

@@ -44,7 +44,8 @@ def test_gcs_and_flow_fit_killed_mid_mission_resume_from_their_checkpoints(tmp_p
         s["flows"] = list(ctx.rec.record.flows)
         s["commands_end"] = ctx.rec.record.commands[1]
 
-    metrics = run_mission(short_mission(run, search_minutes=5, on_tick=on_tick, on_end=on_end))
+    metrics = run_mission(short_mission(run, search_minutes=7, detector=True, search_scale=8.0, drain_wall_s=60.0,
+                                        on_tick=on_tick, on_end=on_end))
     assert set(s["killed"]) == {"flow-fit", "gcs"}, s["killed"]
     assert metrics["restarts"]["gcs"] == 1 and metrics["restarts"]["flow-fit"] == 1, metrics["restarts"]
     assert not metrics["interrupted"]
@@ -81,6 +82,19 @@ def test_gcs_and_flow_fit_killed_mid_mission_resume_from_their_checkpoints(tmp_p
     assert restarted[-1][1] > first[1] and restarted[-1][2] > first[2] + 0.01, (first, restarted[-1])
     assert restarted[-1][0] >= end_s - 30.0
     assert metrics["eta_final"] > eta_before
+    # ... and it found what it was looking for
+    assert metrics["targets_detected"] >= 1, (metrics["targets_detected"], metrics.get("first_detection_s"))
+    gcs_kill_after_start_s = s["killed"]["gcs"][0] - ctx_start(run)
+    assert any(v is not None and v > gcs_kill_after_start_s for v in metrics["first_detection_s"].values()), \
+        (metrics["first_detection_s"], gcs_kill_after_start_s)
+    print(f"targets {metrics['targets_detected']}/{metrics['targets_total']}, first detections "
+          f"{metrics.get('first_detection_s')}, eta {metrics['eta_final']:.3f}")
+
+
+def ctx_start(run):
+    from shared.scenario import load_scenario
+
+    return load_scenario(run / "scenario.toml").mission(1).start_s
 
 
 def ctx_end(run):

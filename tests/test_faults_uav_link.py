@@ -9,9 +9,7 @@ have missed, the GCS de-duplicates by capture_id), none is applied twice, and m 
 equals, to round-off, the m of a station that had every capture on time (the GCS puts
 each late capture at its own mission time: services.gcs.timeline).
 """
-import os
 import socket
-import subprocess
 
 import numpy as np
 import pytest
@@ -25,31 +23,14 @@ from tests.fault_support import gcs_station, short_mission
 pytestmark = pytest.mark.timeout(300)
 
 
-def _ip(*args):
-    subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
-
-
 @pytest.fixture
 def uav_host():
-    """A namespace for the UAV, 10.204.<n>.2, reaching the machine at 10.204.<n>.1."""
+    """The UAV's end of the radio link: a namespace joined to the machine by a veth pair."""
     reason = netns.unavailable()
     if reason:
         pytest.skip(reason)
-    netns.remove_stale()
-    n = os.getpid() % 200 + 20
-    ns, veth = f"{netns.PREFIX}{os.getpid()}f-uav", f"vf{os.getpid()}"[:15]
-    _ip("netns", "add", ns)
-    try:
-        _ip("-n", ns, "link", "set", "lo", "up")
-        _ip("link", "add", veth, "type", "veth", "peer", "name", "eth0", "netns", ns)
-        _ip("addr", "add", f"10.204.{n}.1/30", "dev", veth)
-        _ip("link", "set", veth, "up")
-        _ip("-n", ns, "addr", "add", f"10.204.{n}.2/30", "dev", "eth0")
-        _ip("-n", ns, "link", "set", "eth0", "up")
-        yield {"ns": ns, "veth": veth, "host_addr": f"10.204.{n}.1"}
-    finally:
-        netns._delete_namespace(ns)   # its end of the veth goes with it
-        subprocess.run(["ip", "link", "del", veth], capture_output=True)
+    with netns.joined_host("uav") as host:
+        yield host
 
 
 def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav_host):
@@ -57,8 +38,7 @@ def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav
     with socket.socket() as sk:
         sk.bind(("127.0.0.1", 0))
         port = sk.getsockname()[1]
-    prefix = ["ip", "netns", "exec", uav_host["ns"], "env",
-              f"VALUN_ZENOH_CONNECT=tcp/{uav_host['host_addr']}:{port}"]
+    prefix = uav_host.prefix(port)
     s = {}
     outage_s = 60.0
     CUT_AFTER_S = 200.0   # into the search: the UAV is over m by then, so its captures matter
@@ -67,14 +47,14 @@ def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav
         now, start = ctx.clock.now(), ctx.scenario.mission(1).start_s
         if "cut" not in s and now >= start + CUT_AFTER_S:
             s["cut"], s["commands_at_cut"] = now, ctx.rec.record.commands[1]
-            _ip("link", "set", uav_host["veth"], "down")
+            uav_host.cut()
         elif "cut" in s and "restore" not in s and now >= s["cut"] + outage_s:
             s["restore"], s["commands_at_restore"] = now, ctx.rec.record.commands[1]
-            _ip("link", "set", uav_host["veth"], "up")
+            uav_host.restore()
 
     def on_end(ctx):
         if "restore" not in s:
-            _ip("link", "set", uav_host["veth"], "up")
+            uav_host.restore()
         s["telemetry"] = list(ctx.rec.record.telemetry[1])
 
     metrics = run_mission(short_mission(run, search_minutes=6, search_scale=5.0, router_host="0.0.0.0",
