@@ -6,6 +6,11 @@ simulator's m at the search start (the presearch evolution, cached like `valun
 simulate`), the flow the truth current then (plus leeway), two UAVs fly HEDAC with their
 captures applied. Prints one JSON document: ``step_ms`` (median over ``--steps`` >= 100)
 and its parts, and the same field step with the active window switched off.
+
+``timeline``: the same field on services.gcs.timeline (what the GCS runs): a lattice step
+with its kept state, the roll-back and replay when a 60 s radio outage's captures all
+arrive at once, and when a flow field arrives 30 min after its time, and the memory of
+the kept states after two hours.
 """
 from __future__ import annotations
 
@@ -79,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         ta = time.perf_counter()
         full.step(dt)
         full_ms.append((time.perf_counter() - ta) * 1e3)
+    timeline = _bench_timeline(sc, prep.field_at_start, sensor, uavs, dt)
     out = {
         "bench": "field",
         "scenario": sc.name,
@@ -100,6 +106,52 @@ def main(argv: list[str] | None = None) -> int:
         "target_step_ms": 50.0,
         "cpu_count": os.cpu_count(),
         "eta_after": fld.eta,
+        "timeline": timeline,
     }
     print(json.dumps(out))
     return 0
+
+
+def _bench_timeline(sc, field_at_start, sensor, uavs, dt: float) -> dict:
+    from services.gcs.sensing import capture_footprint
+    from services.gcs.timeline import FieldTimeline, FlowEpoch
+
+    fld = field_at_start.copy()
+    uf, vf = fld.faces()
+    T_u = float(sc.flow.get("T_u_s", 600.0))
+    tl = FieldTimeline(fld, sensor, fld.t_s, dt, FlowEpoch(0, fld.t_s, 0, fld.D_m2s, uf, vf, "bench"),
+                       T_u_s=T_u, D_max_m2s=float(sc.flow.get("D_max_m2s", 20.0)))
+    step_ms, n = [], 0
+
+    def captures(t_from: float, t_to: float) -> None:
+        nonlocal n
+        t = t_from
+        while t < t_to:
+            for uav in uavs:
+                corners = capture_footprint(sc.camera, uav.x_m + 8.0 * (t - t_from), uav.y_m, uav.altitude_m, 90.0)
+                tl.add_capture(t, f"{uav.uav_id}-{n}", uav.uav_id, corners)
+                n += 1
+            t += 2.0
+
+    for _ in range(100):                   # on time: one lattice step with its captures
+        t = tl.t_at(tl.k)
+        captures(t + 0.1, t + dt)
+        ta = time.perf_counter()
+        tl.advance(t + dt)
+        step_ms.append((time.perf_counter() - ta) * 1e3)
+    t_now = tl.t_at(tl.k)
+    captures(t_now - 60.0, t_now)          # a 60 s outage's captures, all at once
+    ta = time.perf_counter()
+    tl.sync()
+    outage_ms = (time.perf_counter() - ta) * 1e3
+    tl.advance(t_now + 1800.0)
+    t_now = tl.t_at(tl.k)
+    ta = time.perf_counter()
+    tl.add_flow(t_now - 1800.0, 1, fld.D_m2s, uf * 0.8, vf * 1.2, "late")
+    tl.sync()
+    late_flow_ms = (time.perf_counter() - ta) * 1e3
+    tl.advance(t_now + 5400.0)
+    kept_bytes = sum(k.m_box.nbytes for k in tl.kept.values())
+    return {"step_ms": float(np.median(step_ms)), "outage_60s_replay_ms": outage_ms,
+            "late_flow_1800s_replay_ms": late_flow_ms, "kept_states": len(tl.kept),
+            "kept_mb_after_2h": kept_bytes / 1e6, "replayed_steps": int(tl.counters["replayed_steps"])}
