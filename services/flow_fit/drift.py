@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -21,12 +22,34 @@ from shared.domain import SeaGrid
 ESTIMATORS = {"paper": 4.0, "rao": 2.0, "mean_distance": math.pi}
 
 
+VelocityFn = Callable[[np.ndarray], np.ndarray]
+
+
+def gridded_velocity(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray) -> VelocityFn:
+    """Points [n, 2] (ENU m) -> velocities [n, 2] (m/s), bilinear in a steady cell-centred
+    field on ``grid`` (clamped at the box edge)."""
+    def f(p: np.ndarray) -> np.ndarray:
+        return np.stack([grid.bilinear(u_mps, p[:, 0], p[:, 1]), grid.bilinear(v_mps, p[:, 0], p[:, 1])], axis=1)
+    return f
+
+
+def rk4_step(f: VelocityFn, xy_m: np.ndarray, h_s) -> np.ndarray:
+    """One classical Runge-Kutta step of points [n, 2] through the velocity ``f``;
+    ``h_s`` is a scalar or per point [n, 1] (seconds). The one RK4 of every point
+    advection in Valun (drift error, the simulator's presearch, the report's paths)."""
+    k1 = f(xy_m)
+    k2 = f(xy_m + 0.5 * h_s * k1)
+    k3 = f(xy_m + 0.5 * h_s * k2)
+    k4 = f(xy_m + h_s * k3)
+    return xy_m + h_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
 def advect_rk4(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, xy_m: np.ndarray, duration_s,
-               max_step_s: float = 30.0) -> np.ndarray:
+               max_step_s: float = 30.0, strand: bool = True) -> np.ndarray:
     """Positions [n, 2] after drifting for ``duration_s`` (scalar or [n], >= 0) in the
     steady cell-centred field (u, v) on ``grid`` (bilinear, clamped at the box edge).
-    RK4 with steps of at most ``max_step_s``; a drifter whose step ends on land stays
-    where it was (stranded)."""
+    RK4 with equal steps of at most ``max_step_s``; with ``strand`` a drifter whose step
+    ends on land stays where it was (stranded)."""
     xy = np.array(xy_m, float).reshape(-1, 2)
     dur = np.broadcast_to(np.asarray(duration_s, float), (len(xy),)).copy()
     if np.any(dur < 0):
@@ -34,20 +57,15 @@ def advect_rk4(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, xy_m: np.nda
     if len(xy) == 0:
         return xy
     n_steps = max(1, int(math.ceil(dur.max() / max_step_s))) if dur.max() > 0 else 0
-    h = dur / max(n_steps, 1)
-
-    def f(p: np.ndarray) -> np.ndarray:
-        return np.stack([grid.bilinear(u_mps, p[:, 0], p[:, 1]), grid.bilinear(v_mps, p[:, 0], p[:, 1])], axis=1)
-
-    hh = h[:, None]
+    hh = (dur / max(n_steps, 1))[:, None]
+    f = gridded_velocity(grid, u_mps, v_mps)
     for _ in range(n_steps):
-        k1 = f(xy)
-        k2 = f(xy + 0.5 * hh * k1)
-        k3 = f(xy + 0.5 * hh * k2)
-        k4 = f(xy + hh * k3)
-        nxt = xy + hh / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        ok = np.asarray(grid.is_sea(nxt[:, 0], nxt[:, 1]), bool) | ~np.asarray(grid.inside(nxt[:, 0], nxt[:, 1]), bool)
-        xy = np.where(ok[:, None], nxt, xy)
+        nxt = rk4_step(f, xy, hh)
+        if strand:
+            ok = (np.asarray(grid.is_sea(nxt[:, 0], nxt[:, 1]), bool)
+                  | ~np.asarray(grid.inside(nxt[:, 0], nxt[:, 1]), bool))
+            nxt = np.where(ok[:, None], nxt, xy)
+        xy = nxt
     return xy
 
 

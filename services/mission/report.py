@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from services.flow_fit.drift import gridded_velocity, rk4_step
 from services.mission.record import MissionRecord
 from shared.domain import SeaGrid
 from shared.messages import FlowField, GridSpec
@@ -162,12 +163,8 @@ def estimated_paths(scenario: Scenario, flows: list[FlowField], start_xy_m: np.n
     out = [xy.copy()]
     if not ok:
         return np.array(out)
-    grids = [grid_of(f.grid) for f in ok]
+    velocity = [gridded_velocity(grid_of(f.grid), f.u_mps, f.v_mps) for f in ok]
     times = np.array([f.t_valid_s for f in ok])
-
-    def vel(p, k):
-        g, f = grids[k], ok[k]
-        return np.stack([g.bilinear(f.u_mps, p[:, 0], p[:, 1]), g.bilinear(f.v_mps, p[:, 0], p[:, 1])], axis=1)
 
     t = t0_s
     while t < t1_s - 1e-6:
@@ -176,11 +173,7 @@ def estimated_paths(scenario: Scenario, flows: list[FlowField], start_xy_m: np.n
         h = min(dt_s, t1_s - t)
         if k + 1 < len(times) and times[k + 1] > t:
             h = min(h, times[k + 1] - t)
-        k1 = vel(xy, k)
-        k2 = vel(xy + 0.5 * h * k1, k)
-        k3 = vel(xy + 0.5 * h * k2, k)
-        k4 = vel(xy + h * k3, k)
-        xy = xy + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        xy = rk4_step(velocity[k], xy, h)
         t += h
         out.append(xy.copy())
     return np.array(out)

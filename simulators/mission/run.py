@@ -71,21 +71,10 @@ class FlowWindow:
 
 
 def _advect_gridded(grid, u, v, xy, dt_total, step=10.0):
-    """RK4 of points in a frozen gridded flow (ENU m, m/s)."""
-    n = max(1, int(math.ceil(dt_total / step)))
-    h = dt_total / n
-    p = np.array(xy, float)
+    """RK4 of points in a frozen gridded flow (ENU m, m/s), not stranded at the coast."""
+    from services.flow_fit.drift import advect_rk4
 
-    def f(q):
-        return np.stack([grid.bilinear(u, q[:, 0], q[:, 1]), grid.bilinear(v, q[:, 0], q[:, 1])], axis=1)
-
-    for _ in range(n):
-        k1 = f(p)
-        k2 = f(p + 0.5 * h * k1)
-        k3 = f(p + 0.5 * h * k2)
-        k4 = f(p + h * k3)
-        p = p + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return p
+    return advect_rk4(grid, u, v, xy, dt_total, max_step_s=step, strand=False)
 
 
 def _fit_drifters(truth, scenario: Scenario, t_s: float):
