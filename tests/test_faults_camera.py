@@ -55,10 +55,10 @@ def test_camera_failing_nine_in_ten_changes_m_only_with_successful_captures(tmp_
     assert st.field.eta == eta0
     applied = sum(st.on_capture(dataclasses.replace(c, capture_id=c.capture_id + "-ok", success=True))
                   for c in failed)
-    # (the restored station keeps no states before its checkpoint: frames older than it go
-    # in at the next control step, counted)
+    # (the restored station keeps states from its checkpoint's base, 120 s back, on:
+    # frames older than that go in at the next control step, counted)
     st.advance(st.field.t_s + st.guidance.control_dt_s)
-    assert st.counters["captures_beyond_replay"] >= len(failed) - 3   # (the last ones are ahead of it)
+    assert st.counters["captures_beyond_replay"] > 0
     # (the first frames are taken on the way out, over an empty sea: eta barely moves)
     assert applied == len(failed) and st.field.eta > eta0 + 0.02, (eta0, st.field.eta)
 

@@ -44,7 +44,7 @@ def test_gcs_and_flow_fit_killed_mid_mission_resume_from_their_checkpoints(tmp_p
         s["flows"] = list(ctx.rec.record.flows)
         s["commands_end"] = ctx.rec.record.commands[1]
 
-    metrics = run_mission(short_mission(run, search_minutes=7, detector=True, search_scale=8.0, drain_wall_s=60.0,
+    metrics = run_mission(short_mission(run, search_minutes=9, detector=True, search_scale=8.0, drain_wall_s=60.0,
                                         on_tick=on_tick, on_end=on_end))
     assert set(s["killed"]) == {"flow-fit", "gcs"}, s["killed"]
     assert metrics["restarts"]["gcs"] == 1 and metrics["restarts"]["flow-fit"] == 1, metrics["restarts"]
@@ -87,8 +87,8 @@ def test_gcs_and_flow_fit_killed_mid_mission_resume_from_their_checkpoints(tmp_p
     gcs_kill_after_start_s = s["killed"]["gcs"][0] - ctx_start(run)
     assert any(v is not None and v > gcs_kill_after_start_s for v in metrics["first_detection_s"].values()), \
         (metrics["first_detection_s"], gcs_kill_after_start_s)
-    print(f"targets {metrics['targets_detected']}/{metrics['targets_total']}, first detections "
-          f"{metrics.get('first_detection_s')}, eta {metrics['eta_final']:.3f}")
+    print(f"targets {metrics['targets_detected']}/{metrics['targets_total']}, "
+          f"first detections {metrics.get('first_detection_s')}, eta {metrics['eta_final']:.3f}")
 
 
 def ctx_start(run):

@@ -171,3 +171,31 @@ def test_checkpoint_keeps_captures_not_yet_in_m(tmp_path, scenario, potential):
         s.advance(t0 + 1300)
     np.testing.assert_allclose(st2.field.m, st.field.m, rtol=0, atol=1e-15)
     assert st2.applied == st.applied
+
+
+@pytest.mark.parametrize("sensing", ["per_image", "per_pass"])
+def test_a_restarted_station_still_places_late_captures_exactly(tmp_path, scenario, potential, sensing):
+    """The checkpoint holds m a little behind the head and the inputs since: captures
+    taken before the crash but delivered after the restart still go in at their time."""
+    ref = station(scenario, potential, sensing)
+    t0, _, flows, caps = scenario_inputs(scenario, ref)
+    t_end = t0 + 1300
+    run(ref, [(f.t_valid_s, f) for f in flows] + [(c.t_s, c) for c in caps], t_end)
+
+    crash_t = caps[50].t_s + 10.0
+    held = {c.capture_id for c in caps[35:50]}      # taken in the 40 s before the crash, delivered after
+    before = station(scenario, potential, sensing)
+    run(before, [(f.t_valid_s, f) for f in flows if f.t_valid_s <= crash_t]
+        + [(c.t_s + 1.0, c) for c in caps if c.t_s + 1.0 <= crash_t and c.capture_id not in held], crash_t)
+    save_checkpoint(tmp_path, *before.checkpoint_parts())
+
+    after = station(scenario, potential, sensing)
+    resume(after, tmp_path)
+    assert after.field.t_s == before.field.t_s
+    np.testing.assert_array_equal(after.field.m, before.field.m)
+    rest = [(crash_t + 5.0, c) for c in caps if c.capture_id in held]
+    rest += [(max(c.t_s + 1.0, crash_t), c) for c in caps if c.t_s + 1.0 > crash_t]
+    rest += [(f.t_valid_s, f) for f in flows if f.t_valid_s > crash_t]
+    run(after, rest, t_end)
+    assert after.counters["captures_beyond_replay"] == 0
+    np.testing.assert_allclose(after.field.m, ref.field.m, rtol=0, atol=1e-15)

@@ -1,8 +1,10 @@
 """GCS state on disk (file adapter): the m-field checkpoint and the capture journal.
 
-- ``gcs-checkpoint.npz``: the ProbabilityField state (m, flow faces, mass accounts) and a
-  JSON ``meta`` document (applied capture ids, UAV modes, command sequence, flow info),
-  written atomically (temporary file + rename) so a crash never leaves half a file.
+- ``gcs-checkpoint.npz``: the ProbabilityField state (m, flow faces, mass accounts) at a
+  kept state a little behind the head, a JSON ``meta`` document (applied capture ids,
+  UAV modes, command sequence, the flow epochs and captures since that state, the head's
+  lattice index) and the epochs' face velocities, written atomically (temporary file +
+  rename) so a crash never leaves half a file; see Station.checkpoint_parts.
 - ``captures.jsonl`` / ``flows.jsonl``: every ImageCapture / FlowField received,
   appended and flushed *before* it is applied, one JSON line with the message's msgpack
   bytes in base64. After a restart the journalled captures and flows the checkpoint had
@@ -28,21 +30,26 @@ log = logging.getLogger("valun.gcs.checkpoint")
 CHECKPOINT = "gcs-checkpoint.npz"
 JOURNAL = "captures.jsonl"
 FLOW_JOURNAL = "flows.jsonl"
+EXTRA = "extra_"          # prefix of the further arrays in the checkpoint file
 
 
-def save_checkpoint(state_dir: Path, fld: ProbabilityField, meta: dict[str, Any]) -> Path:
+def save_checkpoint(state_dir: Path, fld: ProbabilityField, meta: dict[str, Any],
+                    arrays: dict[str, np.ndarray] | None = None) -> Path:
+    """Write the field, its meta and any further arrays (atomically)."""
     state_dir.mkdir(parents=True, exist_ok=True)
     path = state_dir / CHECKPOINT
     tmp = state_dir / (CHECKPOINT + ".tmp.npz")
-    arrays = {k: np.asarray(v) for k, v in fld.state().items()}
-    np.savez(tmp, meta=np.asarray(json.dumps(meta)), **arrays)
+    out = {k: np.asarray(v) for k, v in fld.state().items()}
+    out.update({EXTRA + k: np.asarray(v) for k, v in (arrays or {}).items()})
+    np.savez(tmp, meta=np.asarray(json.dumps(meta)), **out)
     os.replace(tmp, path)
     return path
 
 
-def load_checkpoint(state_dir: Path, grid: SeaGrid) -> tuple[ProbabilityField, dict[str, Any]] | None:
-    """The saved field and meta, or None when there is none; a corrupt or mismatched file
-    is logged and ignored (the service then starts afresh)."""
+def load_checkpoint(state_dir: Path, grid: SeaGrid
+                    ) -> tuple[ProbabilityField, dict[str, Any], dict[str, np.ndarray]] | None:
+    """The saved field, meta and further arrays, or None when there is none; a corrupt or
+    mismatched file is logged and ignored (the service then starts afresh)."""
     path = state_dir / CHECKPOINT
     if not path.exists():
         return None
@@ -50,8 +57,9 @@ def load_checkpoint(state_dir: Path, grid: SeaGrid) -> tuple[ProbabilityField, d
         with np.load(path, allow_pickle=False) as z:
             st = {k: z[k] for k in z.files}
         meta = json.loads(str(st.pop("meta")))
+        arrays = {k[len(EXTRA):]: st.pop(k) for k in list(st) if k.startswith(EXTRA)}
         st = {k: (v.item() if v.ndim == 0 else v) for k, v in st.items()}
-        return ProbabilityField.from_state(grid, st), meta
+        return ProbabilityField.from_state(grid, st), meta, arrays
     except Exception as exc:
         log.error("unusable checkpoint %s (%s): starting afresh", path, exc)
         return None
@@ -112,12 +120,13 @@ def resume(station, state_dir: Path) -> dict[str, int]:
     out = {"restored": 0, "reapplied": 0, "flows_retaken": 0}
     got = load_checkpoint(state_dir, station.grid)
     if got is not None:
-        fld, meta = got
+        fld, meta, arrays = got
+        t_base = fld.t_s
         try:
-            station.restore(fld, meta)
+            station.restore(fld, meta, arrays)
             out["restored"] = 1
-            log.info("restored checkpoint at t=%.0f: %d captures applied, eta %.3f", fld.t_s, len(station.applied),
-                     fld.eta)
+            log.info("restored checkpoint at t=%.0f (base %.0f): %d captures taken, eta %.3f", station.field.t_s,
+                     t_base, len(station.applied), station.field.eta)
         except (ValueError, KeyError, TypeError) as exc:
             log.error("checkpoint not restored (%s): starting afresh", exc)
     for flow in FlowJournal.read(state_dir):

@@ -30,12 +30,13 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from services.gcs.baselines import PatternController
 from services.gcs.field import ProbabilityField, face_velocities, initial_uniform_disc, resample_flow
 from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, m_centroid
 from services.gcs.sensing import Sensor, capture_footprint
-from services.gcs.timeline import FieldTimeline, FlowEpoch
+from services.gcs.timeline import CaptureEvent, FieldTimeline, FlowEpoch
 from shared.geo import valid_latlon
 from shared.messages import (ActionAck, FieldSnapshot, FlowField, GridSpec, ImageCapture, OperatorAction, UavCommand,
                              UavTelemetry)
@@ -365,23 +366,32 @@ class Station:
                              self.counters["captures_applied"])
 
     # --- persistence ------------------------------------------------------------------
-    def checkpoint_parts(self) -> tuple[ProbabilityField, dict]:
-        """The field to save (its faces: the flow driving the next step) and its meta."""
-        fld = self.field
-        nxt = self.timeline.epoch_at(self.timeline.k)
-        self.timeline.install_flow(nxt)
+    def checkpoint_parts(self) -> tuple[ProbabilityField, dict, dict[str, np.ndarray]]:
+        """What a checkpoint saves: m at the kept state ``hedac.checkpoint_lag_s`` back
+        (the base), the meta with the flow epochs and captures since and the head's lattice
+        index, and the epochs' face velocities as arrays. A restart replays from the base
+        to the head, so an input up to that lag late still goes in at its own time."""
+        tl = self.timeline
+        base = tl.checkpoint_base(float(self.scenario.hedac.get("checkpoint_lag_s", 120.0)))
+        fld, memory = tl.state_at(base)
+        epochs, caps = tl.inputs_after(base)
         meta = self.meta()
-        meta.update(D_base=nxt.D_base_m2s, flow_t_valid_s=nxt.t_valid_s, flow_window=nxt.window,
-                    flow_detail=nxt.detail)
-        return fld, meta
+        meta["timeline"] = {
+            "base_k": base, "head_k": tl.k,
+            "flows": [{"k_from": e.k_from, "t_valid_s": e.t_valid_s, "window": e.window,
+                       "D_base_m2s": e.D_base_m2s, "detail": e.detail} for e in epochs],
+            "captures": [{"k": c.k, "t_s": c.t_s, "capture_id": c.capture_id, "uav_id": c.uav_id,
+                          "corners_m": np.asarray(c.corners_m).tolist()} for c in caps],
+            "pass_memory": {str(u): [shapely.to_wkb(p, hex=True) for p in polys] for u, polys in memory.items()},
+        }
+        arrays: dict[str, np.ndarray] = {}
+        for n, e in enumerate(epochs[1:], 1):     # epoch 0's faces are the saved field's
+            arrays[f"flow{n}_uf"], arrays[f"flow{n}_vf"] = e.uf_mps, e.vf_mps
+        return fld, meta, arrays
 
     def meta(self) -> dict:
-        pending = self.timeline.pending_captures()
         return {
             "mission_id": self.cfg.mission_id,
-            # accepted captures whose footprint is not in the saved m yet (their time is ahead)
-            "pending_captures": [{"t_s": e.t_s, "capture_id": e.capture_id, "uav_id": e.uav_id,
-                                  "corners_m": np.asarray(e.corners_m).tolist()} for e in pending],
             "applied": sorted(self.applied),
             "flows_seen": sorted([t, w] for t, w in self.flows_seen),
             "uavs": {str(k): {"x_m": u.x_m, "y_m": u.y_m, "heading_deg": u.heading_deg, "mode": u.mode,
@@ -398,16 +408,29 @@ class Station:
             "counters": dict(self.counters),
         }
 
-    def restore(self, fld: ProbabilityField, meta: dict) -> None:
+    def restore(self, fld: ProbabilityField, meta: dict, arrays: dict[str, np.ndarray] | None = None) -> None:
+        """Take back a checkpoint (``checkpoint_parts``): the base state, the inputs since
+        it, replayed to the head."""
         if int(meta.get("mission_id", self.cfg.mission_id)) != self.cfg.mission_id:
             raise ValueError(f"checkpoint is for mission {meta.get('mission_id')}, not {self.cfg.mission_id}")
-        t_valid = meta.get("flow_t_valid_s")
-        self.timeline = self._timeline(fld, None if t_valid is None else float(t_valid),
-                                       int(meta.get("flow_window", -1)),
-                                       float(meta.get("D_base", fld.D_m2s)), str(meta.get("flow_detail", "restored")))
-        for e in meta.get("pending_captures", []):
-            self.timeline.add_capture(float(e["t_s"]), str(e["capture_id"]), int(e["uav_id"]),
-                                      np.asarray(e["corners_m"], float))
+        tlm = meta.get("timeline") or {}
+        arrays = arrays or {}
+        flows = tlm.get("flows") or [{"t_valid_s": meta.get("flow_t_valid_s"), "window": meta.get("flow_window", -1),
+                                      "D_base_m2s": meta.get("D_base", fld.D_m2s), "detail": "restored"}]
+        memory = {int(u): [shapely.from_wkb(w) for w in ws] for u, ws in tlm.get("pass_memory", {}).items()}
+        self.sensor.restore_pass_memory(memory)
+        e0 = flows[0]
+        self.timeline = self._timeline(fld, None if e0["t_valid_s"] is None else float(e0["t_valid_s"]),
+                                       int(e0["window"]), float(e0["D_base_m2s"]), str(e0["detail"]))
+        for n, e in enumerate(flows[1:], 1):
+            self.timeline.insert_flow(FlowEpoch(int(e["k_from"]), float(e["t_valid_s"]), int(e["window"]),
+                                                float(e["D_base_m2s"]), np.asarray(arrays[f"flow{n}_uf"], float),
+                                                np.asarray(arrays[f"flow{n}_vf"], float), str(e["detail"])))
+        for c in tlm.get("captures", []):
+            self.timeline.insert_capture(CaptureEvent(int(c["k"]), float(c["t_s"]), str(c["capture_id"]),
+                                                      int(c["uav_id"]), np.asarray(c["corners_m"], float)))
+        if "head_k" in tlm:
+            self.timeline.advance(self.timeline.t_at(int(tlm["head_k"])))
         self.applied = set(meta.get("applied", []))
         self.flows_seen = {(float(t), int(w)) for t, w in meta.get("flows_seen", [])}
         for k, d in meta.get("uavs", {}).items():

@@ -177,6 +177,43 @@ class FieldTimeline:
         """Captures accepted for lattice times after the current state (not yet in m)."""
         return [ev for k in sorted(self.captures) if k > self.k for ev in self.captures[k]]
 
+    def insert_flow(self, e: FlowEpoch) -> None:
+        """Put back an epoch as it was (its own k_from, e.g. from a checkpoint)."""
+        self.flows = [f for f in self.flows if f.identity != e.identity]
+        bisect.insort(self.flows, e, key=lambda x: x.order)
+        self._mark_dirty(e.k_from + 1)
+
+    def insert_capture(self, ev: CaptureEvent) -> None:
+        """Put back a capture event as it was (its own lattice index)."""
+        bisect.insort(self.captures.setdefault(ev.k, []), ev, key=lambda e: e.order)
+        self._mark_dirty(ev.k)
+
+    # --- checkpoints --------------------------------------------------------------------
+    def checkpoint_base(self, lag_s: float) -> int:
+        """The newest kept state at least ``lag_s`` old (else the oldest): a checkpoint of
+        it plus the inputs since lets a restart still place inputs up to lag_s late."""
+        self.sync()
+        old = [k for k in self._kept_order if (self.k - k) * self.step_s >= lag_s]
+        return old[-1] if old else self._kept_order[0]
+
+    def state_at(self, k: int) -> tuple[ProbabilityField, dict[int, list]]:
+        """A copy of kept state k (its flow's faces installed) and the sensor's pass memory."""
+        s, cur = self.kept[k], self._field
+        m = np.zeros(cur.grid.shape)
+        j0, j1, i0, i1 = s.box
+        m[j0:j1, i0:i1] = s.m_box
+        fld = ProbabilityField(cur.grid, m, t_s=self.t_at(k), D_m2s=s.D_m2s, scheme=cur.scheme, cfl=cur.cfl,
+                               window_tol=cur.window_tol, mass_out=s.mass_out, mass_sensed=s.mass_sensed,
+                               m0_total=cur.m0_total, substeps_done=s.substeps_done)
+        e = self.epoch_at(k)
+        fld.set_face_velocities(e.uf_mps, e.vf_mps)
+        return fld, {u: list(v) for u, v in s.recent.items()}
+
+    def inputs_after(self, k: int) -> tuple[list[FlowEpoch], list[CaptureEvent]]:
+        """The flow epochs that drive the steps from k on, and the captures after k."""
+        flows = [e for e in self.flows if e.k_from > k]
+        return [self.epoch_at(k)] + flows, [ev for kk in sorted(self.captures) if kk > k for ev in self.captures[kk]]
+
     # --- state --------------------------------------------------------------------------
     @property
     def field(self) -> ProbabilityField:
