@@ -5,6 +5,7 @@ import json
 import threading
 import time
 
+from conftest import eventually
 from shared.bus import Bus, make_config
 from shared.keys import Keys
 from shared.messages import ClockState, ServiceStatus
@@ -64,8 +65,12 @@ def test_slow_and_failing_handlers_do_not_block_others(router):
             pub.publish(K.clock, ClockState(0.0, float(n), 1.0))
         assert done.wait(5), "a blocked handler delayed another subscription"
         assert [m.t0_mission_s for m in fast] == [float(n) for n in range(20)]  # in order
-        assert len(slow_seen) == 1
+        # the slow handler took the first status and sits on it (polled: a loaded machine
+        # may deliver the statuses after the clock states)
+        assert eventually(lambda: len(slow_seen) == 1, 5.0) and len(slow_seen) == 1
+        assert eventually(lambda: sub.counters["handler_errors"] == 10, 5.0)
         time.sleep(0.3)
+        assert len(slow_seen) == 1
         assert sub.counters["handler_errors"] == 10
         assert tiny.dropped >= 7 and sub.counters["queue_overflow"] >= 7
         release.set()
