@@ -452,7 +452,6 @@ class ProcessSupervisor:
         self.stop_timeout_s, self.status_interval_s = stop_timeout_s, status_interval_s
         self.python = python
         self.on_status = on_status
-        self.env = child_env(clock, connect)
         self.children = [Child(s, self.log_dir / f"{s.name}.log") for s in plan]
         self.watch: AliveWatch | None = None
         self.status_bus = None
@@ -567,7 +566,7 @@ class ProcessSupervisor:
         try:
             # the clock as it is now: a child restarted after a change of time scale
             # must not start from the anchor of the first start (it would run ahead)
-            env = child_env(self.clock, self.connect, self.env, c.spec.zenoh_config)
+            env = child_env(self.clock, self.connect, zenoh_config=c.spec.zenoh_config)
             c.proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stdout=c._log_file,
                                       stderr=subprocess.STDOUT, start_new_session=True)
         except OSError as exc:

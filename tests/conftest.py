@@ -29,6 +29,18 @@ def eventually(pred, timeout_s: float = 10.0) -> bool:
     return bool(pred())
 
 
+def zenoh_refused(conf) -> bool:
+    """True when the router refuses a Zenoh session opened with ``conf``."""
+    import zenoh
+
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError:
+        return True
+    session.close()
+    return False
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
@@ -126,3 +138,20 @@ def bus(router):
     b = Bus(mode="client", connect=[router])
     yield b
     b.close()
+
+
+@pytest.fixture(scope="session")
+def scenario():
+    """The embedded Valun Bay scenario (test modules may define their own)."""
+    from shared.scenario import load_scenario
+
+    return load_scenario()
+
+
+@pytest.fixture(scope="session")
+def potential(scenario):
+    """The HEDAC potential on the Valun Bay grid (factorised once per session)."""
+    from services.gcs.hedac import HedacPotential
+
+    h = scenario.hedac
+    return HedacPotential(scenario.grid, h["alpha"], h["beta"])

@@ -2,13 +2,18 @@
 the GCS state it leaves on disk."""
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
+from typing import Iterator
+
+import pytest
 
 from services.gcs.checkpoint import resume
 from services.gcs.service import parse_leeway
 from services.gcs.station import Station, StationConfig
 from services.mission.mission import MissionOptions
 from shared.scenario import load_scenario
+from tests import netns
 
 
 def short_mission(run_dir: Path, **kw) -> MissionOptions:
@@ -29,3 +34,14 @@ def gcs_station(run_dir: Path) -> Station:
     st = Station(scenario, StationConfig(1, "hedac", parse_leeway("auto", scenario)))
     resume(st, run_dir / "state" / "gcs")
     return st
+
+
+@contextlib.contextmanager
+def joined_host_or_skip(name: str) -> Iterator[netns.JoinedHost]:
+    """A namespace joined to the machine (tests/netns.py), or the test skipped with the
+    reason namespaces cannot be used here."""
+    reason = netns.unavailable()
+    if reason:
+        pytest.skip(reason)
+    with netns.joined_host(name) as host:
+        yield host

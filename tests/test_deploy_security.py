@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import REPO, Proc, free_port
+from conftest import REPO, Proc, free_port, zenoh_refused
 from shared.bus import Bus
 from shared.keys import Keys
 from shared.messages import ClockState, DrifterFix, FlowField, GridSpec, ImageCapture, ServiceStatus, UavCommand, \
@@ -202,28 +202,19 @@ def _client_conf(dep: Deployment, endpoint: str, tls: bool = True, user: str | N
     return conf
 
 
-def _refused(conf: zenoh.Config) -> bool:
-    try:
-        session = zenoh.open(conf)
-    except zenoh.ZError:
-        return True
-    session.close()
-    return False
-
-
 def test_tls_with_generated_certificates_and_credentials_required(dep):
     gcs = dep.bus("gcs")  # TLS to tls/localhost:<port>, certificate checked against the CA
     assert str(gcs.session.zid())
     by_ip = _client_conf(dep, f"tls/127.0.0.1:{dep.port}", user="gcs",
                          password=_password(dep, "gcs"))
-    assert not _refused(by_ip), "the certificate SAN must cover the router address too"
-    assert _refused(_client_conf(dep, f"tls/localhost:{dep.port}")), "a client without credentials got in"
-    assert _refused(_client_conf(dep, f"tls/localhost:{dep.port}", user="gcs", password="wrong"))
-    assert _refused(_client_conf(dep, f"tls/localhost:{dep.port}", user="intruder", password="x"))
-    assert _refused(_client_conf(dep, f"tcp/127.0.0.1:{dep.port}", tls=False, user="gcs",
+    assert not zenoh_refused(by_ip), "the certificate SAN must cover the router address too"
+    assert zenoh_refused(_client_conf(dep, f"tls/localhost:{dep.port}")), "a client without credentials got in"
+    assert zenoh_refused(_client_conf(dep, f"tls/localhost:{dep.port}", user="gcs", password="wrong"))
+    assert zenoh_refused(_client_conf(dep, f"tls/localhost:{dep.port}", user="intruder", password="x"))
+    assert zenoh_refused(_client_conf(dep, f"tcp/127.0.0.1:{dep.port}", tls=False, user="gcs",
                                  password=_password(dep, "gcs"))), "plain TCP to the TLS listener"
     untrusting = _client_conf(dep, f"tls/localhost:{dep.port}", tls=False, user="gcs", password=_password(dep, "gcs"))
-    assert _refused(untrusting), "a router certificate from an unknown CA must not be accepted"
+    assert zenoh_refused(untrusting), "a router certificate from an unknown CA must not be accepted"
 
 
 def _password(dep: Deployment, user: str) -> str:

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from conftest import REPO, Proc, eventually, free_port
+from conftest import REPO, Proc, eventually, free_port, zenoh_refused
 from shared.bus import Bus
 from shared.clock import MissionClock
 from shared.keys import Keys
@@ -135,15 +135,6 @@ def _environ(pid: int) -> dict[str, str]:
     return dict(x.decode(errors="replace").split("=", 1) for x in raw if b"=" in x)
 
 
-def _refused(conf: zenoh.Config) -> bool:
-    try:
-        session = zenoh.open(conf)
-    except zenoh.ZError:
-        return True
-    session.close()
-    return False
-
-
 def _anonymous(endpoint: str, ca: Path | None) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
@@ -202,8 +193,8 @@ def test_valun_up_runs_the_secure_deployment(creds, tmp_path):
 
         # no credentials, no bus: plain TCP to the TLS listener, and TLS without a user
         port = land.rsplit(":", 1)[1]
-        assert _refused(_anonymous(f"tcp/127.0.0.1:{port}", None)), "plain TCP got into the land router"
-        assert _refused(_anonymous(land, creds / "ca" / "ca.pem")), "a client without user/password got in"
+        assert zenoh_refused(_anonymous(f"tcp/127.0.0.1:{port}", None)), "plain TCP got into the land router"
+        assert zenoh_refused(_anonymous(land, creds / "ca" / "ca.pem")), "a client without user/password got in"
 
         up.p.send_signal(signal.SIGTERM)
         assert up.p.wait(30) == 0

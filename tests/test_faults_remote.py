@@ -9,33 +9,27 @@ While it is away the GCS keeps evolving m on the last field with a growing D; on
 back the fits resume and the GCS takes them.
 """
 import json
-import socket
 import time
 
 import pytest
 
 from services.mission.mission import run_mission
-from tests import netns
-from tests.fault_support import short_mission
+from conftest import free_port
+from tests.fault_support import joined_host_or_skip, short_mission
 
 pytestmark = pytest.mark.timeout(300)
 
 
 @pytest.fixture
 def workstation():
-    reason = netns.unavailable()
-    if reason:
-        pytest.skip(reason)
-    with netns.joined_host("ws") as host:
+    with joined_host_or_skip("ws") as host:
         yield host
 
 
 def test_flow_fit_unreachable_for_two_windows_gcs_grows_D_then_fits_resume(tmp_path, workstation):
     run = tmp_path / "run"
     s = {"snaps": [], "gcs": []}
-    with socket.socket() as sk:
-        sk.bind(("127.0.0.1", 0))
-        port = sk.getsockname()[1]
+    port = free_port()
 
     def on_tick(ctx):
         sc, now, r = ctx.scenario, ctx.clock.now(), ctx.rec.record

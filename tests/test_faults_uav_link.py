@@ -9,7 +9,6 @@ have missed, the GCS de-duplicates by capture_id), none is applied twice, and m 
 equals, to round-off, the m of a station that had every capture on time (the GCS puts
 each late capture at its own mission time: services.gcs.timeline).
 """
-import socket
 
 import numpy as np
 import pytest
@@ -17,8 +16,8 @@ import pytest
 from services.gcs.checkpoint import CaptureJournal, FlowJournal
 from services.mission.mission import run_mission
 from shared.scenario import load_scenario
-from tests import netns
-from tests.fault_support import gcs_station, short_mission
+from conftest import free_port
+from tests.fault_support import gcs_station, joined_host_or_skip, short_mission
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -26,18 +25,13 @@ pytestmark = pytest.mark.timeout(300)
 @pytest.fixture
 def uav_host():
     """The UAV's end of the radio link: a namespace joined to the machine by a veth pair."""
-    reason = netns.unavailable()
-    if reason:
-        pytest.skip(reason)
-    with netns.joined_host("uav") as host:
+    with joined_host_or_skip("uav") as host:
         yield host
 
 
 def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav_host):
     run = tmp_path / "run"
-    with socket.socket() as sk:
-        sk.bind(("127.0.0.1", 0))
-        port = sk.getsockname()[1]
+    port = free_port()
     prefix = uav_host.prefix(port)
     s = {}
     outage_s = 60.0

@@ -7,22 +7,9 @@ import numpy as np
 import pytest
 
 from services.gcs.checkpoint import CaptureJournal, load_checkpoint, resume, save_checkpoint
-from services.gcs.hedac import HedacPotential
 from services.gcs.station import Station, StationConfig
 from shared.camera import nadir_quaternion
 from shared.messages import FlowField, GridSpec, ImageCapture, OperatorAction, UavTelemetry
-from shared.scenario import load_scenario
-
-
-@pytest.fixture(scope="module")
-def scenario():
-    return load_scenario()
-
-
-@pytest.fixture(scope="module")
-def potential(scenario):
-    h = scenario.hedac
-    return HedacPotential(scenario.grid, h["alpha"], h["beta"])
 
 
 def make_station(scenario, potential):

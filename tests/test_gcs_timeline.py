@@ -8,22 +8,9 @@ import numpy as np
 import pytest
 
 from services.gcs.checkpoint import resume, save_checkpoint
-from services.gcs.hedac import HedacPotential
 from services.gcs.station import Station, StationConfig
 from shared.camera import nadir_quaternion
 from shared.messages import FlowField, GridSpec, ImageCapture
-from shared.scenario import load_scenario
-
-
-@pytest.fixture(scope="module")
-def scenario():
-    return load_scenario()
-
-
-@pytest.fixture(scope="module")
-def potential(scenario):
-    h = scenario.hedac
-    return HedacPotential(scenario.grid, h["alpha"], h["beta"])
 
 
 def station(scenario, potential, sensing="per_image"):

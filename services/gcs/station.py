@@ -132,10 +132,6 @@ class Station:
         return self.latest_flow.D_base_m2s
 
     @property
-    def flow_t_valid_s(self) -> float | None:
-        return self.latest_flow.t_valid_s
-
-    @property
     def flow_detail(self) -> str:
         return self.latest_flow.detail
 
@@ -401,10 +397,6 @@ class Station:
             "sent_home": sorted(self.sent_home),
             "paused": self.paused,
             "seq": self.seq,
-            "D_base": self.D_base,
-            "flow_t_valid_s": self.flow_t_valid_s,
-            "flow_window": self.latest_flow.window,
-            "flow_detail": self.flow_detail,
             "counters": dict(self.counters),
         }
 
@@ -413,10 +405,9 @@ class Station:
         it, replayed to the head."""
         if int(meta.get("mission_id", self.cfg.mission_id)) != self.cfg.mission_id:
             raise ValueError(f"checkpoint is for mission {meta.get('mission_id')}, not {self.cfg.mission_id}")
-        tlm = meta.get("timeline") or {}
+        tlm = meta["timeline"]
         arrays = arrays or {}
-        flows = tlm.get("flows") or [{"t_valid_s": meta.get("flow_t_valid_s"), "window": meta.get("flow_window", -1),
-                                      "D_base_m2s": meta.get("D_base", fld.D_m2s), "detail": "restored"}]
+        flows = tlm["flows"]
         memory = {int(u): [shapely.from_wkb(w) for w in ws] for u, ws in tlm.get("pass_memory", {}).items()}
         self.sensor.restore_pass_memory(memory)
         e0 = flows[0]
@@ -426,11 +417,10 @@ class Station:
             self.timeline.insert_flow(FlowEpoch(int(e["k_from"]), float(e["t_valid_s"]), int(e["window"]),
                                                 float(e["D_base_m2s"]), np.asarray(arrays[f"flow{n}_uf"], float),
                                                 np.asarray(arrays[f"flow{n}_vf"], float), str(e["detail"])))
-        for c in tlm.get("captures", []):
+        for c in tlm["captures"]:
             self.timeline.insert_capture(CaptureEvent(int(c["k"]), float(c["t_s"]), str(c["capture_id"]),
                                                       int(c["uav_id"]), np.asarray(c["corners_m"], float)))
-        if "head_k" in tlm:
-            self.timeline.advance(self.timeline.t_at(int(tlm["head_k"])))
+        self.timeline.advance(self.timeline.t_at(int(tlm["head_k"])))
         self.applied = set(meta.get("applied", []))
         self.flows_seen = {(float(t), int(w)) for t, w in meta.get("flows_seen", [])}
         for k, d in meta.get("uavs", {}).items():

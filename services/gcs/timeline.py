@@ -117,7 +117,7 @@ class FieldTimeline:
         self.dirty_from: int | None = None   # the first state that must be recomputed
         self._flow_in_field: FlowEpoch | None = None
         self.counters: Counter[str] = Counter() if counters is None else counters
-        self.install_flow(self.flows[0])
+        self._install_flow(self.flows[0])
         self._keep()
 
     # --- lattice ------------------------------------------------------------------------
@@ -146,18 +146,15 @@ class FieldTimeline:
         if k_from > natural:
             self.counters["flows_beyond_replay"] += 1
         new = FlowEpoch(k_from, float(t_valid_s), int(window), float(D_base_m2s), uf_mps, vf_mps, detail)
-        for n, old in enumerate(self.flows):
-            if old.identity == new.identity:
-                if old.same_as(new):
-                    self.counters["flows_repeated"] += 1
-                    return old.k_from
-                del self.flows[n]          # a refit of the same window replaces the old one
-                self._mark_dirty(min(old.k_from, k_from) + 1)
-                break
-        bisect.insort(self.flows, new, key=lambda e: e.order)
+        old = next((e for e in self.flows if e.identity == new.identity), None)
+        if old is not None:
+            if old.same_as(new):
+                self.counters["flows_repeated"] += 1
+                return old.k_from
+            self._mark_dirty(old.k_from + 1)   # a refit of the same window replaces the old one
         if k_from < self.k:
             self.counters["flows_replayed"] += 1
-        self._mark_dirty(k_from + 1)
+        self.insert_flow(new)
         return k_from
 
     def add_capture(self, t_s: float, capture_id: str, uav_id: int, corners_m: np.ndarray) -> int:
@@ -178,7 +175,8 @@ class FieldTimeline:
         return [ev for k in sorted(self.captures) if k > self.k for ev in self.captures[k]]
 
     def insert_flow(self, e: FlowEpoch) -> None:
-        """Put back an epoch as it was (its own k_from, e.g. from a checkpoint)."""
+        """Put an epoch in at its own k_from (replacing one of the same identity), e.g.
+        one taken back from a checkpoint."""
         self.flows = [f for f in self.flows if f.identity != e.identity]
         bisect.insort(self.flows, e, key=lambda x: x.order)
         self._mark_dirty(e.k_from + 1)
@@ -263,7 +261,7 @@ class FieldTimeline:
         k = max(k, self.oldest_kept + 1)   # nothing before the oldest kept state can change
         self.dirty_from = k if self.dirty_from is None else min(self.dirty_from, k)
 
-    def install_flow(self, e: FlowEpoch) -> None:
+    def _install_flow(self, e: FlowEpoch) -> None:
         if self._flow_in_field is not e:
             self._field.set_face_velocities(e.uf_mps, e.vf_mps)
             self._flow_in_field = e
@@ -271,7 +269,7 @@ class FieldTimeline:
     def _step(self) -> int:
         fld, k = self._field, self.k + 1
         epoch = self.epoch_at(self.k)
-        self.install_flow(epoch)
+        self._install_flow(epoch)
         t = self.t_at(k)
         fld.set_diffusion(epoch.D_at(t, self.T_u_s, self.D_max_m2s))
         n = fld.step(self.step_s)
