@@ -1,11 +1,14 @@
-"""Drift error S and diffusion coefficient D on hand-checked cases."""
+"""The shared drift physics (shared.drift: RK4 advection, D from S) and the flow fit's
+drift error S on hand-checked cases."""
 import math
 
 import numpy as np
 import pytest
 
+from services.flow_fit.drift import drift_error, endpoints
 from shared.domain import SeaGrid
-from services.flow_fit.drift import advect_rk4, diffusion_coefficient, drift_error, endpoints
+from shared.drift import D_ESTIMATORS, advect_rk4, diffusion_coefficient, diffusion_from_scenario, rk4_step
+from shared.scenario import load_scenario
 
 
 def open_grid(nx=50, ny=50, cell=20.0, land_cols=()):
@@ -46,14 +49,36 @@ def test_drift_error_and_D_hand_checked():
     assert de.S("validation") == pytest.approx(40.0)
     assert de.S("fit") == pytest.approx(15.0)
     S = 30.0
-    assert diffusion_coefficient(S, 600.0, "paper") == pytest.approx(900.0 / 2400.0)      # S^2 / (4 T)
-    assert diffusion_coefficient(S, 600.0, "rao") == pytest.approx(900.0 / 1200.0)        # S^2 / (2 T)
-    assert diffusion_coefficient(S, 600.0, "mean_distance") == pytest.approx(900.0 / (math.pi * 600.0))
-    assert diffusion_coefficient(1.0, 600.0, "paper", D_min_m2s=0.05) == 0.05           # floor
-    assert diffusion_coefficient(500.0, 600.0, "paper", D_max_m2s=20.0) == 20.0         # ceiling
-    assert diffusion_coefficient(math.nan, 600.0, "paper", D_min_m2s=0.05) == 0.05
+    b = dict(D_min_m2s=0.0, D_max_m2s=math.inf)
+    assert diffusion_coefficient(S, 600.0, "paper", **b) == pytest.approx(900.0 / 2400.0)      # S^2 / (4 T)
+    assert diffusion_coefficient(S, 600.0, "rao", **b) == pytest.approx(900.0 / 1200.0)        # S^2 / (2 T)
+    assert diffusion_coefficient(S, 600.0, "mean_distance", **b) == pytest.approx(900.0 / (math.pi * 600.0))
+    assert diffusion_coefficient(1.0, 600.0, "paper", 0.05, 20.0) == 0.05           # floor
+    assert diffusion_coefficient(500.0, 600.0, "paper", 0.05, 20.0) == 20.0         # ceiling
+    assert diffusion_coefficient(math.nan, 600.0, "paper", 0.05, 20.0) == 0.05      # no evidence yet: the floor
     with pytest.raises(ValueError):
-        diffusion_coefficient(S, 600.0, "bogus")
+        diffusion_coefficient(S, 600.0, "bogus", **b)
+
+
+def test_D_from_the_scenario_uses_its_bounds_and_estimator():
+    sc = load_scenario()
+    fl = sc.flow
+    k = D_ESTIMATORS[fl["D_estimator"]]
+    assert diffusion_from_scenario(sc, 40.0) == pytest.approx(
+        min(max(1600.0 / (k * fl["T_u_s"]), fl["D_min_m2s"]), fl["D_max_m2s"]))
+    assert diffusion_from_scenario(sc, 40.0, T_u_s=60.0) == pytest.approx(
+        min(max(1600.0 / (k * 60.0), fl["D_min_m2s"]), fl["D_max_m2s"]))
+    assert diffusion_from_scenario(sc, 0.0) == fl["D_min_m2s"]
+    assert diffusion_from_scenario(sc, math.nan) == fl["D_min_m2s"]
+    assert diffusion_from_scenario(sc, 1e6) == fl["D_max_m2s"]
+
+
+def test_rk4_step_is_exact_for_a_time_dependent_polynomial_velocity():
+    # dx/dt = 3 t^2, dy/dt = -1: RK4 integrates polynomials of degree <= 3 in t exactly
+    def f(p, t):
+        return np.stack([np.full(len(p), 3.0 * t * t), np.full(len(p), -1.0)], axis=1)
+    xy = rk4_step(f, np.array([[0.0, 0.0], [1.0, 2.0]]), 2.0, 1.0)
+    assert np.allclose(xy, [[26.0, -2.0], [27.0, 0.0]], rtol=0, atol=1e-12)   # 3^3 - 1^3 = 26
 
 
 def test_drifter_strands_on_land_instead_of_crossing_it():

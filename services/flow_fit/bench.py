@@ -14,6 +14,9 @@ on the same fixes (inverse-distance weighting, thin-plate RBF): fit wall time, E
 validation velocity error, the 10-minute position error of the validation drifters
 (integrated from their true position at t through each field, against the truth), and
 the field's RMS error against the truth over the sea within the open model's circle.
+
+A bench entry point, one of the declared exceptions to the layering (tests/test_layers.py):
+it imports the sea simulator's truth; the flow-fit service itself never does.
 """
 from __future__ import annotations
 
@@ -125,7 +128,7 @@ def _velocity_rms(grid, u, v, xs, ys, us, vs) -> float:
 def main(argv: list[str]) -> int:
     from simulators.sea.truth import SeaTruthModel
 
-    from services.flow_fit.drift import advect_rk4
+    from shared.drift import advect_rk4
     from services.flow_fit.fit import fit_flow, fit_plain_pso, flow_model, sample_drifters
     from services.flow_fit.synthetic import truth_fixes
 

@@ -33,11 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.geo import valid_latlon
+from shared.drift import diffusion_from_scenario
+from shared.geo import enu_to_course_speed, valid_latlon
 from shared.messages import DrifterFix
 from shared.scenario import load_scenario
 
-from services.flow_fit.drift import diffusion_from_scenario, drift_error, endpoints
+from services.flow_fit.drift import drift_error, endpoints
 from services.flow_fit.fit import FitResult, FlowFitError, fit_flow, flow_model, grid_spec
 
 log = logging.getLogger("valun.flowfit")
@@ -79,8 +80,7 @@ def read_fixes_csv(path: Path, scenario) -> tuple[list[DrifterFix], list[str]]:
                 errors.append(f"line {n}: {exc}")
                 continue
             x, y = scenario.frame.to_enu(lat, lon)
-            sog = math.hypot(ve, vn) if math.isfinite(ve) and math.isfinite(vn) else math.nan
-            cog = math.degrees(math.atan2(ve, vn)) % 360.0 if math.isfinite(sog) else math.nan
+            cog, sog = enu_to_course_speed(ve, vn) if math.isfinite(ve) and math.isfinite(vn) else (math.nan, math.nan)
             fixes.append(DrifterFix(did, 0, t, lat, lon, x, y, sog, cog, ve, vn, role=role))
     fixes.sort(key=lambda f: f.t_s)
     return fixes, errors

@@ -36,11 +36,12 @@ import numpy as np
 
 from shared.bus import Bus
 from shared.clock import MissionClock, follow_clock
+from shared.drift import diffusion_from_scenario
 from shared.keys import Keys
 from shared.messages import DrifterFix, FlowField, ServiceStatus
 from shared.scenario import load_scenario
 
-from services.flow_fit.drift import diffusion_from_scenario, drift_error, endpoints
+from services.flow_fit.drift import drift_error, endpoints
 from services.flow_fit.fit import FitResult, FlowFitError, fit_flow, flow_model, grid_spec
 
 log = logging.getLogger("valun.flow-fit")

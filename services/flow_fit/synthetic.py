@@ -6,10 +6,9 @@ plus Gaussian velocity noise, and the position plus GPS noise. Pure numerics.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from shared.geo import enu_to_course_speed
 from shared.messages import DrifterFix
 
 
@@ -37,8 +36,7 @@ def truth_fixes(scenario, truth, deployment: str, t_start_s: float, t_end_s: flo
         lat, lon = scenario.frame.to_latlon(px, py)
         spec = specs[int(did)]
         for j, t in enumerate(times):
-            sog = math.hypot(ve[j], vn[j])
-            cog = math.degrees(math.atan2(ve[j], vn[j])) % 360.0
+            cog, sog = enu_to_course_speed(ve[j], vn[j])
             fixes.append(DrifterFix(int(did), spec.mmsi, float(t), float(lat[j]), float(lon[j]), float(px[j]),
                                     float(py[j]), sog, cog, float(ve[j]), float(vn[j]), role=spec.role))
     fixes.sort(key=lambda f: f.t_s)

@@ -10,7 +10,8 @@ positions ENU metres (lat/lon only at the message boundary).
   capture goes in at its own mission time, however late it arrives, so m does not depend
   on radio delays or outages; ``field`` is m at the last lattice time reached.
 - Flow: a FlowField on any GridSpec is interpolated to the m grid; the leeway (m/s)
-  given at construction is added. D is the message's D_m2s, else estimated from its S_m.
+  given at construction is added. D is the message's D_m2s, else estimated from its S_m
+  (shared.drift).
   It drives m from its t_valid_s on. If no newer flow arrives, the last one is kept and
   D grows linearly with the time since it became valid beyond one T_u:
   D(t) = D * max(1, (t - t_valid) / T_u), capped at D_max (the drift error S grows
@@ -37,6 +38,7 @@ from services.gcs.field import ProbabilityField, face_velocities, initial_unifor
 from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, m_centroid
 from services.gcs.sensing import Sensor, capture_footprint
 from services.gcs.timeline import CaptureEvent, FieldTimeline, FlowEpoch
+from shared.drift import diffusion_from_scenario
 from shared.geo import valid_latlon
 from shared.messages import (ActionAck, FieldSnapshot, FlowField, GridSpec, ImageCapture, OperatorAction, UavCommand,
                              UavTelemetry)
@@ -48,18 +50,6 @@ log = logging.getLogger("valun.gcs")
 def _area(corners: np.ndarray) -> float:
     x, y = corners[:, 0], corners[:, 1]
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
-
-
-def estimate_D(scenario: Scenario, S_m: float, T_u_s: float) -> float:
-    """Diffusion from the drift error S after T_u (paper: S^2/(4 T_u); rao: S^2/(2 T_u);
-    mean_distance: S^2/(pi T_u)), clamped to the scenario's [D_min, D_max]."""
-    f = scenario.flow
-    est = f.get("D_estimator", "paper")
-    denom = {"paper": 4.0, "rao": 2.0, "mean_distance": math.pi}.get(est)
-    if denom is None:
-        raise ValueError(f"unknown D_estimator {est!r}")
-    D = S_m ** 2 / (denom * T_u_s)
-    return float(np.clip(D, float(f.get("D_min_m2s", 0.05)), float(f.get("D_max_m2s", 20.0))))
 
 
 @dataclass
@@ -165,7 +155,7 @@ class Station:
         if math.isfinite(msg.D_m2s) and msg.D_m2s >= 0:
             D_base = float(min(msg.D_m2s, self.D_max))
         elif math.isfinite(msg.S_m):
-            D_base = estimate_D(self.scenario, msg.S_m, self.T_u)
+            D_base = diffusion_from_scenario(self.scenario, msg.S_m, self.T_u)
         else:
             D_base = self.D_base
         # in force from its own time: a fit that arrives late rewrites m since then

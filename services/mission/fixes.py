@@ -17,7 +17,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Iterable
 
-from shared.geo import LocalFrame
+from shared.geo import LocalFrame, enu_to_course_speed
 from shared.messages import DrifterFix
 
 CSV_COLUMNS = ("time", "id", "lat", "lon", "ve", "vn", "role")
@@ -69,8 +69,7 @@ def read_csv(path: str | Path, frame: LocalFrame | None = None) -> list[DrifterF
                 lat, lon = float(row["lat"]), float(row["lon"])
                 ve, vn = float(row["ve"]), float(row["vn"])
                 x, y = frame.to_enu(lat, lon) if frame is not None else (math.nan, math.nan)
-                sog = math.hypot(ve, vn)
-                cog = math.degrees(math.atan2(ve, vn)) % 360.0
+                cog, sog = enu_to_course_speed(ve, vn)
                 out.append(DrifterFix(int(row["id"]), 0, _parse_time(row["time"]), lat, lon, x, y, sog, cog, ve, vn,
                                       role=row["role"] or "unknown"))
             except (TypeError, ValueError) as exc:

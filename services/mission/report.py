@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from services.flow_fit.drift import gridded_velocity, rk4_step
 from services.mission.record import MissionRecord
 from shared.domain import SeaGrid
+from shared.drift import gridded_velocity, rk4_step
 from shared.messages import FlowField, GridSpec
 from shared.scenario import MissionSpec, Scenario
 

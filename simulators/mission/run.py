@@ -48,7 +48,8 @@ from services.gcs.field import ProbabilityField, initial_uniform_disc
 from services.gcs.hedac import (GuidanceConfig, HedacController, HedacPotential, UavState, advance_dubins,
                                 limited_turn, m_centroid, needs_return, probability_area, wrap_deg)
 from services.gcs.sensing import Sensor, capture_footprint
-from services.gcs.station import estimate_D
+from shared.drift import advect_rk4, diffusion_from_scenario
+from shared.geo import enu_to_course_speed
 from shared.scenario import Scenario, load_scenario
 
 log = logging.getLogger("valun.simulate")
@@ -72,8 +73,6 @@ class FlowWindow:
 
 def _advect_gridded(grid, u, v, xy, dt_total, step=10.0):
     """RK4 of points in a frozen gridded flow (ENU m, m/s), not stranded at the coast."""
-    from services.flow_fit.drift import advect_rk4
-
     return advect_rk4(grid, u, v, xy, dt_total, max_step_s=step, strand=False)
 
 
@@ -112,8 +111,7 @@ def _simulated_fixes(truth, scenario: Scenario, t_end_s: float, rng: np.random.G
             y = float(tracks[k, n, 1] + rng.normal(0, noise))
             lat, lon = scenario.frame.to_latlon(x, y)
             ve, vn = float(u[n]), float(v[n])
-            sog = math.hypot(ve, vn)
-            cog = math.degrees(math.atan2(ve, vn)) % 360.0
+            cog, sog = enu_to_course_speed(ve, vn)
             fixes.append(DrifterFix(int(did), spec.mmsi, float(t), lat, lon, x, y, sog, cog, ve, vn,
                                     role=spec.role))
     return fixes
@@ -170,7 +168,7 @@ def build_flow_windows(scenario: Scenario, truth, t0_s: float, t1_s: float, sour
         windows.append(FlowWindow(t, uu.astype(np.float32), vv.astype(np.float32), 0.0, S))
     # D of a window comes from the error measured over the previous one (the first: its own)
     for k, w in enumerate(windows):
-        w.D_m2s = estimate_D(scenario, windows[max(k - 1, 0)].S_m, T_u)
+        w.D_m2s = diffusion_from_scenario(scenario, windows[max(k - 1, 0)].S_m, T_u)
     return windows, label
 
 

@@ -39,6 +39,7 @@ import numpy as np
 from scipy import ndimage
 
 from shared.domain import SeaGrid
+from shared.drift import rk4_step
 
 # Longest advection step (mission seconds): 30 s moves a drifter under 5 m, a quarter of
 # the 20 m grid, so RK4 is converged (the tests check it) and a step can not jump over a
@@ -233,23 +234,16 @@ class SeaTruthModel:
 
     # --- advection --------------------------------------------------------------------
     def step(self, xy_m: np.ndarray, t_s: float, dt_s: float, windage: bool = False) -> np.ndarray:
-        """One RK4 step of floating objects [n, 2] from t_s over dt_s. Objects on land do
-        not move; one whose step ends on land strands at that point."""
+        """One RK4 step (shared.drift) of floating objects [n, 2] from t_s over dt_s.
+        Objects on land do not move; one whose step ends on land strands at that point."""
         xy = np.asarray(xy_m, float)
-        x, y = xy[:, 0], xy[:, 1]
 
-        def f(xx, yy, tt):
-            return self.drift_velocity(xx, yy, tt, windage)
+        def f(p: np.ndarray, tt) -> np.ndarray:
+            return np.stack(self.drift_velocity(p[:, 0], p[:, 1], tt, windage), axis=1)
 
-        h = dt_s
-        k1u, k1v = f(x, y, t_s)
-        k2u, k2v = f(x + 0.5 * h * k1u, y + 0.5 * h * k1v, t_s + 0.5 * h)
-        k3u, k3v = f(x + 0.5 * h * k2u, y + 0.5 * h * k2v, t_s + 0.5 * h)
-        k4u, k4v = f(x + h * k3u, y + h * k3v, t_s + h)
-        nx = x + h / 6 * (k1u + 2 * k2u + 2 * k3u + k4u)
-        ny = y + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
-        stuck = self.on_land(x, y)
-        return np.stack([np.where(stuck, x, nx), np.where(stuck, y, ny)], axis=1)
+        nxt = rk4_step(f, xy, dt_s, t_s)
+        stuck = self.on_land(xy[:, 0], xy[:, 1])
+        return np.where(stuck[:, None], xy, nxt)
 
     def advect(self, xy_m: np.ndarray, t0_s: float, dt_s: float, windage: bool = False,
                step_s: float = DEFAULT_STEP_S) -> np.ndarray:

@@ -1,0 +1,110 @@
+"""The drift physics every part of Valun shares: point advection and the diffusion
+coefficient D of the drifting probability field. Pure numerics, no I/O; ENU metres,
+m/s, seconds (shared.geo). Course/speed <-> ENU velocity is shared.geo
+(course_speed_to_enu, enu_to_course_speed); the leeway of search objects is
+shared.leeway.
+
+Sources (cited once here):
+- [Ivic] Ivic, Lanca, Jakac, Sikirica, Dumencic, Malisa, Mrle, Crnkovic, "UAV-Supported
+  Maritime Search System: Experience from Valun Bay Field Trials": section "Drifting
+  error assessment" (each drifter is advected, dz/dtau = w_f(z, t - T_u), from its
+  position measured at t - T_u through the fitted steady flow and compared with its
+  position measured at t; S is the mean distance) and section "Brownian motion and
+  adaptive diffusion" (S^2 = 4 D t for 2D Brownian motion, so D = S^2 / (4 T_u)).
+- [Lanca] Lanca, Jakac, Calinon, Ivic, "Ergodic exploration of dynamic distribution",
+  IEEE RA-L 10(12) 2025, arXiv 2503.11235: e^2 = 2 D t, i.e. D = S^2 / (2 T_u).
+- For an isotropic 2D Gaussian of variance 2 D t per axis the mean distance is
+  E|r| = sqrt(pi D t), i.e. D = S^2 / (pi T_u) (the Rayleigh mean; method notes).
+- Advection: the classical fourth-order Runge-Kutta step (Kutta 1901), the one RK4 of
+  every point advection here (sea truth, drift error, simulator presearch, report paths).
+
+Estimators by name (``flow.D_estimator``): paper [Ivic], rao [Lanca], mean_distance.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+from shared.domain import SeaGrid
+
+# D = S^2 / (k T_u): k per estimator (see the module docstring)
+D_ESTIMATORS: dict[str, float] = {"paper": 4.0, "rao": 2.0, "mean_distance": math.pi}
+
+# points [n, 2] (ENU m), mission time t_s (s; ignored by a steady field) -> velocities [n, 2] (m/s)
+VelocityFn = Callable[[np.ndarray, float], np.ndarray]
+
+
+# --------------------------------------------------------------------------------------
+# Diffusion from the drift error
+# --------------------------------------------------------------------------------------
+
+def diffusion_coefficient(S_m: float, T_u_s: float, estimator: str, D_min_m2s: float,
+                          D_max_m2s: float) -> float:
+    """D (m^2/s) from the mean drift error ``S_m`` (m) after ``T_u_s`` (s):
+    S^2 / (k T_u) with k from ``D_ESTIMATORS``, clamped to [D_min, D_max] (the caller
+    passes the scenario's bounds). A non-finite S (no drifter evidence yet) gives D_min."""
+    if estimator not in D_ESTIMATORS:
+        raise ValueError(f"unknown D estimator {estimator!r} (one of {sorted(D_ESTIMATORS)})")
+    if not math.isfinite(S_m):
+        return float(D_min_m2s)
+    D = S_m * S_m / (D_ESTIMATORS[estimator] * T_u_s)
+    return float(min(max(D, D_min_m2s), D_max_m2s))
+
+
+def diffusion_from_scenario(scenario, S_m: float, T_u_s: float | None = None) -> float:
+    """``diffusion_coefficient`` with the scenario's ``[flow]`` estimator and bounds
+    (D_min_m2s, D_max_m2s: required, the scenario is their one source); ``T_u_s``
+    defaults to the scenario's window."""
+    fl = scenario.flow
+    T_u = float(fl.get("T_u_s", 600.0) if T_u_s is None else T_u_s)
+    return diffusion_coefficient(S_m, T_u, str(fl.get("D_estimator", "paper")), float(fl["D_min_m2s"]),
+                                 float(fl["D_max_m2s"]))
+
+
+# --------------------------------------------------------------------------------------
+# Point advection
+# --------------------------------------------------------------------------------------
+
+def rk4_step(f: VelocityFn, xy_m: np.ndarray, h_s, t_s=0.0) -> np.ndarray:
+    """One classical Runge-Kutta step of points [n, 2] (ENU m) from mission time ``t_s``
+    through the velocity ``f(xy, t)``; ``h_s`` is a scalar or per point [n, 1] (s)."""
+    k1 = f(xy_m, t_s)
+    k2 = f(xy_m + 0.5 * h_s * k1, t_s + 0.5 * h_s)
+    k3 = f(xy_m + 0.5 * h_s * k2, t_s + 0.5 * h_s)
+    k4 = f(xy_m + h_s * k3, t_s + h_s)
+    return xy_m + h_s / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def gridded_velocity(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray) -> VelocityFn:
+    """The steady cell-centred field (u, v) [ny, nx] on ``grid`` as a VelocityFn:
+    bilinear, clamped at the box edge; the time argument is ignored."""
+    def f(p: np.ndarray, _t_s=None) -> np.ndarray:
+        return np.stack([grid.bilinear(u_mps, p[:, 0], p[:, 1]), grid.bilinear(v_mps, p[:, 0], p[:, 1])], axis=1)
+    return f
+
+
+def advect_rk4(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, xy_m: np.ndarray, duration_s,
+               max_step_s: float = 30.0, strand: bool = True) -> np.ndarray:
+    """Positions [n, 2] after drifting for ``duration_s`` (scalar or [n], >= 0) in the
+    steady cell-centred field (u, v) on ``grid`` (bilinear, clamped at the box edge).
+    RK4 with equal steps of at most ``max_step_s``; with ``strand`` a point whose step
+    ends on land stays where it was (stranded)."""
+    xy = np.array(xy_m, float).reshape(-1, 2)
+    dur = np.broadcast_to(np.asarray(duration_s, float), (len(xy),)).copy()
+    if np.any(dur < 0):
+        raise ValueError("duration must be >= 0")
+    if len(xy) == 0:
+        return xy
+    n_steps = max(1, int(math.ceil(dur.max() / max_step_s))) if dur.max() > 0 else 0
+    hh = (dur / max(n_steps, 1))[:, None]
+    f = gridded_velocity(grid, u_mps, v_mps)
+    for _ in range(n_steps):
+        nxt = rk4_step(f, xy, hh)
+        if strand:
+            ok = (np.asarray(grid.is_sea(nxt[:, 0], nxt[:, 1]), bool)
+                  | ~np.asarray(grid.inside(nxt[:, 0], nxt[:, 1]), bool))
+            nxt = np.where(ok[:, None], nxt, xy)
+        xy = nxt
+    return xy
