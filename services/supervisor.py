@@ -54,7 +54,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from shared import cli
+from valun import cli
 from shared.clock import MissionClock
 from shared.keys import Keys
 from shared.scenario import Scenario, load_scenario
@@ -560,7 +560,7 @@ class ProcessSupervisor:
             c._log_file = open(c.log_path, "ab", buffering=0)
         c.log_offset = c.log_path.stat().st_size
         stamp = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
-        argv = [*c.spec.prefix, self.python, "-m", "shared.cli", *c.spec.argv]
+        argv = [*c.spec.prefix, self.python, "-m", "valun", *c.spec.argv]
         c._log_file.write(f"=== {stamp} start {c.starts + 1}: valun {shlex.join(c.spec.argv)}\n".encode())
         c.log_offset = c.log_path.stat().st_size
         try:
@@ -659,7 +659,7 @@ class ProcessSupervisor:
             except (OSError, ValueError):
                 pidfile.unlink(missing_ok=True)
                 continue
-            if b"shared.cli" in cmdline:
+            if b"-m\0valun\0" in cmdline:
                 log.warning("stopping leftover %s (pid %d) from an earlier run", pidfile.stem, pid)
                 _signal_group(pid, signal.SIGTERM)
                 for _ in range(50):

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import queue
 import threading
@@ -174,6 +175,18 @@ class Bus:
         self._publisher(key, block).put(payload)
         self.count("published")
 
+    def wait_subscribers(self, key: str, timeout_s: float = 10.0) -> bool:
+        """True once some subscriber, anywhere on the network, matches ``key`` (Zenoh's
+        matching status of this bus's publisher on it); False after ``timeout_s``. For a
+        first message that must not go out before anyone can receive it."""
+        pub = self._publisher(key, True)
+        t_end = time.monotonic() + timeout_s
+        while not pub.matching_status.matching:
+            if time.monotonic() >= t_end:
+                return False
+            time.sleep(0.02)
+        return True
+
     def publish_state(self, key: str, msg: Any, block: bool = True) -> None:
         """Publish and keep as the latest value served to late joiners on ``key``."""
         payload = encode(msg)
@@ -254,3 +267,21 @@ class Bus:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def connect_bus(stop: threading.Event, timeout_s: float = math.inf, retry_s: float = 2.0) -> Bus | None:
+    """A Bus, retrying while the router is unreachable (a UAV may boot before its radio
+    link is up). None after ``timeout_s`` or when ``stop`` is set."""
+    t_end = time.monotonic() + timeout_s
+    attempt = 0
+    while not stop.is_set():
+        try:
+            return Bus()
+        except Exception as exc:   # zenoh.ZError: no router reachable yet
+            attempt += 1
+            if attempt == 1 or attempt % 15 == 0:
+                log.warning("Zenoh router unreachable (%s); retrying every %.0f s", exc, retry_s)
+            if time.monotonic() + retry_s > t_end:
+                return None
+            stop.wait(retry_s)
+    return None

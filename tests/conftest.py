@@ -1,6 +1,6 @@
 """Shared fixtures: free loopback ports, a real Zenoh router process, service processes.
 
-Integration tests start real processes (``python -m shared.cli <command>``) against a
+Integration tests start real processes (``python -m valun <command>``) against a
 real router on 127.0.0.1 with multicast scouting off, so parallel runs never meet.
 """
 from __future__ import annotations
@@ -53,7 +53,7 @@ class Proc:
     def __init__(self, args: list[str], env: dict[str, str], log_path: Path) -> None:
         self.args, self.log_path = args, log_path
         self._log = open(log_path, "wb")
-        self.p = subprocess.Popen([sys.executable, "-m", "shared.cli", *args], cwd=REPO, env=env,
+        self.p = subprocess.Popen([sys.executable, "-m", "valun", *args], cwd=REPO, env=env,
                                   stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
 
     def output(self) -> str:

@@ -38,7 +38,7 @@ API (all on ``Network``):
   ``run(host, argv)``: run it to completion (``subprocess.run``, output captured).
 - ``popen(host, argv, log_path, env=None)``: a ``HostProc`` (stdout+stderr to
   ``log_path``, own process group, killed at close); ``valun(host, args, log_path,
-  env=None)``: the same for ``python -m shared.cli <args>`` from the repository, with
+  env=None)``: the same for ``python -m valun <args>`` from the repository, with
   ``PYTHONUNBUFFERED=1`` and ``MAVLINK20=1``. ``HostProc`` has ``wait_for(text,
   timeout_s)``, ``output()``, ``stop(sig=SIGTERM)``, ``kill()``, ``alive()``, ``.p``
   (the ``Popen``).
@@ -312,7 +312,7 @@ class Network:
               env: dict[str, str] | None = None) -> HostProc:
         e = {"PYTHONUNBUFFERED": "1", "MAVLINK20": "1"}
         e.update(env or {})
-        return self.popen(host, [sys.executable, "-m", "shared.cli", *args], log_path, e)
+        return self.popen(host, [sys.executable, "-m", "valun", *args], log_path, e)
 
     # --- links ------------------------------------------------------------------------------
     def cut(self, host: str) -> None:

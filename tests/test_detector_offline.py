@@ -13,7 +13,7 @@ from shared.camera import nadir_quaternion
 from shared.geo import haversine_m
 from shared.messages import ImageCapture, to_jsonable
 from shared.scenario import load_scenario
-from simulators.uav.render import SceneObject, render_capture
+from shared.render import SceneObject, render_capture
 
 pytestmark = pytest.mark.skipif(not WEIGHTS_PATH.exists(), reason="no shipped weights")
 

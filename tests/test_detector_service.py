@@ -14,7 +14,7 @@ from shared.geo import haversine_m
 from shared.keys import Keys
 from shared.messages import Detection, ImageCapture, ServiceStatus
 from shared.scenario import load_scenario
-from simulators.uav.render import SceneObject, render_capture
+from shared.render import SceneObject, render_capture
 
 pytestmark = [pytest.mark.integration,
               pytest.mark.skipif(not WEIGHTS_PATH.exists(), reason="no shipped weights")]

@@ -40,7 +40,7 @@ def test_board_on_a_tile_border_is_detected_once():
     from services.detector.data import altitude_for_gsd
     from shared.camera import ground_sampling_distance_m, nadir_quaternion, pixel_to_ground_enu
     from shared.scenario import load_scenario
-    from simulators.uav.render import SceneObject, render_capture
+    from shared.render import SceneObject, render_capture
 
     cam = load_scenario("valun_bay").camera
     w = 1320

@@ -35,7 +35,7 @@ def outputs(tmp_path_factory):
                         "" if f.role == "fit" and k % 3 == 0 else f.role])
         w.writerow(["garbage", "x", "1", "2", "3", "4", "fit"])      # a bad row: skipped, logged
     out = d / "out"
-    p = subprocess.run([sys.executable, "-m", "shared.cli", "flowfit", "--drifters", str(path), "--scenario",
+    p = subprocess.run([sys.executable, "-m", "valun", "flowfit", "--drifters", str(path), "--scenario",
                         "valun_bay", "--out", str(out), "--budget-s", "15"], cwd=REPO, capture_output=True,
                        text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]

@@ -8,7 +8,7 @@ import pytest
 
 from shared.camera import ground_to_pixel, image_size_px, nadir_quaternion
 from shared.scenario import load_scenario
-from simulators.uav.render import SceneObject, render_capture
+from shared.render import SceneObject, render_capture
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from services.uav_agent.guidance import Fence, GuidanceConfig, guide, position_fallback, velocity_setpoint  # noqa: E402
 from services.uav_agent.journal import DeliveryQueue, Journal  # noqa: E402
-from services.uav_agent.link import Rate, TlogWriter  # noqa: E402
+from shared.mavlink import Rate, TlogWriter  # noqa: E402
 from services.uav_agent.statemachine import AgentConfig, MissionStateMachine, Observation, State  # noqa: E402
 from shared.geo import LocalFrame  # noqa: E402
 from shared.messages import ImageCapture, UavCommand, UavTelemetry  # noqa: E402

@@ -12,7 +12,7 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-import services.uav_agent.link  # noqa: E402,F401  (puts pymavlink on MAVLink 2)
+import shared.mavlink  # noqa: E402,F401  (puts pymavlink on MAVLink 2)
 from pymavlink import mavutil  # noqa: E402
 
 from conftest import REPO, Proc  # noqa: E402

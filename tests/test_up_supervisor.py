@@ -111,7 +111,7 @@ def test_valun_up_restarts_a_killed_router_and_stops_on_sigterm(tmp_path):
                       and r, 20, "router not restarted")
         assert again["pid"] != first["pid"]
         # the restarted router carries the bus: the supervisor's status and clock are there
-        listen = subprocess.run([sys.executable, "-m", "shared.cli", "listen", "valun/valun_bay/**", "--latest",
+        listen = subprocess.run([sys.executable, "-m", "valun", "listen", "valun/valun_bay/**", "--latest",
                                  "--count", "2", "--timeout", "15", "--connect", f"tcp/127.0.0.1:{port}"],
                                 cwd=REPO, capture_output=True, text=True, timeout=30)
         docs = [json.loads(x) for x in listen.stdout.splitlines()]
@@ -186,7 +186,7 @@ def test_restart_policy_backoff_clean_exit_and_leftovers(tmp_path):
 
 def test_docker_backend_without_engine_fails_clearly(tmp_path):
     env = dict(os.environ, DOCKER_HOST=f"unix://{tmp_path}/no-docker.sock")
-    r = subprocess.run([sys.executable, "-m", "shared.cli", "up", "--backend", "docker", "--only", "router"],
+    r = subprocess.run([sys.executable, "-m", "valun", "up", "--backend", "docker", "--only", "router"],
                        cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "no Docker engine reachable" in r.stderr and "--backend process" in r.stderr
@@ -203,7 +203,7 @@ def test_valun_up_runs_the_drifter_pipeline_and_restarts_a_killed_gateway(tmp_pa
               tmp_path / "up.log")
 
     def listen_fixes(n):
-        r = subprocess.run([sys.executable, "-m", "shared.cli", "listen", "valun/valun_bay/drifters/*/fix",
+        r = subprocess.run([sys.executable, "-m", "valun", "listen", "valun/valun_bay/drifters/*/fix",
                             "--count", str(n), "--timeout", "20", "--connect", f"tcp/127.0.0.1:{port}"],
                            cwd=REPO, capture_output=True, text=True, timeout=40)
         assert r.returncode == 0, r.stderr

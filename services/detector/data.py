@@ -29,7 +29,7 @@ import numpy as np
 from services.detector.model import CLASSES
 from shared.camera import nadir_quaternion
 from shared.scenario import CameraSpec
-from simulators.uav.render import SceneObject, render_capture
+from shared.render import SceneObject, render_capture
 
 log = logging.getLogger("valun.detector.data")
 

@@ -32,7 +32,7 @@ from services.detector.model import CLASSES
 from services.detector.tiling import Detector, iou
 from shared.camera import ground_sampling_distance_m, image_size_px, nadir_quaternion, pixel_to_ground_enu
 from shared.scenario import CameraSpec
-from simulators.uav.render import Label, SceneObject, SeaConditions, render_capture
+from shared.render import Label, SceneObject, SeaConditions, render_capture
 
 VAL_SEED0 = 10_000_000
 TEST_SEED0 = 20_000_000

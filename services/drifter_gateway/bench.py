@@ -1,5 +1,10 @@
 """``valun bench gateway``: throughput of the gateway core and raw log, and the cost of
-the sea truth (field evaluation, drift). Prints one JSON document."""
+the sea truth (field evaluation, drift). Prints one JSON document.
+
+A bench entry point, one of the declared exceptions to the layering (tests/test_layers.py):
+its AIS input comes from the sea simulator (simulators.sea.ais, simulators.sea.truth); the
+gateway service itself never imports a simulator.
+"""
 from __future__ import annotations
 
 import argparse

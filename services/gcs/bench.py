@@ -11,6 +11,10 @@ and its parts, and the same field step with the active window switched off.
 with its kept state, the roll-back and replay when a 60 s radio outage's captures all
 arrive at once, and when a flow field arrives 30 min after its time, and the memory of
 the kept states after two hours.
+
+A bench entry point, one of the declared exceptions to the layering (tests/test_layers.py):
+it takes its inputs from the mission simulator (simulators.mission.run); the GCS service
+itself never imports a simulator.
 """
 from __future__ import annotations
 

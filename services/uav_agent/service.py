@@ -31,10 +31,11 @@ import numpy as np
 
 from services.uav_agent.guidance import Fence, GuidanceConfig, Setpoint, guide
 from services.uav_agent.journal import Journal
-from services.uav_agent.link import Rate, TlogWriter, mavlink, open_mavlink, parse_signing_key
+from shared.mavlink import Rate, TlogWriter, mavlink, open_mavlink, parse_signing_key
 from services.uav_agent.statemachine import Action, AgentConfig, MissionStateMachine, Observation, State
 from shared.camera import footprint_enu, quat_to_matrix
 from shared.clock import MissionClock
+from shared.bus import connect_bus
 from shared.keys import Keys
 from shared.messages import (ActionAck, ClockState, ImageCapture, OperatorAction, ServiceStatus, UavCommand,
                              UavTelemetry)
@@ -484,26 +485,6 @@ class UavAgent:
             self.conn.close()
         except Exception:
             pass
-
-
-def connect_bus(stop: threading.Event, timeout_s: float = math.inf, retry_s: float = 2.0) -> Any:
-    """A Bus, retrying while the router is unreachable (a UAV may boot before its radio
-    link is up). None after ``timeout_s`` or when ``stop`` is set."""
-    from shared.bus import Bus
-
-    t_end = time.monotonic() + timeout_s
-    attempt = 0
-    while not stop.is_set():
-        try:
-            return Bus()
-        except Exception as exc:   # zenoh.ZError: no router reachable yet
-            attempt += 1
-            if attempt == 1 or attempt % 15 == 0:
-                log.warning("Zenoh router unreachable (%s); retrying every %.0f s", exc, retry_s)
-            if time.monotonic() + retry_s > t_end:
-                return None
-            stop.wait(retry_s)
-    return None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from services.uav_agent.link import Rate, mavlink, open_mavlink, parse_signing_key
+from shared.mavlink import Rate, mavlink, open_mavlink, parse_signing_key
 from shared.camera import nadir_quaternion
 from shared.clock import MissionClock
 from shared.keys import Keys
@@ -547,7 +547,7 @@ def _msg_name(msg_id: int) -> str:
 
 def _load_renderer() -> tuple[Any, Any] | None:
     try:
-        from simulators.uav.render import SceneObject, render_capture
+        from shared.render import SceneObject, render_capture
     except ImportError as exc:
         log.warning("no image renderer (%s): captures are reported without images", exc)
         return None
@@ -603,7 +603,7 @@ def main(argv: list[str]) -> int:
     bus = None
     keys = Keys(scenario.name)
     if _bus_configured() and not args.no_bus:
-        from services.uav_agent.service import connect_bus
+        from shared.bus import connect_bus
 
         bus = connect_bus(threading.Event(), timeout_s=30.0)
         if bus is None:

@@ -1,20 +1,22 @@
-"""shared.cli and shared.bench: one `valun` command with a subcommand per service/tool."""
+"""valun.cli and valun.bench: one `valun` command (`python -m valun`) with a subcommand per service/tool."""
+import importlib.util
 import subprocess
 import sys
 
 from conftest import REPO
-from shared import bench, cli
+from valun import bench, cli
 
 
 def test_help_lists_every_subcommand():
-    r = subprocess.run([sys.executable, "-m", "shared.cli", "--help"], cwd=REPO, capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", "valun", "--help"], cwd=REPO, capture_output=True, text=True,
                        timeout=30)
     assert r.returncode == 0
     for name in cli.COMMANDS:
         assert f"  {name} " in r.stdout
     for name, (target, help_text) in cli.COMMANDS.items():
         mod, func = target.split(":")
-        assert mod.startswith(("services.", "simulators.", "shared.")) and func and help_text
+        assert mod.startswith(("services.", "simulators.", "valun.")) and func and help_text
+        assert importlib.util.find_spec(mod) is not None, mod
 
 
 def test_unknown_command_and_bench_usage(capsys):

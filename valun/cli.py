@@ -1,4 +1,4 @@
-"""The ``valun`` command: one subcommand per service and tool.
+"""The ``valun`` command (``python -m valun``): one subcommand per service and tool.
 
 Each subcommand lives in its own module and exposes ``main(argv: list[str]) -> int``;
 modules are imported only when their subcommand runs, so ``valun --help`` stays fast and
@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "detect": ("services.detector.offline:main", "offline detection over a folder of images"),
     "web": ("services.web.server:main", "live GCS map in the browser"),
     "demo": ("services.mission.demo:main", "run the Valun Bay search mission end to end"),
-    "bench": ("shared.bench:main", "benchmarks printing JSON: flowfit | solver | field | detector | mission"),
+    "bench": ("valun.bench:main", "benchmarks printing JSON: flowfit | solver | field | detector | mission"),
 }
 
 

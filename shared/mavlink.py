@@ -1,5 +1,7 @@
-"""MAVLink 2 link helpers shared by the agent and the vehicle simulator: open a
-connection from a URL (with message signing), and record a .tlog.
+"""MAVLink 2 link helpers shared by the UAV agent (services.uav_agent) and the vehicle
+simulator (simulators.uav): open a connection from a URL (with message signing), record
+a .tlog, and pace periodic messages in mission time (``Rate``). Importing this module
+puts pymavlink on MAVLink 2.
 
 URL forms: ``udpin:HOST:PORT`` (listen; the agent's side), ``udpout:HOST:PORT`` (send;
 the vehicle's side), ``udp:HOST:PORT`` (= udpin), ``tcp:HOST:PORT`` (connect),

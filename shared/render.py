@@ -1,4 +1,7 @@
-"""Procedural camera images of the sea with search targets, drifters and boats.
+"""Procedural camera images of the sea with search targets, drifters and boats: the
+vehicle simulator's camera (simulators.uav) and the detector's training and evaluation
+data (services.detector) draw with this one renderer. It knows no truth of its own:
+the caller places the objects.
 
 ``render_capture`` draws what the UAV's camera would see from a pose: sea colour and
 wave texture at the image's ground sampling distance, sun glint, whitecaps and foam,
