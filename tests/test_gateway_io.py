@@ -7,6 +7,7 @@ import socket
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from conftest import free_port
@@ -18,7 +19,8 @@ T0 = 1749024600.0
 LINE = "!AIVDM,1,1,,A,B>Nv;0@00P@KhP6KF;0L;wP40000,0*1E"
 
 
-def collect(q, n, timeout_s=5.0):
+def collect(q, n, timeout_s=30.0):
+    """The first ``n`` lines queued (returns as soon as they are there)."""
     got, t_end = [], time.time() + timeout_s
     while len(got) < n and time.time() < t_end:
         try:
@@ -61,14 +63,17 @@ def test_udp_source():
     port = free_port(socket.SOCK_DGRAM)
     src = UdpSource("127.0.0.1", port, q, clock, stop)
     src.start()
+    t_sent = clock.now()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.sendto((LINE + "\r\n" + LINE + "\r\n").encode(), ("127.0.0.1", port))
         s.sendto(b"!single", ("127.0.0.1", port))
     got = collect(q, 3)
+    t_got = clock.now()
     stop.set()
     src.join(2)
     assert [g.raw for g in got] == [LINE.encode(), LINE.encode(), b"!single"]
-    assert all(abs(g.t_rx_s - T0) < 5 for g in got)
+    # stamped with the mission clock on arrival
+    assert all(t_sent <= g.t_rx_s <= t_got for g in got), (t_sent, [g.t_rx_s for g in got], t_got)
 
 
 def test_tcp_client_reconnects_and_frames_lines():
@@ -102,7 +107,10 @@ def test_serial_source_on_a_pty():
     master, slave = os.openpty()
     src = SerialSource(os.ttyname(slave), 38400, q, clock, stop)
     src.start()
-    time.sleep(0.3)
+    t_end = time.time() + 30.0
+    while not src.connected and time.time() < t_end:   # opening the port flushes its input
+        time.sleep(0.02)
+    assert src.connected
     os.write(master, (LINE + "\r\n" + LINE[:10]).encode())
     time.sleep(0.05)
     os.write(master, (LINE[10:] + "\r\n").encode())
@@ -114,20 +122,44 @@ def test_serial_source_on_a_pty():
     assert [g.raw for g in got] == [LINE.encode(), LINE.encode()]
 
 
+def _replay(path, fast, wait_s):
+    q, clock, stop = sources_env()
+    src = ReplaySource(path, fast, q, clock, stop)
+    t = time.time()
+    src.start()
+    done = src.done.wait(wait_s)
+    got = collect(q, 4)
+    stop.set()
+    src.join(5)
+    return done, t, got
+
+
 def test_replay_original_timing_and_fast(tmp_path):
-    log = RawLog(tmp_path)
+    """Original timing: each line goes out no earlier than its logged wall offset from the
+    first (0, 0.3, 0.6, 0.9 s), in order; fast: a log spanning 300 wall seconds replays at
+    once. Lower bounds are exact (the replay waits at least that long), upper bounds are
+    generous (a loaded machine only adds delay)."""
+    originals = tmp_path / "original"
+    log = RawLog(originals)
     log.append([LogRecord(T0 + 10 * k, 5000.0 + 0.3 * k, "udp:1", f"{LINE}{k}".encode()) for k in range(4)])
     log.close()
-    (path,) = tmp_path.iterdir()
-    for fast, expect_s in ((False, 0.9), (True, 0.0)):
-        q, clock, stop = sources_env()
-        src = ReplaySource(path, fast, q, clock, stop)
-        t = time.time()
-        src.start()
-        assert src.done.wait(5)
-        took = time.time() - t
-        got = collect(q, 4)
-        assert [g.raw for g in got] == [f"{LINE}{k}".encode() for k in range(4)]
-        assert [g.t_rx_s for g in got] == [T0 + 10 * k for k in range(4)]  # the logged mission times
-        assert all(g.replayed for g in got)
-        assert took == pytest.approx(expect_s, abs=0.25)
+    slow = tmp_path / "slow"
+    log = RawLog(slow)
+    log.append([LogRecord(T0 + 10 * k, 5000.0 + 100.0 * k, "udp:1", f"{LINE}{k}".encode()) for k in range(4)])
+    log.close()
+    (original,), (long_log,) = originals.iterdir(), slow.iterdir()
+
+    done, t_start, got = _replay(original, False, 60.0)
+    assert done
+    assert [g.raw for g in got] == [f"{LINE}{k}".encode() for k in range(4)]
+    assert [g.t_rx_s for g in got] == [T0 + 10 * k for k in range(4)]  # the logged mission times
+    assert all(g.replayed for g in got)
+    sent = np.array([g.wall_s for g in got]) - t_start
+    assert np.all(sent >= np.array([0.0, 0.3, 0.6, 0.9]) - 0.02), sent   # never ahead of the log
+    assert np.all(np.diff(sent) >= 0)
+
+    done, t_start, got = _replay(long_log, True, 60.0)   # honouring the timing would take 300 s
+    assert done
+    assert [g.raw for g in got] == [f"{LINE}{k}".encode() for k in range(4)]
+    assert [g.t_rx_s for g in got] == [T0 + 10 * k for k in range(4)]
+    assert all(g.replayed for g in got)

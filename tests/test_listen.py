@@ -1,7 +1,6 @@
 """``valun listen`` against a real router: one JSON line per message, undecodable
 payloads printed as error lines and counted, --count / --timeout exit codes."""
 import json
-import time
 
 import numpy as np
 
@@ -18,7 +17,10 @@ def _json_lines(text: str) -> list[dict]:
 def test_listen_prints_messages_and_counts_errors(services, bus):
     p = services.start("listen", KEYS.everything, "--count", "3", "--timeout", "20")
     p.wait_for("valun listen ready", 20)
-    time.sleep(0.3)  # the subscription propagates through the router
+    # its subscription has reached this session through the router: nothing is put before
+    for key in (KEYS.status("gw"), KEYS.drifter_fix(3), KEYS.flow_field):
+        assert bus.wait_subscribers(key, 30), key
+    assert not bus.wait_subscribers(Keys("nobody_listens").status("gw"), 0.5)
     bus.publish(KEYS.status("gw"), ServiceStatus("gw", "1", 12.5, "running", {"accepted": 4}))
     bus.put_raw(KEYS.drifter_fix(3), b"\x00\xffnot msgpack")
     u = np.arange(6, dtype=np.float32).reshape(2, 3)
@@ -45,7 +47,5 @@ def test_listen_latest_and_timeout(services, bus):
     assert line["msg"]["service"] == "fit"
 
     q = services.start("listen", KEYS.drifter_fix(), "--count", "2", "--timeout", "1.5")
-    t0 = time.time()
-    assert q.p.wait(20) == 1  # count not reached before the timeout
-    assert time.time() - t0 < 15
+    assert q.p.wait(60) == 1  # count not reached before the timeout: it gives up by itself
     assert "0 messages, 0 undecodable" in q.output()

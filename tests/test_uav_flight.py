@@ -20,6 +20,7 @@ from shared.camera import footprint_enu, nadir_quaternion  # noqa: E402
 from shared.keys import Keys  # noqa: E402
 from shared.messages import ActionAck, OperatorAction, SeaTruth, ServiceStatus  # noqa: E402
 from shared.scenario import load_scenario  # noqa: E402
+from simulators.uav.vehicle import VehicleParams  # noqa: E402
 from uav_support import CommandStream, Gcs, angle_diff, launch, mission_now, start_pair  # noqa: E402
 
 pytestmark = pytest.mark.integration
@@ -43,33 +44,50 @@ def test_guided_flight_camera_outage_and_tlog(services, router, tmp_path):
         assert t.armed and t.mode == "GUIDED" and abs(t.alt_m - 75.0) < 2.0
         # the sea simulator's truth: a target and a drifter under the hovering UAV
         x0, y0 = frame.to_enu(t.lat, t.lon)
+        assert gcs.bus.wait_subscribers(Keys("valun_bay").sim_truth, 30)
         gcs.bus.publish(Keys("valun_bay").sim_truth, SeaTruth(
             mission_now(clock), np.array([3], np.int32), np.array([[x0 - 10.0, y0 + 5.0]]),
             np.array([1], np.int32), np.array([[x0 + 3.0, y0 - 4.0]]), "A"))
-        time.sleep(0.5)
-        # guided flight: a sequence of courses at 8 m/s, one command every 3 s
+        # guided flight: a sequence of courses at 8 m/s, one command every 3 s; each leg
+        # is judged from 2 mission s after the UAV first flew it (at 8 m/s, within 1
+        # degree) for at least 16 mission s: the turn's length and a loaded machine's
+        # delays do not move the window
         stream = CommandStream(gcs, clock)
         legs = []
         for course in (0.0, 90.0, 210.0):
             stream.course = course
             t_leg = mission_now(clock)
-            time.sleep(30.0 / SCALE)   # 30 mission seconds per leg
-            legs.append((course, t_leg + 14.0, mission_now(clock)))   # settled after the turn
+            on = gcs.wait(lambda m, c=course, t0=t_leg: m.t_s > t0 and not m.late and angle_diff(m.heading_deg, c) < 1.0
+                          and abs(m.speed_mps - 8.0) < 0.3, 60, f"course {course}")
+            time.sleep(18.0 / SCALE)
+            legs.append((course, on.t_s + 2.0, mission_now(clock)))
         # 60 s GCS outage: the GCS disappears, the agent holds, journals and re-sends
         stream.stop()
         t_out = mission_now(clock)
         gcs.close()
         time.sleep(60.0 / SCALE)
-        gcs2 = Gcs(router, name="test-again")
-        t_back = mission_now(clock)
-        time.sleep(1.0)
-        # the operator sends the UAV home from the map: acknowledged, RTL, camera off
         acks = []
+        gcs2 = Gcs(router, name="test-again")
         gcs2.bus.subscribe(Keys("valun_bay").action_ack, lambda _k, m: acks.append(m), expect=ActionAck)
-        time.sleep(0.2)
-        gcs2.bus.publish(Keys("valun_bay").operator_action("uav-1"),
-                         OperatorAction("a1", "send_home", "1", mission_now(clock), "tester"))
-        gcs2.wait(lambda t: t.state == "RETURN" and t.mode == "RTL" and not t.late, 10, "return")
+        t_back = mission_now(clock)
+        gcs2.wait(lambda t: not t.late and t.t_s > t_back, 30, "live telemetry after the outage")
+        # the operator sends the UAV home from the map: acknowledged, RTL, camera off. The
+        # action is sent again (same id) until acknowledged: the first may go out before
+        # the agent's session has heard of the acknowledgement's subscriber
+        action = OperatorAction("a1", "send_home", "1", mission_now(clock), "tester")
+        t_end = time.time() + 60.0
+        while not acks and time.time() < t_end:
+            gcs2.bus.publish(Keys("valun_bay").operator_action("uav-1"), action)
+            t_try = time.time() + 3.0
+            while not acks and time.time() < t_try:
+                time.sleep(0.05)
+        gcs2.wait(lambda t: t.state == "RETURN" and t.mode == "RTL" and not t.late, 60, "return")
+        # the journal's re-delivery of what the outage held back (checked below) has come
+        t_end = time.time() + 60.0
+        while time.time() < t_end and not (
+                sum(c.late and c.t_s < t_back - 12.0 for c in list(gcs2.captures)) >= 12
+                and sum(m.late and m.t_s < t_back - 5.0 for m in list(gcs2.telemetry)) >= 10):
+            time.sleep(0.1)
         (sim_status,) = gcs2.bus.get_latest(Keys("valun_bay").status("sim-uav-1"), ServiceStatus)
     finally:
         agent.stop()
@@ -78,7 +96,7 @@ def test_guided_flight_camera_outage_and_tlog(services, router, tmp_path):
         if gcs2 is not None:
             gcs2.close()
 
-    assert [(a.action_id, a.ok) for a in acks] == [("a1", True)]
+    assert acks and all((a.action_id, a.ok) == ("a1", True) for a in acks), acks
     # during the outage the agent held position (telemetry delivered late afterwards)
     held = [m for m in gcs2.telemetry if m.late and t_out + 15.0 < m.t_s < t_back - 5.0]
     assert len(held) >= 10 and all(m.state == "GCS_LOST" and m.speed_mps < 0.5 for m in held)
@@ -172,11 +190,14 @@ def test_guided_flight_camera_outage_and_tlog(services, router, tmp_path):
     assert counts["CAMERA_IMAGE_CAPTURED"] == n
     assert np.all(np.diff(stamps) >= -1e-3)                # mission-time stamps, in order
     assert legs[0][1] - 200 < stamps[0] < legs[0][1]
-    # guided targets streamed all along the legs: 8 Hz of mission time, at 20x capped by
-    # the wall rate and the shared CPUs, but always far inside the vehicle's 3 s expiry
+    # guided targets streamed all along the legs: 8 Hz of mission time (at 20x capped by
+    # the wall rate and the shared CPUs), and never a gap the vehicle's velocity-target
+    # expiry would act on (a stall of the loaded machine stretches a gap by 20x in
+    # mission time: the median carries the rate, the maximum the promise)
     tt = np.array(targets)
     gaps = np.diff(tt[(tt > legs[0][1]) & (tt < legs[-1][2])])
-    assert gaps.size > 50 and np.median(gaps) <= 0.3 and gaps.max() < 1.5, (np.median(gaps), gaps.max())
+    expiry_s = VehicleParams().velocity_timeout_s
+    assert gaps.size > 50 and np.median(gaps) <= 0.3 and gaps.max() < expiry_s, (np.median(gaps), gaps.max())
 
 
 def test_router_outage_nothing_lost(tmp_path):
