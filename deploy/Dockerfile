@@ -22,6 +22,7 @@ COPY pyproject.toml README.md ./
 COPY shared/ shared/
 COPY services/ services/
 COPY simulators/ simulators/
+COPY deploy/ deploy/
 COPY scenarios/ scenarios/
 # editable: the scenarios, detector weights and web assets stay beside the code
 RUN pip install -e .

@@ -1,11 +1,13 @@
-"""The deployment topology of a Valun mission: which service runs where, under which
-Zenoh user, and which keys it may write and read. The single source of truth for the
-router access-control list and the client configurations (deploy/make_credentials.py).
+"""The router's view of a Valun deployment: which Zenoh user each service is, and which
+keys it may write and read. Builds the land router's access-control list and the users
+of the client configurations (deploy/make_credentials.py).
 
-Built from ``shared.keys`` so the ACL follows the key space. Standard library only (no
-zenoh, no numpy): the credentials script must run on a bare admin machine.
+Who runs where, with which command, writing and reading which keys is declared once, in
+deploy/manifest.py; this module turns that table into :class:`Role` entries and the ACL.
+Standard library plus shared.keys (no zenoh, no numpy): the credentials script must run
+on a bare admin machine.
 
-Hosts (the paper's topology, section "maritime search framework"):
+Hosts (deploy/manifest.py):
 - ``land``: the land unit. Its router is the hub every other machine connects to over
   TLS; it runs the drifter gateway, GCS, detector, supervisor (mission clock), operator
   console and the UAV agents (one per radio link; they may also run on the UAVs'
@@ -26,17 +28,20 @@ everybody on the mission's keys; that only tells a client who listens, never dat
 """
 from __future__ import annotations
 
+import shlex
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 try:
+    from deploy import manifest
     from shared.keys import Keys
-except ImportError:  # run from a checkout without the package installed
+except ImportError:  # run from a checkout without the package installed (python3 deploy/...)
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from deploy import manifest
     from shared.keys import Keys
 
-LAND, WORKSTATION, SIM = "land", "workstation", "sim"
+LAND, WORKSTATION, SIM = manifest.LAND, manifest.WORKSTATION, manifest.SIM
 
 #: the Zenoh user under which the remote workstation's router joins the land router
 WORKSTATION_USER = "workstation"
@@ -47,6 +52,12 @@ RECEIVE_KINDS = ["put", "delete", "reply", "declare_queryable"]
 TOKEN_KINDS = ["liveliness_token"]
 WATCH_KINDS = ["declare_liveliness_subscriber", "liveliness_query"]
 INTEREST_KINDS = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
+
+#: the values of the command lines shown in MANIFEST.json and the client configurations
+#: (a real deployment: DIR is the service's state folder, LAND_HOST the land unit's address)
+COMMAND_VALUES = {"mission_id": 1, "strategy": "hedac", "state": "DIR", "router_listen": f"tcp/0.0.0.0:{manifest.ROUTER_PORT}",
+                  "ais_listen": "0.0.0.0:10110", "ais_target": "LAND_HOST:10110", "web_port": manifest.WEB_PORT,
+                  "web_host": "", "mavlink_listen": "0.0.0.0", "mavlink_agent": "AGENT_HOST"}
 
 
 @dataclass(frozen=True)
@@ -66,7 +77,7 @@ class Role:
     reads: tuple[str, ...] = ()
     tokens: tuple[str, ...] = ()
     instance: str = ""
-    command: str = ""          # the `valun ...` command line it runs (for the README/manifest)
+    command: str = ""          # the `valun ...` command line it runs (for MANIFEST.json)
 
 
 def _status(keys: Keys, service: str, instance: str = "") -> tuple[str, ...]:
@@ -84,66 +95,24 @@ def _alive(keys: Keys, service: str, instance: str = "") -> tuple[str, ...]:
     return (keys.alive(service, instance or "*"),)
 
 
-def roles(mission: str, uav_ids: list[int] | tuple[int, ...] = (1, 2), simulation: bool = False) -> list[Role]:
-    """Every service of a deployment of ``mission`` with ``uav_ids`` UAVs."""
-    k = Keys(mission)
-    out = [
-        Role("gateway", "gateway", LAND,
-             writes=(k.drifter_fix("*"),) + _status(k, "gateway"),
-             tokens=_alive(k, "gateway"),
-             command=f"valun gateway --scenario {mission} --udp 0.0.0.0:10110 --log-dir DIR"),
-        Role("flow-fit", "flow-fit", WORKSTATION,
-             writes=(k.flow_field,) + _status(k, "flow-fit"),
-             reads=(k.drifter_fix("*"),),
-             tokens=_alive(k, "flow-fit"),
-             command=f"valun flow-fit --scenario {mission} --state-dir DIR"),
-        Role("gcs", "gcs", LAND,
-             writes=(k.uav_command("*"), k.field_snapshot, k.action_ack) + _status(k, "gcs"),
-             reads=(k.flow_field, k.uav_telemetry("*"), k.uav_capture("*"), k.detection("*"),
-                    k.drifter_fix("*"), k.operator_action("gcs")),
-             tokens=_alive(k, "gcs"),
-             command=f"valun gcs --scenario {mission} --mission-id 1 --strategy hedac --state-dir DIR"),
-        Role("detector", "detector", LAND,
-             writes=(k.detection("*"),) + _status(k, "detector"),
-             reads=(k.uav_capture("*"),),
-             tokens=_alive(k, "detector"),
-             command=f"valun detector serve --scenario {mission}"),
-        Role("supervisor", "supervisor", LAND,
-             writes=(k.clock, k.action_ack) + _status(k, "supervisor"),
-             reads=(k.operator_action("supervisor"),),
-             tokens=_alive(k, "supervisor"),
-             command=f"valun up --scenario {mission}"),
-        # the operator console: sees everything, may only ask for actions
-        Role("web", "web", LAND,
-             writes=(k.operator_action("*"), k.action_ack) + _status(k, "web"),
-             reads=(k.everything,),
-             tokens=_alive(k, "web"),
-             command=f"valun web --scenario {mission} --port 8080"),
-        # read-only tools: valun listen, the mission recorder/report
-        Role("observer", "listen", LAND, writes=(), reads=(k.everything,),
-             command=f"valun listen {k.everything}"),
-    ]
-    for n in uav_ids:
-        out.append(Role(
-            f"uav-agent-{n}", "uav-agent", LAND, instance=str(n),
-            writes=(k.uav_telemetry(n), k.uav_capture(n), k.action_ack) + _status(k, "uav-agent", str(n)),
-            reads=(k.uav_command(n), k.operator_action(f"uav-{n}")),
-            tokens=_alive(k, "uav-agent", str(n)),
-            command=f"valun uav-agent --scenario {mission} --id {n} --mavlink udpin:0.0.0.0:{14550 + 10 * n} "
-                    f"--state-dir DIR"))
-    if simulation:
-        out.append(Role("sea-sim", "sea-sim", SIM,
-                        writes=(k.sim_truth, k.sim_current) + _status(k, "sea-sim"),
-                        tokens=_alive(k, "sea-sim"),
-                        command=f"valun sea-sim --scenario {mission} --ais-udp LAND_HOST:10110"))
-        for n in uav_ids:
-            out.append(Role(f"sim-uav-{n}", "sim-uav", SIM, instance=str(n),
-                            writes=_status(k, "sim-uav", str(n)),
-                            reads=(k.sim_truth, k.sim_current),
-                            tokens=_alive(k, "sim-uav", str(n)),
-                            command=f"valun sim-uav --scenario {mission} --id {n} "
-                                    f"--mavlink udpout:AGENT_HOST:{14550 + 10 * n} --image-dir DIR"))
-    return out
+def role(keys: Keys, svc: manifest.Service, uav: int | None = None) -> Role:
+    """The role of one instance of a manifest entry."""
+    inst = "" if uav is None else str(uav)
+    values = {**COMMAND_VALUES, "scenario": keys.scenario, "everything": keys.everything}
+    return Role(svc.instance_name(uav), svc.service, svc.host,
+                writes=tuple(k.expr(keys, uav) for k in svc.writes)
+                + (_status(keys, svc.service, inst) if svc.token else ()),
+                reads=tuple(k.expr(keys, uav) for k in svc.reads),
+                tokens=_alive(keys, svc.service, inst) if svc.token else (),
+                instance=inst, command="valun " + shlex.join(svc.argv(values, uav)))
+
+
+def roles(scenario: str, uav_ids: list[int] | tuple[int, ...] = (1, 2), simulation: bool = False) -> list[Role]:
+    """Every Zenoh user of a deployment of ``scenario`` (the key root) with ``uav_ids``
+    UAVs, from deploy/manifest.py; the simulators only with ``simulation``."""
+    k = Keys(scenario)
+    return [role(k, svc, uav) for svc in manifest.SERVICES if svc.user and (simulation or not svc.simulated)
+            for uav in svc.instances(uav_ids)]
 
 
 @dataclass
@@ -162,7 +131,7 @@ class Identity:
 
     def reads(self, keys: Keys) -> list[str]:
         # own writes too: a restarted service reads back its own latest state
-        common = [keys.clock, keys.status("**")]
+        common = [k.expr(keys) for k in manifest.EVERYONE_READS]
         return _unique([k for r in self.roles for k in r.reads] + common + self.writes())
 
 
@@ -188,9 +157,9 @@ def _unique(items) -> list[str]:
     return list(seen)
 
 
-def access_control(mission: str, all_roles: list[Role]) -> dict:
+def access_control(scenario: str, all_roles: list[Role]) -> dict:
     """The land router's ``access_control`` section: default deny, one subject per user."""
-    keys = Keys(mission)
+    keys = Keys(scenario)
     rules: list[dict] = [
         # the router forwards declarations and queries to whoever may answer: a
         # publisher that never hears of a subscriber would send nothing
@@ -227,7 +196,7 @@ def access_control(mission: str, all_roles: list[Role]) -> dict:
             "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def may_write(mission: str, all_roles: list[Role], user: str, key: str) -> bool:
+def may_write(scenario: str, all_roles: list[Role], user: str, key: str) -> bool:
     """Whether the ACL lets ``user`` publish on the concrete ``key`` (for docs and tests;
     wildcards in the allowed expressions are single-chunk ``*`` and trailing ``**``)."""
     for ident in identities(all_roles):
@@ -246,14 +215,14 @@ def _matches(pattern: str, key: str) -> bool:
     return len(p) == len(k)
 
 
-def markdown_table(mission: str = "valun_bay", uav_ids: tuple[int, ...] = (1, 2), simulation: bool = True) -> str:
+def markdown_table(scenario: str = "valun_bay", uav_ids: tuple[int, ...] = (1, 2), simulation: bool = True) -> str:
     """Who writes and reads what, as a Markdown table (for deploy/README.md)."""
-    base = Keys(mission).base + "/"
+    base = Keys(scenario).base + "/"
     def short(ks):
         return ", ".join(f"`{k[len(base):] if k.startswith(base) else k}`" for k in ks if "/status/" not in k)
     lines = ["| user | service | host | writes (besides its status) | reads (besides clock, statuses, liveliness) |",
              "| --- | --- | --- | --- | --- |"]
-    for r in roles(mission, uav_ids, simulation):
+    for r in roles(scenario, uav_ids, simulation):
         user = f"{r.user} (as `{WORKSTATION_USER}`)" if r.host == WORKSTATION else r.user
         lines.append(f"| {user} | {r.service} | {r.host} | {short(r.writes) or '-'} | {short(r.reads) or '-'} |")
     return "\n".join(lines)

@@ -1,4 +1,5 @@
-"""docs/messages.md from the code: every key of shared/keys.py with its message, and
+"""docs/messages.md from the code: every key of shared/keys.py with its message and who
+publishes and reads it (deploy/manifest.py), and
 every message of shared/messages.py with its fields, types and units (units from the
 field-name suffixes, descriptions from the source comments). tests/test_docs_messages.py
 fails when the file is out of date or a key is not described here.
@@ -17,33 +18,62 @@ from pathlib import Path
 
 import numpy as np
 
+from deploy import manifest
 from shared import messages
 from shared.keys import Keys
 
 DOC_PATH = Path(__file__).resolve().parent.parent / "docs" / "messages.md"
 
-# key builder -> (message, published by, used by, kind). kind: "state" = publish_state
-# (late joiners `get` the latest value), "stream", "query", "liveliness".
-KEY_TABLE: dict[str, tuple[str, str, str, str]] = {
-    "drifter_fix": ("DrifterFix", "gateway (land unit)", "flow-fit, gcs, web, demo", "stream: one per accepted AIS report"),
-    "flow_field": ("FlowField", "flow-fit (remote workstation)", "gcs, web", "state: one per T_u window"),
-    "field_snapshot": ("FieldSnapshot", "gcs", "web, demo", "state: at most 1 Hz wall"),
-    "uav_command": ("UavCommand", "gcs", "uav-agent", "stream: every control step (3 s mission time)"),
-    "uav_telemetry": ("UavTelemetry", "uav-agent", "gcs, web", "stream: congestion DROP (newest wins)"),
-    "uav_capture": ("ImageCapture", "uav-agent", "gcs, detector", "stream: one per CAMERA_IMAGE_CAPTURED"),
-    "detection": ("Detection", "detector", "gcs, web", "stream"),
-    "status": ("ServiceStatus", "every service; `valun up` as `supervisor`", "valun up, web, demo",
-               "state: periodic counters"),
-    "alive": ("(liveliness token, no payload)", "every running service instance", "valun up",
-              "liveliness: appears/disappears with the process"),
-    "clock": ("ClockState", "valun up (supervisor)", "every service (also via VALUN_CLOCK)", "state"),
-    "sim_truth": ("SeaTruth", "sea-sim (simulation only)", "scoring: demo, mission report", "stream"),
-    "sim_current": ("GridSpec query -> FlowField reply", "sea-sim queryable (simulation only)", "scoring",
-                    "query: truth current on the asked grid"),
-    "operator_action": ("OperatorAction", "web (operator)", "the owner named in the key (gcs, uav-agent)", "stream"),
-    "action_ack": ("ActionAck", "the owner of an action", "web", "stream"),
-    "everything": ("(wildcard)", "-", "valun listen, recorders", "key expression for the whole mission"),
+# key builder -> (message, kind). kind: "state" = publish_state (late joiners `get` the
+# latest value), "stream", "query", "liveliness". Who publishes and reads each key comes
+# from the deployment manifest (deploy/manifest.py), see publishers() and readers().
+KEY_TABLE: dict[str, tuple[str, str]] = {
+    "drifter_fix": ("DrifterFix", "stream: one per accepted AIS report"),
+    "flow_field": ("FlowField", "state: one per T_u window"),
+    "field_snapshot": ("FieldSnapshot", "state: at most 1 Hz wall"),
+    "uav_command": ("UavCommand", "stream: every control step (3 s mission time)"),
+    "uav_telemetry": ("UavTelemetry", "stream: congestion DROP (newest wins)"),
+    "uav_capture": ("ImageCapture", "stream: one per CAMERA_IMAGE_CAPTURED"),
+    "detection": ("Detection", "stream"),
+    "status": ("ServiceStatus", "state: periodic counters"),
+    "alive": ("(liveliness token, no payload)", "liveliness: appears/disappears with the process"),
+    "clock": ("ClockState", "state (also in every child's VALUN_CLOCK)"),
+    "sim_truth": ("SeaTruth", "stream (simulation only)"),
+    "sim_current": ("GridSpec query -> FlowField reply", "query: truth current on the asked grid (simulation only)"),
+    "operator_action": ("OperatorAction", "stream: to the owner named in the key (gcs, supervisor, uav-N)"),
+    "action_ack": ("ActionAck", "stream"),
+    "everything": ("(wildcard)", "key expression for the whole key space"),
 }
+
+# keys of every service: its status and liveliness token (manifest.Service.token); what
+# everyone may read: manifest.EVERYONE_READS and the liveliness tokens
+_EVERY_SERVICE = {"status", "alive"}
+_EVERYONE_READS = {k.builder for k in manifest.EVERYONE_READS} | {"alive"}
+
+
+def _label(svc: manifest.Service) -> str:
+    name = svc.service if svc.per_uav else svc.name
+    return f"{name} (`valun {svc.command[0]}`)" if svc.command[0] != name else name
+
+
+def publishers(builder: str) -> str:
+    """Who publishes on the keys of ``builder``, from deploy/manifest.py."""
+    if builder in _EVERY_SERVICE:
+        return "every service, its own (" + ", ".join(_label(s) for s in manifest.SERVICES if s.token) + ")"
+    who = [f"{_label(s)} ({s.where})" for s in manifest.SERVICES if any(k.builder == builder for k in s.writes)]
+    return ", ".join(who) or "-"
+
+
+def readers(builder: str) -> str:
+    """Who subscribes to or queries the keys of ``builder``, from deploy/manifest.py."""
+    if builder in _EVERYONE_READS:
+        return "every service"
+    direct = [_label(s) for s in manifest.SERVICES if any(k.builder == builder for k in s.reads)]
+    if builder == "everything":
+        return ", ".join(direct)
+    every = [_label(s) for s in manifest.SERVICES if any(k.builder == "everything" for k in s.reads)]
+    return "; ".join(p for p in (", ".join(direct), "all keys: " + ", ".join(every) if every else "") if p) or "-"
+
 
 _SUFFIX_UNITS = [  # (pattern on the field name, unit); first match wins
     (r"^(t|t0_mission|t_valid)_s$", "s, mission time (UTC Unix)"),
@@ -133,12 +163,13 @@ def _key_pattern(k: Keys, name: str) -> str:
 
 
 def render() -> str:
-    k = Keys("<mission>")
+    k = Keys("<scenario>")
     lines = [
         "# Valun messages and keys",
         "",
         "Generated by `python -m services.messages_doc` from shared/keys.py and shared/messages.py;",
-        "tests/test_docs_messages.py keeps it in sync. `<mission>` is the scenario name (`valun_bay`).",
+        "tests/test_docs_messages.py keeps it in sync. `<scenario>` is the scenario name (`valun_bay`);",
+        "who publishes and reads each key comes from the deployment manifest (deploy/manifest.py).",
         "",
         "Wire format (codec version %d): a msgpack map `{\"v\": %d, \"type\": <message name>, \"data\": {field: value}}`;"
         % (messages.CODEC_VERSION, messages.CODEC_VERSION),
@@ -156,10 +187,10 @@ def render() -> str:
         "|---|---|---|---|---|",
     ]
     for name in key_builders():
-        msg, pub, sub, kind = KEY_TABLE[name]
+        msg, kind = KEY_TABLE[name]
         shown = msg if msg.startswith("(") or " " in msg else f"[{msg}](#{msg.lower()})"
-        lines.append(f"| `{_key_pattern(k, name)}` | {shown} | {pub} | {sub} | {kind} |")
-    lines += ["", "Keys are built only by `shared.keys.Keys(mission)`; `*` in an id position subscribes to all.", ""]
+        lines.append(f"| `{_key_pattern(k, name)}` | {shown} | {publishers(name)} | {readers(name)} | {kind} |")
+    lines += ["", "Keys are built only by `shared.keys.Keys(scenario)`; `*` in an id position subscribes to all.", ""]
     lines += ["## Messages", ""]
     for name, cls in messages.MESSAGE_TYPES.items():
         hints = typing.get_type_hints(cls)

@@ -14,7 +14,7 @@ import sys
 # name -> (module:function, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("services.router:main", "run a Zenoh router (the mission's message hub)"),
-    "up": ("services.supervisor:main", "start the router and a scenario's services as processes"),
+    "up": ("services.supervisor.cli:main", "start the router and a scenario's services as processes"),
     "listen": ("services.listen:main", "print every message on a key expression as JSON lines"),
     "sea-sim": ("simulators.sea.service:main", "sea simulator: truth currents, drifters with AIS, targets"),
     "gateway": ("services.drifter_gateway.service:main", "land unit AIS drifter gateway"),

@@ -1,5 +1,7 @@
 """The Zenoh key space of Valun: every key is built here and documented in
-docs/messages.md. All keys are rooted at ``valun/<mission>/``.
+docs/messages.md. All keys are rooted at ``valun/<scenario>/``: the scenario's name
+(``valun_bay``), which names one deployment's key space; a mission of that scenario
+(``--mission-id``, the numbered searches of the day) shares it.
 
 State streams (flow field, m snapshot, statuses, clock, latest fix/telemetry) also have a
 "latest value" queryable on the same key, so a late joiner can ``get`` the current state.
@@ -10,13 +12,13 @@ ROOT = "valun"
 
 
 class Keys:
-    """Key builder for one mission (``mission`` is the scenario/mission name)."""
+    """Key builder for one scenario's key space ``valun/<scenario>/``."""
 
-    def __init__(self, mission: str) -> None:
-        if not mission or any(c in mission for c in "/*$?#"):
-            raise ValueError(f"bad mission name {mission!r}")
-        self.mission = mission
-        self.base = f"{ROOT}/{mission}"
+    def __init__(self, scenario: str) -> None:
+        if not scenario or any(c in scenario for c in "/*$?#"):
+            raise ValueError(f"bad scenario name {scenario!r}")
+        self.scenario = scenario
+        self.base = f"{ROOT}/{scenario}"
 
     # drifters (land unit gateway) -> DrifterFix
     def drifter_fix(self, drifter_id: int | str = "*") -> str:

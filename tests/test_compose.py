@@ -1,5 +1,6 @@
-"""compose.yaml is valid against the compose specification and runs the same services
-with the same command lines as ``valun up`` (service_plan)."""
+"""compose.yaml is generated from the plan of ``valun up`` (deploy/manifest.py through
+service_plan), is up to date, is valid against the compose specification and runs the
+same services with the same command lines."""
 import subprocess
 import sys
 from pathlib import Path
@@ -7,7 +8,8 @@ from pathlib import Path
 from ruamel.yaml import YAML
 
 from conftest import REPO
-from services.supervisor import COMPOSE_DATA_DIR, Network, service_plan
+from services.supervisor import compose
+from services.supervisor.plan import COMPOSE_DATA_DIR, Network, service_plan
 from shared.scenario import load_scenario
 
 SC = load_scenario("valun_bay")
@@ -15,6 +17,12 @@ SC = load_scenario("valun_bay")
 
 def _compose() -> dict:
     return YAML(typ="safe").load((REPO / "compose.yaml").read_text())
+
+
+def test_committed_compose_is_the_generated_one():
+    assert (REPO / "compose.yaml").read_text() == compose.render(SC), \
+        "compose.yaml is stale: run python -m services.supervisor.compose"
+    assert compose.main(["--check"]) == 0
 
 
 def test_compose_is_valid_against_the_spec():

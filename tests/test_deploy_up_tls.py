@@ -23,8 +23,9 @@ from shared.clock import MissionClock
 from shared.keys import Keys
 from shared.messages import ClockState, ServiceStatus
 from shared.scenario import load_scenario
-from services import supervisor
-from services.supervisor import Credentials, CredentialsError, Network, child_env, select, service_plan
+from services.supervisor import cli as supervisor
+from services.supervisor.credentials import Credentials, CredentialsError
+from services.supervisor.plan import Network, child_env, select, service_plan
 
 pytestmark = [pytest.mark.integration,
               pytest.mark.skipif(shutil.which("openssl") is None,

@@ -21,8 +21,8 @@ def test_every_key_is_described():
 def test_doc_is_up_to_date_and_complete():
     text = messages_doc.DOC_PATH.read_text()
     assert text == messages_doc.render(), "docs/messages.md is stale: run python -m services.messages_doc"
-    k = Keys("<mission>")
-    assert f"`{k.drifter_fix('<drifter_id>')}`" in text and "valun/<mission>/drifters/<drifter_id>/fix" in text
+    k = Keys("<scenario>")
+    assert f"`{k.drifter_fix('<drifter_id>')}`" in text and "valun/<scenario>/drifters/<drifter_id>/fix" in text
     for name, cls in MESSAGE_TYPES.items():
         assert f"### {name}" in text
         for f in dataclasses.fields(cls):

@@ -3,7 +3,7 @@ names every service command line of the plan."""
 import re
 
 from conftest import REPO
-from services.supervisor import service_plan
+from services.supervisor.plan import service_plan
 from shared.scenario import load_scenario
 
 

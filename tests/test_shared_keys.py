@@ -1,11 +1,15 @@
-"""shared.keys: every key is rooted at valun/<mission>/, ids and wildcards fill in, and
-bad mission names are refused."""
+"""shared.keys: every key is rooted at valun/<scenario>/, ids and wildcards fill in, and
+bad scenario names are refused."""
 import pytest
 import zenoh
 
 from shared.keys import ROOT, Keys
 
 K = Keys("valun_bay")
+
+
+def test_the_root_is_the_scenario():
+    assert K.scenario == "valun_bay" and K.base == f"{ROOT}/valun_bay"
 
 
 def test_keys_are_rooted_and_well_formed():
@@ -31,6 +35,6 @@ def test_wildcards_match_the_concrete_keys():
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "a*", "x$y", "q?", "h#"])
-def test_bad_mission_names(bad):
-    with pytest.raises(ValueError):
+def test_bad_scenario_names(bad):
+    with pytest.raises(ValueError, match="scenario"):
         Keys(bad)

@@ -15,7 +15,8 @@ from conftest import REPO, Proc, free_port
 from shared.clock import MissionClock
 from shared.keys import Keys
 from shared.scenario import load_scenario
-from services.supervisor import (Network, ProcessSupervisor, ServiceSpec, mission_start, select, service_plan)
+from services.supervisor.backend_process import ProcessSupervisor
+from services.supervisor.plan import Network, ServiceSpec, mission_start, select, service_plan
 
 SC = load_scenario("valun_bay")
 

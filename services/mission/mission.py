@@ -25,7 +25,8 @@ from typing import Any, Callable
 
 from services.mission import report
 from services.mission.record import BusRecorder
-from services.supervisor import Network, ProcessSupervisor, mission_start, service_plan
+from services.supervisor.backend_process import ProcessSupervisor
+from services.supervisor.plan import Network, mission_start, service_plan
 from shared.clock import MissionClock
 from shared.keys import Keys
 from shared.scenario import REPO_ROOT, Scenario, load_scenario, resolve_scenario_path
