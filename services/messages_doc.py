@@ -10,6 +10,7 @@ fails when the file is out of date or a key is not described here.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import inspect
 import re
 import sys
@@ -129,12 +130,16 @@ def _comments(cls: type) -> dict[str, str]:
 def _type_name(h: typing.Any) -> str:
     if h is np.ndarray:
         return "ndarray"
+    if isinstance(h, type) and issubclass(h, enum.StrEnum):
+        return f"str, {h.__name__}: " + " / ".join(f"`{m.value}`" for m in h)
     if isinstance(h, type):
         return h.__name__
     return str(h).replace("typing.", "")
 
 
 def _default(f: dataclasses.Field) -> str:
+    if isinstance(f.default, enum.Enum):
+        return repr(f.default.value)
     if f.default is not dataclasses.MISSING:
         return repr(f.default)
     if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
@@ -191,7 +196,13 @@ def render() -> str:
         shown = msg if msg.startswith("(") or " " in msg else f"[{msg}](#{msg.lower()})"
         lines.append(f"| `{_key_pattern(k, name)}` | {shown} | {publishers(name)} | {readers(name)} | {kind} |")
     lines += ["", "Keys are built only by `shared.keys.Keys(scenario)`; `*` in an id position subscribes to all.", ""]
-    lines += ["## Messages", ""]
+    lines += ["## Enumerations", "",
+              "String fields with a fixed set of values (shared/messages.py, `StrEnum`: the wire carries the string).",
+              "", "| enumeration | values | meaning |", "|---|---|---|"]
+    for e in messages.ENUMS:
+        doc = " ".join((inspect.getdoc(e) or "").split())
+        lines.append(f"| {e.__name__} | " + " / ".join(f"`{m.value}`" for m in e) + f" | {doc} |")
+    lines += ["", "## Messages", ""]
     for name, cls in messages.MESSAGE_TYPES.items():
         hints = typing.get_type_hints(cls)
         notes = _comments(cls)

@@ -13,9 +13,11 @@ for anything that is not a valid message; services log and count it.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import typing
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 import msgpack
@@ -26,6 +28,82 @@ CODEC_VERSION = 1
 
 class DecodeError(ValueError):
     """A payload that is not a valid Valun message (corrupt, unknown type, wrong fields)."""
+
+
+# --------------------------------------------------------------------------------------
+# Enumerations of string fields: each member IS its string (StrEnum), so the wire format
+# is the plain string, the codec is unchanged and old payloads decode. Decoded fields are
+# plain strings, equal to their members (compare with ``==``/``in``, never ``is``); a
+# value not listed (a newer sender's) is not a decode error.
+# --------------------------------------------------------------------------------------
+
+class DrifterRole(StrEnum):
+    """DrifterFix.role: what the flow fit uses the drifter for."""
+    FIT = "fit"
+    VALIDATION = "validation"
+    UNKNOWN = "unknown"
+
+
+class FlowStatus(StrEnum):
+    """FlowField.status."""
+    OK = "ok"
+    INSUFFICIENT_DRIFTERS = "insufficient_drifters"
+    FAILED = "failed"
+    STALE = "stale"
+
+
+class FlightMode(StrEnum):
+    """UavTelemetry.mode: the autopilot's flight mode (ArduPilot names; others pass as str)."""
+    GUIDED = "GUIDED"
+    LOITER = "LOITER"
+    RTL = "RTL"
+    LAND = "LAND"
+
+
+class UavAction(StrEnum):
+    """UavCommand.action: what the GCS orders a UAV for one control step."""
+    SEARCH = "search"
+    HOLD = "hold"
+    RETURN = "return"
+    RESUME = "resume"
+    LAND = "land"
+
+
+class UavMode(StrEnum):
+    """The GCS's mode of a UAV (services.gcs UavState.mode; the gcs status detail "uavs")."""
+    SEARCH = "search"
+    RETURN = "return"
+    LANDED = "landed"
+    HOLD = "hold"
+    LOST = "lost"
+
+
+class DetectionClass(StrEnum):
+    """Detection.cls."""
+    TARGET = "target"
+    DRIFTER = "drifter"
+    BOAT = "boat"
+
+
+class ServiceState(StrEnum):
+    """ServiceStatus.state."""
+    STARTING = "starting"
+    RUNNING = "running"
+    DEGRADED = "degraded"
+    STOPPING = "stopping"
+
+
+class OperatorVerb(StrEnum):
+    """OperatorAction.action: what the operator asks of the owner named in the key."""
+    SEND_HOME = "send_home"
+    PAUSE = "pause"
+    RESUME = "resume"
+    CONFIRM_DETECTION = "confirm_detection"
+    REJECT_DETECTION = "reject_detection"
+
+
+ENUMS: tuple[type[StrEnum], ...] = (DrifterRole, FlowStatus, FlightMode, UavAction, UavMode, DetectionClass,
+                                    ServiceState, OperatorVerb)
 
 
 # --------------------------------------------------------------------------------------
@@ -61,7 +139,7 @@ class DrifterFix:
     vn_mps: float
     ve_track_mps: float = math.nan   # from successive positions (NaN for the first fix)
     vn_track_mps: float = math.nan
-    role: str = "fit"          # fit | validation | unknown
+    role: DrifterRole = DrifterRole.FIT.value
     msg_type: int = 18
     received_wall_s: float = 0.0
 
@@ -74,7 +152,7 @@ class FlowField:
     grid: GridSpec
     u_mps: np.ndarray          # float32 [ny, nx] eastward; 0 on land
     v_mps: np.ndarray          # float32 [ny, nx] northward
-    status: str = "ok"         # ok | insufficient_drifters | failed | stale
+    status: FlowStatus = FlowStatus.OK.value
     detail: str = ""
     E_d_mps: float = math.nan          # RMS velocity error at the fitting drifters
     validation_error_mps: float = math.nan
@@ -114,7 +192,7 @@ class UavTelemetry:
     speed_mps: float
     battery_frac: float        # 0..1
     battery_remaining_s: float
-    mode: str                  # GUIDED | LOITER | RTL | LAND | ...
+    mode: FlightMode           # the autopilot mode; modes not listed pass as str
     armed: bool
     link_quality: float = 1.0  # 0..1, fraction of expected MAVLink messages received
     state: str = ""            # agent state machine state
@@ -129,7 +207,7 @@ class UavCommand:
     uav_id: int
     t_s: float
     seq: int
-    action: str                # search | hold | return | resume | land
+    action: UavAction
     course_deg: float = 0.0
     speed_mps: float = 0.0
     altitude_m: float = 75.0
@@ -161,7 +239,7 @@ class Detection:
     capture_id: str
     uav_id: int
     t_s: float
-    cls: str                   # target | drifter | boat
+    cls: DetectionClass
     score: float
     box_px: np.ndarray         # float32 [4] x_min, y_min, x_max, y_max in the original image
     lat: float = math.nan
@@ -174,7 +252,7 @@ class ServiceStatus:
     service: str
     instance: str
     t_s: float
-    state: str                 # starting | running | degraded | stopping
+    state: ServiceState
     counters: dict[str, int] = field(default_factory=dict)
     detail: dict[str, Any] = field(default_factory=dict)
 
@@ -206,7 +284,7 @@ class OperatorAction:
     """An operator's order from the GCS map (send home, pause, resume, confirm...)."""
 
     action_id: str
-    action: str                # send_home | pause | resume | confirm_detection | reject_detection
+    action: OperatorVerb
     target: str = ""           # uav id or detection id
     t_s: float = 0.0
     operator: str = ""
@@ -312,12 +390,15 @@ def _check_types(obj: Any) -> None:
             ok = isinstance(v, bool)
         elif h is str:
             ok = isinstance(v, str)
+        elif isinstance(h, type) and issubclass(h, enum.StrEnum):
+            ok = isinstance(v, str)  # decoded as the plain string; it compares equal to its member
         elif h is np.ndarray:
             ok = isinstance(v, np.ndarray)
         elif isinstance(h, type) and dataclasses.is_dataclass(h):
             ok = isinstance(v, h)
         if not ok:
-            raise DecodeError(f"{type(obj).__name__}.{f.name}: expected {getattr(h, '__name__', h)}, got {type(v).__name__}")
+            want = f"str ({h.__name__})" if isinstance(h, type) and issubclass(h, enum.StrEnum) else getattr(h, "__name__", h)
+            raise DecodeError(f"{type(obj).__name__}.{f.name}: expected {want}, got {type(v).__name__}")
 
 
 def encode(msg: Any) -> bytes:

@@ -2,6 +2,7 @@
 
 Mission time everywhere in Valun is UTC Unix seconds (float). The scenario's clock times
 ("10:15") are local times on ``mission.date`` at ``mission.utc_offset_h``.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

@@ -64,6 +64,7 @@ reliably with congestion control BLOCK; after a longer one both ends close the s
 (liveliness tokens vanish, unsent data is lost) and a client reconnects on its own
 about 1-4 s after the link returns. A mission test with accelerated time should set the
 lease (``VALUN_ZENOH_CONFIG`` or ``Bus(extra=...)``) relative to the wall-time outage.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

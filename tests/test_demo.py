@@ -1,6 +1,6 @@
-"""``valun demo``: router, sea simulator and gateway as real processes under the
-supervisor; the run folder holds the fixes (CSV in the flowfit format, GeoJSON), the
-track map and the fix error against the truth."""
+"""``valun demo --drifters-only``: the one mission runner with router, sea simulator and
+gateway as real processes under the supervisor; the run folder holds the fixes (CSV in
+the flowfit format, GeoJSON), the track map and the fix error against the truth."""
 import json
 import math
 
@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 
 from services.mission import fixes as fixes_io
-from services.mission.demo import RECORDERS, SERVICES, _deployments_in, fix_errors_m, run_demo
+from services.mission import demo
+from services.mission.drifters import deployments_in, fix_errors_m
+from services.mission.mission import DRIFTER_SERVICES, MissionOptions, build_plan, run_mission
+from services.supervisor.plan import Network
 from shared.messages import DrifterFix
 from shared.scenario import load_scenario
 
@@ -16,7 +19,8 @@ SC = load_scenario("valun_bay")
 
 
 def test_demo_short_run_writes_the_run_folder(tmp_path):
-    s = run_demo(duration_s=300.0, time_scale=100.0, run_dir=tmp_path / "run", lead_s=5.0)
+    s = run_mission(MissionOptions(drifters_only=True, duration_s=300.0, drift_scale=100.0, run_dir=tmp_path / "run",
+                                   lead_s=5.0))
     run = tmp_path / "run"
     for name in ("fixes.csv", "fixes.geojson", "drifters.png", "truth.csv", "status.json", "summary.json"):
         assert (run / name).stat().st_size > 0, name
@@ -47,9 +51,18 @@ def test_demo_short_run_writes_the_run_folder(tmp_path):
     assert list((run / "state" / "logs").glob("*.log"))
 
 
-def test_demo_is_built_to_grow():
-    assert SERVICES == ["gateway", "sea-sim"]
-    assert len(RECORDERS) >= 4
+def test_drifters_only_runs_the_drifter_pipeline_of_the_plan(tmp_path):
+    assert DRIFTER_SERVICES == ["gateway", "sea-sim"]
+    plan = build_plan(SC, "valun_bay", MissionOptions(drifters_only=True), tmp_path, Network.local(10110))
+    assert [s.name for s in plan] == ["router", "gateway", "sea-sim"]
+    full = build_plan(SC, "valun_bay", MissionOptions(), tmp_path, Network.local(10110))
+    assert {"flow-fit", "gcs", "detector", "uav-agent-1", "sim-uav-2"} <= {s.name for s in full}
+
+
+def test_demo_cli_bad_options_fail_cleanly(tmp_path, capsys):
+    # the one runner behind both modes refuses a bad start before anything runs
+    assert demo.main(["--drifters-only", "--start", "tomorrow", "--run-dir", str(tmp_path / "r")]) == 1
+    assert "bad --start" in capsys.readouterr().out
 
 
 def _fix(did, t, x, y, role="fit"):
@@ -89,6 +102,6 @@ def test_fixes_csv_round_trip_and_errors(tmp_path):
 
 def test_map_shows_the_deployments_in_the_water():
     a, b = SC.deployments
-    assert _deployments_in(SC, (SC.clock_to_unix("10:10"), SC.clock_to_unix("11:10"))) == [a]
-    assert _deployments_in(SC, (SC.clock_to_unix("14:30"), SC.clock_to_unix("15:00"))) == [b]
-    assert _deployments_in(SC, (SC.clock_to_unix("08:00"), SC.clock_to_unix("09:00"))) == []
+    assert deployments_in(SC, (SC.clock_to_unix("10:10"), SC.clock_to_unix("11:10"))) == [a]
+    assert deployments_in(SC, (SC.clock_to_unix("14:30"), SC.clock_to_unix("15:00"))) == [b]
+    assert deployments_in(SC, (SC.clock_to_unix("08:00"), SC.clock_to_unix("09:00"))) == []

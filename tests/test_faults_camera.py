@@ -1,5 +1,8 @@
 """A camera failing 9 images in 10 (the paper's first mission), with the whole mission
-as real processes: the GCS's m, and so eta, reflects only the successful captures."""
+as real processes: the GCS's m, and so eta, reflects only the successful captures.
+
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
+"""
 import dataclasses
 
 import numpy as np

@@ -1,4 +1,7 @@
-"""Base models: spline control points, boundary geometry, mass conservation of the fused field."""
+"""Base models: spline control points, boundary geometry, mass conservation of the fused field.
+
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
+"""
 import numpy as np
 import pytest
 

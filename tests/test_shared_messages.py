@@ -3,6 +3,7 @@ little-endian bytes with shape and dtype), and anything else raises DecodeError:
 truncated, unknown, wrong-typed payloads, and a hypothesis fuzz of arbitrary bytes,
 bit flips and well-formed envelopes with random values."""
 import dataclasses
+import enum
 import json
 import math
 import typing
@@ -35,6 +36,8 @@ def sample(cls: type) -> typing.Any:
             values[f.name] = True
         elif h is str:
             values[f.name] = f"{f.name}-é"
+        elif isinstance(h, type) and issubclass(h, enum.StrEnum):
+            values[f.name] = list(h)[-1].value
         elif h is np.ndarray:
             values[f.name] = np.arange(6, dtype=np.float32).reshape(2, 3) + i
         elif h is GridSpec:

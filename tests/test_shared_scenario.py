@@ -1,5 +1,8 @@
 """shared.scenario: the Valun Bay field trial as the paper describes it, times, lookups,
-loading by name or path, and errors for what does not exist."""
+loading by name or path, and errors for what does not exist.
+
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
+"""
 import datetime as dt
 import shutil
 

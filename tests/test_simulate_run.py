@@ -1,4 +1,7 @@
-"""`valun simulate`: deterministic seeded runs of the GCS cores against the sea truth."""
+"""`valun simulate`: deterministic seeded runs of the GCS cores against the sea truth.
+
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
+"""
 from __future__ import annotations
 
 import io

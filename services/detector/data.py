@@ -15,6 +15,7 @@ scale of the detector's coarse pass for boats on full-resolution frames.
 YOLO format: ``images/<name>.<jpg|png>`` and ``labels/<name>.txt`` with one line per
 object ``class_id cx cy w h`` (normalised to the image size); class ids index
 ``model.CLASSES``.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

@@ -18,6 +18,7 @@ Matching: per class, detections by falling score take the unmatched ground-truth
 highest IoU when it is >= 0.5 (true positive), else count as false positives. Objects
 mostly outside the frame (< 50 % of the box inside) are "don't care": a detection on
 them is neither a true nor a false positive, and they are not counted as missed.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

@@ -18,6 +18,7 @@ Telemetry, matched to images by file name (then by image index):
   as written by shared.messages.to_jsonable).
 Bad input (an unreadable or truncated image, an image without telemetry) is reported
 per image and skipped; the run finishes.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

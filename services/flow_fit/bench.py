@@ -14,6 +14,7 @@ on the same fixes (inverse-distance weighting, thin-plate RBF): fit wall time, E
 validation velocity error, the 10-minute position error of the validation drifters
 (integrated from their true position at t through each field, against the truth), and
 the field's RMS error against the truth over the sea within the open model's circle.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

@@ -8,6 +8,7 @@ S = mean distance. D follows the configured estimator (method notes):
   rao:            e^2 = 2 D T   -> D = S^2 / (2 T)   (RA-L paper)
   mean_distance:  E|r| = sqrt(pi D T) for an isotropic Gaussian -> D = S^2 / (pi T)
 then clipped to [D_min, D_max].
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

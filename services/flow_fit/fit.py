@@ -18,6 +18,7 @@ trust-region loop around true Navier-Stokes solutions:
      region grows or shrinks with the ratio of actual to predicted improvement.
 The reported field is always the true Navier-Stokes solution at the returned b.
 ``fit_plain_pso`` is the paper's procedure (PSO on full solves) for the benchmark.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import lsq_linear
 
-from shared.messages import DrifterFix, FlowField, GridSpec
+from shared.messages import DrifterFix, DrifterRole, FlowField, GridSpec
 from services.flow_fit.models import BaseModel, bounded_model, open_model
 from services.flow_fit.ns import NotConverged, Solution
 from services.flow_fit.pso import pso
@@ -109,7 +110,7 @@ def sample_drifters(scenario, fixes: list[DrifterFix], t_end_s: float | None = N
         if not bool(grid.is_sea(xm, ym)):
             rejected[did] = "on land"
             continue
-        role = fl[-1].role if fl[-1].role in ("fit", "validation") else "fit"
+        role = fl[-1].role if fl[-1].role in (DrifterRole.FIT, DrifterRole.VALIDATION) else DrifterRole.FIT
         rows.append((did, role, xm, ym, float(ve[ok].mean()), float(vn[ok].mean()), max(f.t_s for f in fl)))
     if not rows:
         return DrifterSamples(np.zeros(0, int), np.zeros(0, "<U10"), *[np.zeros(0)] * 5, rejected=rejected)

@@ -13,6 +13,7 @@ boundary: along the concatenated open parts of the box perimeter (natural spline
 constant beyond the end control points) for the bounded model, periodic in the polar
 angle for the circle. ``b`` of a model is (w_t1, p1, ..., w_tn, pn) as in the paper.
 All coordinates are the mission's ENU metres.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

@@ -28,6 +28,7 @@ pseudo-transient continuation (see ``NavierStokes.solve``). Convection is second
 data (p0, tangential velocity vector at each OPEN cell) enter as extra variables ``q``,
 so the Jacobian dF/dq is assembled for free; with the LU factors of dF/dx that gives
 the tangent response dx/dq = -(dF/dx)^-1 dF/dq used by the fit's surrogate.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

@@ -19,6 +19,7 @@ Writes in DIR:
 - fit.json: E_d, validation error, S, D, evaluations, wall time, the fitted b, drifters;
 - flow.png: the fused field as a quiver plot on the coastline with the measured and
   fitted vectors at the drifters.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

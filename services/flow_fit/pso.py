@@ -8,6 +8,7 @@ a second), seeding particles with known-good points (the previous window's solut
 the trust-region centre), and batched evaluation of a whole swarm at once on the cheap
 surrogate. Coefficients are Clerc & Kennedy's constriction values (inertia 0.7298,
 cognitive = social = 1.49618), velocities clamped to 20 % of the box.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

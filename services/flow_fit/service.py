@@ -37,7 +37,7 @@ import numpy as np
 from shared.bus import Bus
 from shared.clock import MissionClock, follow_clock
 from shared.keys import Keys
-from shared.messages import DrifterFix, FlowField, ServiceStatus
+from shared.messages import DrifterFix, FlowField, FlowStatus, ServiceStatus
 from shared.scenario import load_scenario
 
 from services.flow_fit.drift import diffusion_from_scenario, drift_error, endpoints
@@ -76,7 +76,7 @@ class FlowFitService:
         # history long enough for the drift error over T_u and the averaging window
         self._keep_s = self.T_u + self.window_s + 120.0
         self._maxlen = 10_000
-        self.last_good: FlitState | None = None
+        self.last_good: FitState | None = None
         self.last_window: dict = {}
         self.window = 0
         self.state_dir = Path(args.state_dir)
@@ -125,10 +125,10 @@ class FlowFitService:
             speed = float(np.nanmax(np.hypot(res.u_mps, res.v_mps))) if res.u_mps.size else 0.0
             if not (math.isfinite(res.E_d_mps) and math.isfinite(speed)) or speed > MAX_FIELD_SPEED_MPS:
                 status, detail = "failed", f"fit produced an unusable field (E_d {res.E_d_mps}, max speed {speed})"
-            elif res.status != "ok":
+            elif res.status != FlowStatus.OK:
                 status, detail = res.status, res.detail
             rej = res.samples.rejected if res.samples else {}
-            if rej and status == "ok":
+            if rej and status == FlowStatus.OK:
                 detail = "rejected: " + "; ".join(f"drifter {k}: {v}" for k, v in sorted(rej.items()))
         except FlowFitError as exc:
             status, detail = exc.status, exc.detail
@@ -138,10 +138,10 @@ class FlowFitService:
         self.counters["windows"] += 1
         self.last_window = {"window": self.window, "t_s": t, "status": status, "detail": detail,
                             "n_fixes": len(fixes), "S_m": S_all, "S_validation_m": S_val, "D_m2s": D}
-        if status == "ok" and res is not None:
+        if status == FlowStatus.OK and res is not None:
             self.counters["fits_ok"] += 1
             msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail)
-            self.last_good = FlitState(res, msg)
+            self.last_good = FitState(res, msg)
             self.last_window.update(E_d_mps=res.E_d_mps, validation_error_mps=res.validation_error_mps,
                                     evaluations=res.evaluations, wall_s=res.wall_s)
             log.info("window %d t=%s: E_d %.4f m/s, validation %.4f m/s, S %.1f m (validation %.1f m), D %.3f m2/s, "
@@ -215,7 +215,7 @@ class FlowFitService:
                         float(meta["S_m"]), float(meta["S_validation_m"]), float(meta["D_m2s"]),
                         int(meta["evaluations"]), float(meta["wall_s"]), int(meta["n_fit"]),
                         int(meta["n_validation"]), np.asarray(res.b, float), self.window)
-        self.last_good = FlitState(res, msg)
+        self.last_good = FitState(res, msg)
         self.bus.publish_state(self.keys.flow_field, msg)
         self.counters["restored"] += 1
         log.info("restored the window-%d field (t_valid %s) from %s", self.window,
@@ -247,7 +247,7 @@ class FlowFitService:
             next_t = max(next_t + self.T_u, (math.floor(self.clock.now() / self.T_u) + 1) * self.T_u)
 
 
-class FlitState:
+class FitState:
     """The last good fit and the message published for it."""
 
     def __init__(self, result: FitResult, message: FlowField) -> None:

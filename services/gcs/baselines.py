@@ -27,6 +27,7 @@ import numpy as np
 
 from services.gcs.hedac import UavState, course_to, needs_return
 from shared.domain import SeaGrid
+from shared.messages import UavMode
 
 
 @dataclass
@@ -189,19 +190,19 @@ class PatternController:
 
         out = []
         for uav in uavs:
-            if uav.mode not in ("search", "return", "hold"):
+            if uav.mode not in (UavMode.SEARCH, UavMode.RETURN, UavMode.HOLD):
                 continue
-            if uav.mode == "search" and needs_return(uav, margin_s=self.control_dt_s):
+            if uav.mode == UavMode.SEARCH and needs_return(uav, margin_s=self.control_dt_s):
                 uav.mode = "return"
-            if uav.mode == "return" and uav.home_distance_m() <= self.home_radius_m:
+            if uav.mode == UavMode.RETURN and uav.home_distance_m() <= self.home_radius_m:
                 uav.mode = "landed"
                 out.append(Command(uav.uav_id, "land", uav.heading_deg, 0.0, uav.altitude_m, uav.home_x_m,
                                    uav.home_y_m))
                 continue
-            if uav.mode == "return":
+            if uav.mode == UavMode.RETURN:
                 out.append(Command(uav.uav_id, "return", course_to(uav.home_x_m - uav.x_m, uav.home_y_m - uav.y_m),
                                    uav.speed_mps, uav.altitude_m, uav.home_x_m, uav.home_y_m))
-            elif paused or uav.mode == "hold" or self.follower is None or uav.uav_id not in self.follower.patterns:
+            elif paused or uav.mode == UavMode.HOLD or self.follower is None or uav.uav_id not in self.follower.patterns:
                 out.append(Command(uav.uav_id, "hold", uav.heading_deg, 0.0, uav.altitude_m, uav.x_m, uav.y_m))
             else:
                 course = self.follower.course(uav, t_s)

@@ -20,6 +20,7 @@ Evolution: dm/dt = D lap(m) - div(w m), a finite-volume scheme on cell faces:
 Sensing (``services.gcs.sensing``) multiplies m by (1 - r * coverage) cell by cell; what
 it removes is added to ``mass_sensed``. ``eta = 1 - sum(m) - mass_out`` (the paper's
 survey accomplishment with the mass that drifted out of the box reported apart).
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

@@ -26,6 +26,7 @@ from scipy import ndimage
 from scipy.sparse.linalg import splu
 
 from shared.domain import SeaGrid
+from shared.messages import UavAction, UavMode
 
 
 class HedacPotential:
@@ -256,7 +257,7 @@ class HedacController:
                  paused: bool = False) -> list[Command]:
         """Commands for every UAV; updates each UAV's ``mode`` (search -> return)."""
         cfg = self.cfg
-        active = [x for x in uavs if x.mode in ("search", "return", "hold")]
+        active = [x for x in uavs if x.mode in (UavMode.SEARCH, UavMode.RETURN, UavMode.HOLD)]
         if not active:
             return []
         xs = np.array([x.x_m for x in active])
@@ -268,17 +269,17 @@ class HedacController:
         out = []
         for k, uav in enumerate(active):
             others = [o for o in active if o is not uav]
-            if uav.mode == "search" and needs_return(uav, margin_s=cfg.control_dt_s):
+            if uav.mode == UavMode.SEARCH and needs_return(uav, margin_s=cfg.control_dt_s):
                 uav.mode = "return"
-            if uav.mode == "return" and uav.home_distance_m() <= cfg.home_radius_m:
+            if uav.mode == UavMode.RETURN and uav.home_distance_m() <= cfg.home_radius_m:
                 uav.mode = "landed"
                 out.append(Command(uav.uav_id, "land", uav.heading_deg, 0.0, uav.altitude_m, uav.home_x_m,
                                    uav.home_y_m, 0.0))
                 continue
-            if uav.mode == "return":
+            if uav.mode == UavMode.RETURN:
                 want = course_to(uav.home_x_m - uav.x_m, uav.home_y_m - uav.y_m)
                 action = "return"
-            elif paused or uav.mode == "hold":
+            elif paused or uav.mode == UavMode.HOLD:
                 want = (uav.heading_deg + self.max_turn_deg(uav.speed_mps)) % 360  # orbit in place
                 action = "hold"
             else:
@@ -293,7 +294,7 @@ class HedacController:
             new_heading = limited_turn(uav.heading_deg, want, max_turn)
             turn = wrap_deg(new_heading - uav.heading_deg)
             la = cfg.lookahead_s * uav.speed_mps
-            if action == "return":
+            if action == UavAction.RETURN:
                 wx, wy = uav.home_x_m, uav.home_y_m
             else:
                 wx = uav.x_m + la * math.sin(math.radians(new_heading))

@@ -18,6 +18,7 @@ Footprint of a nadir camera: ``footprint_w_m`` across track by ``footprint_h_m``
 track at the nominal altitude (scaled linearly with altitude), centred below the UAV and
 rotated by the camera heading (degrees clockwise from north). When a capture carries the
 footprint corners (``shared.camera.footprint_enu``), those are used instead.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 

@@ -41,6 +41,7 @@ from shared.geo import valid_latlon
 from shared.messages import (ActionAck, FieldSnapshot, FlowField, GridSpec, ImageCapture, OperatorAction, UavCommand,
                              UavTelemetry)
 from shared.scenario import Scenario
+from shared.messages import FlightMode, FlowStatus, OperatorVerb, UavMode
 
 log = logging.getLogger("valun.gcs")
 
@@ -138,7 +139,7 @@ class Station:
     # --- inputs -------------------------------------------------------------------------
     def on_flow(self, msg: FlowField) -> bool:
         """Swap in a new flow estimate; False (and counted) when unusable."""
-        if msg.status not in ("ok", "stale"):
+        if msg.status not in (FlowStatus.OK, FlowStatus.STALE):
             self.counters["flow_not_ok"] += 1
             log.warning("flow field status %s (%s): keeping the last flow", msg.status, msg.detail)
             return False
@@ -204,10 +205,10 @@ class Station:
             uav.endurance_left_s = float(msg.battery_frac) * spec.endurance_s
         # the agent's own safety rules (battery, failsafe, operator) win: follow its state
         agent_state = (msg.state or "").upper()
-        if agent_state == "RETURN" or msg.mode.upper() == "RTL":
-            if uav.mode in ("search", "hold"):
+        if agent_state == "RETURN" or msg.mode.upper() == FlightMode.RTL:
+            if uav.mode in (UavMode.SEARCH, UavMode.HOLD):
                 uav.mode = "return"
-        elif agent_state == "LANDED" and uav.mode == "return":
+        elif agent_state == "LANDED" and uav.mode == UavMode.RETURN:
             uav.mode = "landed"
         self.last_telemetry_s[msg.uav_id] = float(msg.t_s)
         self.counters["telemetry"] += 1
@@ -265,7 +266,7 @@ class Station:
             # an agent (re)declared: a lost UAV is back (telemetry alone does not revive
             # it: a stale journal replay must not resurrect a UAV that is gone)
             self.lost.discard(uav_id)
-            if uav_id in self.uavs and self.uavs[uav_id].mode == "lost":
+            if uav_id in self.uavs and self.uavs[uav_id].mode == UavMode.LOST:
                 self.uavs[uav_id].mode = "search"
             return
         self.lost.add(uav_id)
@@ -276,7 +277,7 @@ class Station:
 
     def on_action(self, act: OperatorAction, t_s: float) -> ActionAck:
         ok, detail = True, ""
-        if act.action == "send_home":
+        if act.action == OperatorVerb.SEND_HOME:
             try:
                 uid = int(act.target)
             except ValueError:
@@ -285,13 +286,13 @@ class Station:
                 ok, detail = False, f"unknown UAV {act.target!r}"
             else:
                 self.sent_home.add(uid)
-                if uid in self.uavs and self.uavs[uid].mode in ("search", "hold"):
+                if uid in self.uavs and self.uavs[uid].mode in (UavMode.SEARCH, UavMode.HOLD):
                     self.uavs[uid].mode = "return"
                 detail = f"UAV {uid} returning"
-        elif act.action == "pause":
+        elif act.action == OperatorVerb.PAUSE:
             self.paused = True
             detail = "search paused: UAVs hold"
-        elif act.action == "resume":
+        elif act.action == OperatorVerb.RESUME:
             self.paused = False
             detail = "search resumed"
         else:
@@ -312,7 +313,7 @@ class Station:
     def active_uavs(self, t_s: float) -> list[UavState]:
         out = []
         for uid, uav in self.uavs.items():
-            if uid in self.lost or uav.mode in ("lost", "landed"):
+            if uid in self.lost or uav.mode in (UavMode.LOST, UavMode.LANDED):
                 continue
             if t_s - self.last_telemetry_s.get(uid, -math.inf) > self.cfg.telemetry_timeout_s:
                 continue
@@ -329,7 +330,7 @@ class Station:
         active = self.active_uavs(t_s)
         if t_s >= self.mission.end_s:
             for uav in active:
-                if uav.mode in ("search", "hold"):
+                if uav.mode in (UavMode.SEARCH, UavMode.HOLD):
                     uav.mode = "return"
         if self.pattern is not None:
             if self.pattern.follower is None and active:

@@ -1,4 +1,5 @@
-"""The whole mission over the distributed system (``valun demo``, ``make demo``).
+"""The one mission runner (``valun demo``, ``make demo``, ``valun bench mission``, the
+fault tests): the whole mission over the distributed system.
 
 Every service runs as its own process under the supervisor of ``valun up``, talking over
 the Zenoh router: sea simulator, drifter gateway, flow-fit, GCS, the UAV simulators with
@@ -7,6 +8,10 @@ go into the water and runs fast (``drift_scale``) through the drift period; a mi
 before the search it slows to ``search_scale`` so the UAVs, the cameras and the detector
 keep up. Every message is recorded (services.mission.record) and the run's outputs are
 written by services.mission.report into ``runs/<id>/``.
+
+``drifters_only``: the drifter pipeline alone (router, sea simulator, gateway) for
+``duration_s`` mission seconds at ``drift_scale`` from ``start``; the same recorder, and
+services.mission.drifters writes its outputs (fixes, truth, track map) and summary.json.
 """
 from __future__ import annotations
 
@@ -23,15 +28,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from services.mission import report
+from services.mission import drifters, report
 from services.mission.record import BusRecorder
 from services.supervisor.backend_process import ProcessSupervisor
-from services.supervisor.plan import Network, mission_start, service_plan
+from services.supervisor.plan import Network, mission_start, select, service_plan
 from shared.clock import MissionClock
 from shared.keys import Keys
 from shared.scenario import REPO_ROOT, Scenario, load_scenario, resolve_scenario_path
+from shared.messages import DetectionClass, FlowStatus
 
 log = logging.getLogger("valun.mission")
+
+#: the services of ``--drifters-only`` (the router is always in a plan)
+DRIFTER_SERVICES: list[str] = ["gateway", "sea-sim"]
 
 
 @dataclass
@@ -60,6 +69,14 @@ class MissionOptions:
     router_port: int | None = None      # None: a free one
     on_tick: Callable[["MissionContext"], None] | None = None
     on_end: Callable[["MissionContext"], None] | None = None
+    # the drifter pipeline alone (DRIFTER_SERVICES) for duration_s mission seconds at
+    # drift_scale from start (deployment | mission | HH:MM[:SS]); lead_s: wall seconds the
+    # services have to start before the clock reaches the start
+    drifters_only: bool = False
+    duration_s: float = 3600.0
+    start: str = "deployment"
+    lead_s: float = 8.0
+    ready_timeout_s: float = 90.0
 
 
 @dataclass
@@ -146,6 +163,8 @@ def _to_toml(d: dict) -> str:
 
 def build_plan(scenario: Scenario, scenario_arg: str, opts: MissionOptions, state_dir: Path, net: Network):
     plan = service_plan(scenario, scenario_arg, opts.mission_id, state_dir, net)
+    if opts.drifters_only:
+        plan = select(plan, DRIFTER_SERVICES)
     keep = []
     ports = {uid: _free_port(socket.SOCK_DGRAM) for uid in scenario.mission(opts.mission_id).uavs} \
         if opts.free_mavlink_ports else {}
@@ -172,11 +191,11 @@ def build_plan(scenario: Scenario, scenario_arg: str, opts: MissionOptions, stat
 
 def _progress_line(scenario: Scenario, clock: MissionClock, rec) -> str:
     r = rec.record
-    ok = [f for f in r.flows if f.status == "ok"]
+    ok = [f for f in r.flows if f.status == FlowStatus.OK]
     fit = (f"fits {len(ok)} (E_d {ok[-1].E_d_mps:.3f} m/s, D {ok[-1].D_m2s:.2f} m2/s)" if ok else "fits 0")
     eta = f"eta {max(r.last_snapshot.eta, 0.0):.3f}" if r.last_snapshot is not None else "eta -"
     caps = list(r.captures.values())
-    dets = sum(1 for d in r.detections if d.cls == "target")
+    dets = sum(1 for d in r.detections if d.cls == DetectionClass.TARGET)
     return (f"  {scenario.unix_to_clock(clock.now())}  x{clock.scale:g}  fixes {len(r.fixes)}  {fit}  {eta}  "
             f"captures {sum(c.success for c in caps)}/{len(caps)}  target detections {dets}")
 
@@ -191,15 +210,16 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
     scenario = load_scenario(scen_path)
     mission = scenario.mission(opts.mission_id)
     keys = Keys(scenario.name)
-    t0 = mission_start(scenario, opts.mission_id, "deployment")
+    t0 = mission_start(scenario, opts.mission_id, opts.start if opts.drifters_only else "deployment")
     slow_at = mission.start_s - 60.0
-    lead_s = 8.0
-    clock = MissionClock(t0, opts.drift_scale, t0_wall_s=time.time() + lead_s)
+    clock = MissionClock(t0, opts.drift_scale, t0_wall_s=time.time() + opts.lead_s)
     net = Network.local(_free_port(socket.SOCK_DGRAM), opts.router_port or _free_port(socket.SOCK_STREAM),
                         opts.router_host,
                         web_port=_free_port(socket.SOCK_STREAM))
     plan = build_plan(scenario, str(scen_path), opts, run_dir / "state", net)
     sup = ProcessSupervisor(plan, keys, clock, net.router_connect, run_dir / "state", status_interval_s=15.0)
+    if opts.drifters_only:
+        return _run_drifters(opts, stop, wall0, run_dir, scenario, keys, clock, net, plan, sup, t0)
     print(f"valun demo: {scenario.name} mission {mission.id} ({scenario.unix_to_clock(mission.start_s)}-"
           f"{scenario.unix_to_clock(mission.end_s)}), {len(mission.uavs)} UAV(s), strategy {opts.strategy}; "
           f"drift from {scenario.unix_to_clock(t0)} at x{opts.drift_scale:g}, search at x{opts.search_scale:g}; "
@@ -283,3 +303,71 @@ def _detector_backlog(rec) -> int:
         return int(st.detail.get("queue", st.counters.get("queue", 0)))
     except (TypeError, ValueError):
         return 0
+
+
+def _run_drifters(opts: MissionOptions, stop: threading.Event, wall0: float, run_dir: Path, scenario: Scenario,
+                  keys: Keys, clock: MissionClock, net: Network, plan, sup: ProcessSupervisor,
+                  t_start: float) -> dict[str, Any]:
+    """``drifters_only``: record ``duration_s`` of the drifter pipeline from when every
+    service is ready; returns the summary (also ``run_dir/summary.json``)."""
+    from shared.bus import Bus
+
+    t_end = t_start + opts.duration_s
+    log.info("demo: %s drifters from %s for %.0f s at %gx -> %s", scenario.name, scenario.unix_to_clock(t_start),
+             opts.duration_s, opts.drift_scale, run_dir)
+    bus = rec = None
+    try:
+        sup.start()
+        bus = Bus(mode="client", connect=[net.router_connect])
+        rec = BusRecorder(bus, keys)
+        ctx = MissionContext(sup, clock, rec, scenario, keys, run_dir)
+        t_ready_end = time.monotonic() + opts.ready_timeout_s
+        while not all(c.state == "ready" for c in sup.children):
+            sup.poll()
+            bad = [c for c in sup.children if c.state in ("missing", "failed")]
+            if bad or time.monotonic() > t_ready_end:
+                who = bad or [c for c in sup.children if c.state != "ready"]
+                raise RuntimeError("not ready: " + "; ".join(f"{c.spec.name} ({c.state}):\n{sup.tail(c, 1500)}"
+                                                             for c in who))
+            time.sleep(0.05)
+        # one full simulated duration from when every service runs (normally t_start:
+        # the lead covers the start-up, but a loaded machine may take longer)
+        if clock.now() > t_start:
+            log.warning("services were ready %.0f mission s after the start; recording from then", clock.now() - t_start)
+            t_start = clock.now()
+            t_end = t_start + opts.duration_s
+        print(f"valun demo ready: {', '.join(s.name for s in plan)}; mission {scenario.unix_to_clock(t_start)} "
+              f"-> {scenario.unix_to_clock(t_end)} at {opts.drift_scale:g}x, about "
+              f"{(t_end - clock.now()) / opts.drift_scale:.0f} s", flush=True)
+        last = time.monotonic()
+        # a little past the end: sentences still in flight (the link's delays)
+        while not stop.is_set() and clock.now() < t_end + min(30.0, 2.0 * opts.drift_scale):
+            sup.poll()
+            if opts.on_tick is not None:
+                opts.on_tick(ctx)
+            if time.monotonic() - last >= opts.progress_s:
+                print(f"  mission {scenario.unix_to_clock(max(clock.now(), t_start))}: "
+                      f"{len(rec.record.fixes)} fixes received", flush=True)
+                last = time.monotonic()
+            stop.wait(0.1)
+        if opts.on_end is not None:
+            opts.on_end(ctx)
+        restarts = {c.spec.name: c.restarts for c in sup.children}
+    finally:
+        if rec is not None:
+            rec.close()
+        if bus is not None:
+            bus.close()
+        sup.stop()
+    t_end = min(t_end, clock.now())
+    summary: dict[str, Any] = {
+        "scenario": scenario.name, "mission_id": opts.mission_id, "start": scenario.unix_to_clock(t_start),
+        "end": scenario.unix_to_clock(t_end), "t_start_s": t_start, "t_end_s": t_end,
+        "duration_s": t_end - t_start, "time_scale": opts.drift_scale, "services": [s.name for s in plan],
+        "restarts": restarts, "interrupted": stop.is_set(),
+    }
+    summary.update(drifters.write_outputs(run_dir, scenario, rec.record, t_start, t_end))
+    summary["wall_s"] = time.time() - wall0
+    summary["run_dir"] = str(run_dir)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary

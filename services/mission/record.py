@@ -1,4 +1,6 @@
-"""What a mission produced, as received on the bus: the input of the mission report.
+"""What a mission produced, as received on the bus: the input of the mission report
+(services.mission.report) and of the drifter outputs (services.mission.drifters); the one
+recorder of ``valun demo``.
 
 ``MissionRecord`` is pure data plus ``add(key, msg)``; ``BusRecorder`` is the thin adapter
 that subscribes to a mission's whole key space and feeds it. Large state streams are
@@ -28,7 +30,8 @@ class MissionRecord:
     captures: dict[str, ImageCapture] = field(default_factory=dict)
     detections: list[Detection] = field(default_factory=list)
     truth: list[SeaTruth] = field(default_factory=list)
-    statuses: dict[str, ServiceStatus] = field(default_factory=dict)
+    statuses: dict[str, ServiceStatus] = field(default_factory=dict)             # the latest per service
+    status_by_instance: dict[str, ServiceStatus] = field(default_factory=dict)   # ... per "<service>/<instance>"
     commands: Counter = field(default_factory=Counter)
     message_counts: Counter = field(default_factory=Counter)
     bytes_by_key: Counter = field(default_factory=Counter)
@@ -64,6 +67,7 @@ class MissionRecord:
                 self.truth.append(msg)
         elif isinstance(msg, ServiceStatus):
             self.statuses[msg.service] = msg
+            self.status_by_instance[f"{msg.service}/{msg.instance}"] = msg
         elif isinstance(msg, UavCommand):
             self.commands[msg.uav_id] += 1
 

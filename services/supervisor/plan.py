@@ -1,7 +1,10 @@
 """The plan of ``valun up``: the services of a mission in start order, each with its
 command line, where it runs and how it shows on the bus, made from the deployment
 manifest (deploy/manifest.py) for one scenario, mission and network; the mission clock's
-start; a child's environment."""
+start; a child's environment.
+
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
+"""
 from __future__ import annotations
 
 import importlib.util

@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 
 from shared.geo import course_speed_to_enu
-from shared.messages import UavCommand
+from shared.messages import UavAction, UavCommand
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,7 @@ def _finite(*v: float) -> bool:
 
 
 def command_is_usable(cmd: UavCommand) -> bool:
-    return cmd.action in ("search", "resume") and _finite(cmd.course_deg, cmd.speed_mps) and cmd.speed_mps > 0
+    return cmd.action in (UavAction.SEARCH, UavAction.RESUME) and _finite(cmd.course_deg, cmd.speed_mps) and cmd.speed_mps > 0
 
 
 def target_altitude(cmd: UavCommand | None, cfg: GuidanceConfig) -> float:
@@ -163,9 +163,9 @@ def guide(cmd: UavCommand | None, fresh: bool, on_gcs_loss: str, x_m: float, y_m
     if cmd is not None and fresh:
         if command_is_usable(cmd):
             return velocity_setpoint(cmd, x_m, y_m, alt_m, fence, cfg)
-        if cmd.action in ("search", "resume") and _finite(cmd.waypoint_lat, cmd.waypoint_lon):
+        if cmd.action in (UavAction.SEARCH, UavAction.RESUME) and _finite(cmd.waypoint_lat, cmd.waypoint_lon):
             return position_fallback(cmd, x_m, y_m, frame, fence, cfg)
         return hold_setpoint(*hold, target_altitude(cmd, cfg), heading_deg, fence)
-    if cmd is not None and on_gcs_loss == "continue" and cmd.action in ("search", "resume"):
+    if cmd is not None and on_gcs_loss == "continue" and cmd.action in (UavAction.SEARCH, UavAction.RESUME):
         return position_fallback(cmd, *(hold_xy or (x_m, y_m)), frame, fence, cfg)
     return hold_setpoint(*hold, target_altitude(cmd, cfg), heading_deg, fence)

@@ -39,6 +39,7 @@ from shared.keys import Keys
 from shared.messages import (ActionAck, ClockState, ImageCapture, OperatorAction, ServiceStatus, UavCommand,
                              UavTelemetry)
 from shared.scenario import Scenario, load_scenario
+from shared.messages import FlightMode, OperatorVerb, UavAction
 
 log = logging.getLogger("valun.uav_agent")
 
@@ -148,7 +149,7 @@ class UavAgent:
 
     def on_operator(self, _key: str, act: OperatorAction) -> None:
         self.counters["operator_actions"] += 1
-        ok = act.action == "send_home"
+        ok = act.action == OperatorVerb.SEND_HOME
         if ok:
             with self._lock:
                 self.operator_home = True
@@ -375,7 +376,7 @@ class UavAgent:
         if self.sm.state != state_before:
             log.info("state %s -> %s %s", state_before.value, self.sm.state.value, self.sm.reason)
             self._last_status_wall = 0.0   # report the new state at once
-        if not self.sm.controls_vehicle or self.v.mode != "GUIDED":
+        if not self.sm.controls_vehicle or self.v.mode != FlightMode.GUIDED:
             self.hold_xy = None
             return
         if not self.setpoint_rate.due(now, self.clock.scale):
@@ -385,7 +386,7 @@ class UavAgent:
             return
         fresh = obs.gcs_alive and obs.command is not None and obs.command_age_s <= self.sm.cfg.command_timeout_s
         cmd = obs.command if self.sm.state != State.CAMERA else None
-        holding = cmd is None or not fresh or cmd.action == "hold"
+        holding = cmd is None or not fresh or cmd.action == UavAction.HOLD
         if holding and self.hold_xy is None:
             self.hold_xy = xy        # where holding / continuing began
         elif not holding:

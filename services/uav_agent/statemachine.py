@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass, field
 from enum import Enum
 
-from shared.messages import UavCommand
+from shared.messages import FlightMode, UavAction, UavCommand
 
 
 class State(str, Enum):
@@ -122,8 +122,8 @@ class MissionStateMachine:
                 return []
             if o.armed and o.alt_m > 2.0:
                 # the agent restarted mid-flight: take the mission up again
-                if o.mode in ("RTL", "LAND"):
-                    self._go(t, S.RETURN if o.mode == "RTL" else S.LAND, "vehicle mode at agent start")
+                if o.mode in (FlightMode.RTL, FlightMode.LAND):
+                    self._go(t, S.RETURN if o.mode == FlightMode.RTL else S.LAND, "vehicle mode at agent start")
                     return []
                 self._go(t, S.CAMERA)
                 return self.update(o)
@@ -131,9 +131,9 @@ class MissionStateMachine:
         if self.state == S.PREFLIGHT:
             # a UAV launches on the GCS's order only: before the search starts (the GCS
             # sends no command) it stays on the ground with its battery full
-            if self.gcs_lost(o) or o.command.action not in ("search", "resume"):
+            if self.gcs_lost(o) or o.command.action not in (UavAction.SEARCH, UavAction.RESUME):
                 return []
-            if o.mode == "GUIDED":
+            if o.mode == FlightMode.GUIDED:
                 self._go(t, S.ARMING)
             else:
                 return self._retry(t, Action("set_mode", "GUIDED"))
@@ -141,7 +141,7 @@ class MissionStateMachine:
             if self.battery_must_return(o):
                 self._go(t, S.LANDED, "battery too low to fly")
                 return []
-            if o.mode != "GUIDED":
+            if o.mode != FlightMode.GUIDED:
                 self._go(t, S.PREFLIGHT)
                 return self._retry(t, Action("set_mode", "GUIDED"))
             if not o.armed:
@@ -165,9 +165,9 @@ class MissionStateMachine:
         if not o.armed:
             self._go(t, S.LANDED, "disarmed in flight")
             return []
-        if o.mode in ("RTL", "LAND"):
+        if o.mode in (FlightMode.RTL, FlightMode.LAND):
             # the vehicle's own failsafe (or a pilot): never fight it
-            self._go(t, S.RETURN if o.mode == "RTL" else S.LAND, f"vehicle switched to {o.mode}")
+            self._go(t, S.RETURN if o.mode == FlightMode.RTL else S.LAND, f"vehicle switched to {o.mode}")
             return self._retry(t, Action("camera_stop"))
         if self.battery_must_return(o):
             return self._start_return(t, "battery")
@@ -177,16 +177,16 @@ class MissionStateMachine:
             return self._start_return(t, "geofence breach")
         cmd = o.command
         fresh = not self.gcs_lost(o)
-        if fresh and cmd is not None and cmd.action == "return":
+        if fresh and cmd is not None and cmd.action == UavAction.RETURN:
             return self._start_return(t, "GCS return order")
-        if fresh and cmd is not None and cmd.action == "land":
+        if fresh and cmd is not None and cmd.action == UavAction.LAND:
             self._go(t, S.LAND, "GCS land order")
             return self._retry(t, Action("set_mode", "LAND")) + self._retry(t, Action("camera_stop"))
         if self.state == S.PAUSED:
-            if o.mode == "GUIDED":
+            if o.mode == FlightMode.GUIDED:
                 self._go(t, S.MISSION)
             return []
-        if o.mode != "GUIDED" and self.state in FLYING_STATES:
+        if o.mode != FlightMode.GUIDED and self.state in FLYING_STATES:
             self._go(t, S.PAUSED, f"vehicle in {o.mode}")
             return []
         if self.state == S.CAMERA:
@@ -213,11 +213,11 @@ class MissionStateMachine:
         if self.state == State.RETURN:
             cmd = o.command
             # only a return the GCS/operator ordered may be taken back by a fresh resume
-            if (cmd is not None and cmd.action == "resume" and not self.gcs_lost(o)
+            if (cmd is not None and cmd.action == UavAction.RESUME and not self.gcs_lost(o)
                     and self.reason in ("GCS return order",) and not self.battery_must_return(o) and o.armed):
                 self._go(t, State.CAMERA, "GCS resume")
                 return self._retry(t, Action("set_mode", "GUIDED"))
-        if o.mode in ("RTL", "LAND"):
+        if o.mode in (FlightMode.RTL, FlightMode.LAND):
             return []   # the vehicle lands itself (RTL ends with a landing)
         return self._retry(t, Action("set_mode", want))
 

@@ -44,6 +44,7 @@ from shared.keys import Keys
 from shared.messages import (ActionAck, ClockState, Detection, DrifterFix, FieldSnapshot, FlowField, ImageCapture,
                              OperatorAction, ServiceStatus, UavCommand, UavTelemetry)
 from shared.scenario import Scenario, load_scenario
+from shared.messages import OperatorVerb
 from services.web.state import ACTION_OWNERS, OperatorPicture, PictureConfig, field_rgba, scenario_view
 
 log = logging.getLogger("valun.web")
@@ -203,11 +204,11 @@ class WebService:
 
     def _on_web_action(self, key: str, msg: OperatorAction) -> None:
         """This service owns confirm/reject: record it and acknowledge on the bus."""
-        if msg.action not in ("confirm_detection", "reject_detection"):
+        if msg.action not in (OperatorVerb.CONFIRM_DETECTION, OperatorVerb.REJECT_DETECTION):
             ack = ActionAck(msg.action_id, False, f"{SERVICE}/{self.instance}", f"web does not own {msg.action!r}",
                             self.clock.now())
         else:
-            decision = "confirmed" if msg.action == "confirm_detection" else "rejected"
+            decision = "confirmed" if msg.action == OperatorVerb.CONFIRM_DETECTION else "rejected"
             with self.lock:
                 det = self.picture.detections.get(msg.target)
                 det = dict(det) if det else None
@@ -342,13 +343,13 @@ class WebService:
         owner = ACTION_OWNERS.get(action)
         if owner is None:
             raise ValueError(f"unknown action {action!r}; one of {sorted(ACTION_OWNERS)}")
-        if action == "send_home":
+        if action == OperatorVerb.SEND_HOME:
             try:
                 uid = int(target)
                 self.scenario.uav(uid)
             except (ValueError, KeyError):
                 raise ValueError(f"send_home needs a UAV id of this scenario, got {target!r}") from None
-        if action in ("confirm_detection", "reject_detection"):
+        if action in (OperatorVerb.CONFIRM_DETECTION, OperatorVerb.REJECT_DETECTION):
             with self.lock:
                 if target not in self.picture.detections:
                     raise ValueError(f"unknown detection {target!r}")

@@ -27,6 +27,7 @@ from shared.camera import footprint_enu, nadir_quaternion
 from shared.messages import (ActionAck, ClockState, Detection, DrifterFix, FieldSnapshot, FlowField, ImageCapture,
                              OperatorAction, ServiceStatus, UavCommand, UavTelemetry)
 from shared.scenario import Scenario
+from shared.messages import FlowStatus, UavAction
 
 # Actions the page can ask for, and the service that owns (executes and acknowledges) each.
 ACTION_OWNERS: dict[str, str] = {
@@ -234,7 +235,7 @@ class OperatorPicture:
         if u.get("command") != msg.action:
             u["command"] = msg.action
             self._bump("uavs")
-        if msg.action == "search" and self.paused:
+        if msg.action == UavAction.SEARCH and self.paused:
             self.paused = False
             self._bump("mission")
 
@@ -270,7 +271,7 @@ class OperatorPicture:
                         continue   # land
                     arrows.append([round(g.x0_m + (i + 0.5) * g.cell_m, 1), round(g.y0_m + (j + 0.5) * g.cell_m, 1),
                                    round(float(uu), 4), round(float(vv), 4)])
-        elif msg.status == "ok":
+        elif msg.status == FlowStatus.OK:
             self.count("bad_flow_grid")
         speeds = [math.hypot(a[2], a[3]) for a in arrows]
         self.flow = {"t_valid_s": msg.t_valid_s, "status": msg.status, "detail": msg.detail,

@@ -2,7 +2,10 @@
 simulator (same cores, same UAVs, sensing and detection draws), averaged over seeds.
 Prints JSON: targets detected per strategy, the HEDAC / lawnmower ratio, targets found
 per flight minute, the detected count part-way through the search, and how closely eta
-tracks the detected fraction."""
+tracks the detected fraction.
+
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
+"""
 from __future__ import annotations
 
 import argparse

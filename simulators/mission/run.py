@@ -27,6 +27,7 @@ fraction; ``plus`` uses the scenario's fixed plus pattern.
 
 The evolution from the deployment to the search start does not depend on the seed: it is
 computed once per flow estimate and cached (in memory and in ``--cache-dir``).
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 
@@ -50,6 +51,7 @@ from services.gcs.hedac import (GuidanceConfig, HedacController, HedacPotential,
 from services.gcs.sensing import Sensor, capture_footprint
 from services.gcs.station import estimate_D
 from shared.scenario import Scenario, load_scenario
+from shared.messages import UavMode
 
 log = logging.getLogger("valun.simulate")
 
@@ -384,13 +386,13 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
         else:
             turns = {}
             for uav in uavs:
-                if uav.mode == "search" and needs_return(uav, margin_s=dt):
+                if uav.mode == UavMode.SEARCH and needs_return(uav, margin_s=dt):
                     uav.mode = "return"
-                if uav.mode == "return" and uav.home_distance_m() <= cfg.home_radius_m:
+                if uav.mode == UavMode.RETURN and uav.home_distance_m() <= cfg.home_radius_m:
                     uav.mode = "landed"
-                if uav.mode == "landed":
+                if uav.mode == UavMode.LANDED:
                     continue
-                if uav.mode == "return":
+                if uav.mode == UavMode.RETURN:
                     want = math.degrees(math.atan2(uav.home_x_m - uav.x_m, uav.home_y_m - uav.y_m)) % 360
                 else:
                     want = follower.course(uav, t)
@@ -399,20 +401,20 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
         t_guid = time.perf_counter() - tg0 - t_solve
         # --- fly ----------------------------------------------------------------------
         for uav in uavs:
-            if uav.mode == "landed" or uav.uav_id not in turns:
+            if uav.mode == UavMode.LANDED or uav.uav_id not in turns:
                 continue
             uav.x_m, uav.y_m, uav.heading_deg = advance_dubins(uav.x_m, uav.y_m, uav.heading_deg,
                                                               turns[uav.uav_id], uav.speed_mps, dt)
             uav.endurance_left_s -= dt
             j, i = g.cell_index(uav.x_m, uav.y_m)
-            if uav.mode == "search" and (uav.entered_area or area[j, i]):
+            if uav.mode == UavMode.SEARCH and (uav.entered_area or area[j, i]):
                 uav.entered_area = True
                 uav.search_s += dt
             else:
                 uav.transit_s += dt
         t += dt
         # clearance is measured while searching: the launch points themselves are closer
-        flying = [u for u in uavs if u.mode == "search" and u.entered_area]
+        flying = [u for u in uavs if u.mode == UavMode.SEARCH and u.entered_area]
         for a in range(len(flying)):
             for b in range(a + 1, len(flying)):
                 min_sep = min(min_sep, math.hypot(flying[a].x_m - flying[b].x_m, flying[a].y_m - flying[b].y_m))
@@ -429,7 +431,7 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
         # --- images -------------------------------------------------------------------
         ta = time.perf_counter()
         for uav in uavs:
-            if uav.mode == "landed" or t - last_capture[uav.uav_id] < sc.camera.interval_s - 1e-6:
+            if uav.mode == UavMode.LANDED or t - last_capture[uav.uav_id] < sc.camera.interval_s - 1e-6:
                 continue
             last_capture[uav.uav_id] = t
             images[uav.uav_id] += 1
