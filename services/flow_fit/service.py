@@ -37,7 +37,7 @@ import numpy as np
 from shared.bus import Bus
 from shared.clock import MissionClock, follow_clock
 from shared.keys import Keys
-from shared.messages import DrifterFix, FlowField, FlowStatus, ServiceStatus
+from shared.messages import DrifterFix, FlowField, FlowStatus, ServiceState, ServiceStatus
 from shared.scenario import load_scenario
 
 from services.flow_fit.drift import diffusion_from_scenario, drift_error, endpoints
@@ -231,7 +231,7 @@ class FlowFitService:
 
     def state_name(self) -> str:
         st = self.last_window.get("status", "ok")
-        return "running" if st == "ok" else "degraded"
+        return ServiceState.RUNNING if st == FlowStatus.OK else ServiceState.DEGRADED
 
     def loop(self, stop: threading.Event) -> None:
         next_t = (math.floor(self.clock.now() / self.T_u) + 1) * self.T_u

@@ -9,6 +9,7 @@ import tempfile
 from pathlib import Path
 
 from services.mission.mission import MissionOptions, run_mission
+from shared.messages import FlowStatus
 
 
 def main(argv: list[str]) -> int:
@@ -32,7 +33,7 @@ def main(argv: list[str]) -> int:
         "capture_to_m_latency_wall_s_median": g.get("capture_latency_wall_s_median"),
         "bytes_per_s": m["bytes_per_s"],
         "targets_detected": m["targets_detected"], "targets_total": m["targets_total"], "eta_final": m["eta_final"],
-        "fit_wall_s": [w["fit_wall_s"] for w in m["flow_windows"] if w["status"] == "ok"],
+        "fit_wall_s": [w["fit_wall_s"] for w in m["flow_windows"] if w["status"] == FlowStatus.OK],
         "run_dir": str(run_dir),
     }
     print(json.dumps(out, indent=1))

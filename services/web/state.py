@@ -27,7 +27,7 @@ from shared.camera import footprint_enu, nadir_quaternion
 from shared.messages import (ActionAck, ClockState, Detection, DrifterFix, FieldSnapshot, FlowField, ImageCapture,
                              OperatorAction, ServiceStatus, UavCommand, UavTelemetry)
 from shared.scenario import Scenario
-from shared.messages import FlowStatus, UavAction
+from shared.messages import FlightMode, FlowStatus, OperatorVerb, ServiceState, UavAction
 
 # Actions the page can ask for, and the service that owns (executes and acknowledges) each.
 ACTION_OWNERS: dict[str, str] = {
@@ -219,12 +219,12 @@ class OperatorPicture:
     def _is_searching(u: dict[str, Any], msg: UavTelemetry) -> bool:
         """Search time is flight under a search command in the agent's mission state
         (services.uav_agent.statemachine: MISSION); the rest of the flight is transit."""
-        if u.get("command") and u["command"] != "search":
+        if u.get("command") and u["command"] != UavAction.SEARCH:
             return False
         state = (msg.state or "").upper()
         if state:
             return state == "MISSION" or "SEARCH" in state
-        return msg.mode.upper() == "GUIDED"
+        return msg.mode.upper() == FlightMode.GUIDED
 
     def on_command(self, msg: UavCommand, wall_s: float) -> None:
         u = self.uavs.get(msg.uav_id)
@@ -394,7 +394,7 @@ class OperatorPicture:
         self._bump("services")
 
     def on_alive(self, key: str, alive: bool, wall_s: float) -> None:
-        """A liveliness token ``valun/<mission>/alive/<service>/<instance>`` appeared/vanished."""
+        """A liveliness token ``valun/<scenario>/alive/<service>/<instance>`` appeared/vanished."""
         parts = key.split("/")
         if len(parts) < 2:
             return
@@ -440,13 +440,13 @@ class OperatorPicture:
         if a is None:
             return   # another operator's action
         a.update(state="ok" if msg.ok else "refused", detail=msg.detail, by=msg.by, ack_wall_s=wall_s)
-        if msg.ok and a["action"] == "pause":
+        if msg.ok and a["action"] == OperatorVerb.PAUSE:
             self.paused = True
             self._bump("mission")
-        elif msg.ok and a["action"] == "resume":
+        elif msg.ok and a["action"] == OperatorVerb.RESUME:
             self.paused = False
             self._bump("mission")
-        elif msg.ok and a["action"] == "send_home":
+        elif msg.ok and a["action"] == OperatorVerb.SEND_HOME:
             uid = _parse_int(a["target"])
             if uid in self.uavs:
                 self.uavs[uid]["operator_home"] = True
@@ -486,7 +486,7 @@ class OperatorPicture:
                 out.append({"id": f"linkq-{uid}", "level": "warning", "kind": "uav_link_poor", "uav": uid,
                             "text": f"UAV {uid}: poor MAVLink link ({100 * u['link_quality']:.0f}% of messages)"})
             mode, state = str(u.get("mode", "")).upper(), str(u.get("state", "")).lower()
-            if mode in ("RTL", "LAND") or "return" in state or "rtl" in state or u.get("command") == "return":
+            if mode in (FlightMode.RTL, FlightMode.LAND) or "return" in state or "rtl" in state or u.get("command") == UavAction.RETURN:
                 why = "operator's order" if u.get("operator_home") else "battery / failsafe"
                 out.append({"id": f"rtl-{uid}", "level": "warning" if u.get("operator_home") else "critical",
                             "kind": "uav_return", "uav": uid,
@@ -494,7 +494,7 @@ class OperatorPicture:
                                     f"{100 * u.get('battery_frac', float('nan')):.0f}%)"})
         if self.flow is not None:
             age = mission_now_s - self.flow["t_valid_s"]
-            if self.flow["status"] != "ok":
+            if self.flow["status"] != FlowStatus.OK:
                 out.append({"id": "flow-status", "level": "critical", "kind": "flow_failed",
                             "text": f"Flow fit {self.flow['status']}: {self.flow['detail'] or 'no detail'}"})
             elif age > self.config.flow_stale_factor * self.T_u_s:
@@ -509,7 +509,7 @@ class OperatorPicture:
                 if s.get("alive") is False:
                     out.append({"id": f"svc-{key}", "level": "critical", "kind": "service_down", "service": key,
                                 "text": f"Service {key} down (liveliness lost)"})
-                elif s.get("state") == "degraded":
+                elif s.get("state") == ServiceState.DEGRADED:
                     out.append({"id": f"svcd-{key}", "level": "warning", "kind": "service_degraded",
                                 "service": key, "text": f"Service {key} degraded"})
         if self.paused:

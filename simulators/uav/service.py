@@ -35,7 +35,7 @@ from services.uav_agent.link import Rate, mavlink, open_mavlink, parse_signing_k
 from shared.camera import nadir_quaternion
 from shared.clock import MissionClock
 from shared.keys import Keys
-from shared.messages import ClockState, SeaTruth, ServiceStatus
+from shared.messages import ClockState, FlightMode, SeaTruth, ServiceStatus
 from shared.scenario import Scenario, load_scenario
 from simulators.uav.vehicle import (MODE_NAMES, MODE_NUMBERS, CameraTimer, GpsNoise, OutageSchedule, Vehicle,
                                     VehicleParams)
@@ -460,7 +460,7 @@ class SimUav:
         boot_ms = int((now - self.t_boot_s) * 1000) & 0xFFFFFFFF
         if name == "HEARTBEAT":
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-            if s.mode == "GUIDED":
+            if s.mode == FlightMode.GUIDED:
                 base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
             if s.armed:
                 base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
