@@ -55,7 +55,8 @@ INTEREST_KINDS = ["declare_subscriber", "query", "declare_liveliness_subscriber"
 
 #: the values of the command lines shown in MANIFEST.json and the client configurations
 #: (a real deployment: DIR is the service's state folder, LAND_HOST the land unit's address)
-COMMAND_VALUES = {"mission_id": 1, "strategy": "hedac", "state": "DIR", "router_listen": f"tcp/0.0.0.0:{manifest.ROUTER_PORT}",
+COMMAND_VALUES = {"mission_id": 1, "strategy": "hedac", "state": "DIR",
+                  "router_listen": f"tcp/0.0.0.0:{manifest.ROUTER_PORT}",
                   "ais_listen": "0.0.0.0:10110", "ais_target": "LAND_HOST:10110", "web_port": manifest.WEB_PORT,
                   "web_host": "", "mavlink_listen": "0.0.0.0", "mavlink_agent": "AGENT_HOST"}
 

@@ -397,7 +397,8 @@ def _check_types(obj: Any) -> None:
         elif isinstance(h, type) and dataclasses.is_dataclass(h):
             ok = isinstance(v, h)
         if not ok:
-            want = f"str ({h.__name__})" if isinstance(h, type) and issubclass(h, enum.StrEnum) else getattr(h, "__name__", h)
+            is_enum = isinstance(h, type) and issubclass(h, enum.StrEnum)
+            want = f"str ({h.__name__})" if is_enum else getattr(h, "__name__", h)
             raise DecodeError(f"{type(obj).__name__}.{f.name}: expected {want}, got {type(v).__name__}")
 
 

@@ -6,7 +6,7 @@
   ``metrics.json`` beside them.
 - ``eval``: the same measurement for existing weights (``--write-metrics`` to update
   the metrics file that the scenario's sensing model reads).
-- ``serve``: the onboard/live detector service (services.detector.service).
+- ``serve``: the live detector service on the land unit (services.detector.service).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``valun detector serve``: the onboard / live detector service.
+"""``valun detector serve``: the live detector service (on the land unit, deploy/manifest.py).
 
     valun detector serve --scenario S [--weights PATH] [--threads 2] [--device cpu|cuda]
 

@@ -333,7 +333,8 @@ def _run_drifters(opts: MissionOptions, stop: threading.Event, wall0: float, run
         # one full simulated duration from when every service runs (normally t_start:
         # the lead covers the start-up, but a loaded machine may take longer)
         if clock.now() > t_start:
-            log.warning("services were ready %.0f mission s after the start; recording from then", clock.now() - t_start)
+            log.warning("services were ready %.0f mission s after the start; recording from then",
+                        clock.now() - t_start)
             t_start = clock.now()
             t_end = t_start + opts.duration_s
         print(f"valun demo ready: {', '.join(s.name for s in plan)}; mission {scenario.unix_to_clock(t_start)} "
