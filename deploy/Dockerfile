@@ -23,6 +23,7 @@ COPY shared/ shared/
 COPY services/ services/
 COPY simulators/ simulators/
 COPY valun/ valun/
+COPY deploy/ deploy/
 COPY scenarios/ scenarios/
 # editable: the scenarios, detector weights and web assets stay beside the code
 RUN pip install -e .

@@ -27,7 +27,7 @@ SIMULATOR_USERS = {
     "services.drifter_gateway.bench",  # AIS sentences of the simulated drifters
 }
 # the one module below valun/ that reads the command registry: the supervisor (`valun up`)
-REGISTRY_USERS = {"services.supervisor"}
+REGISTRY_USERS = {"services.supervisor.plan"}
 
 
 def _modules() -> dict[str, Path]:

@@ -5,6 +5,7 @@ measured position at t; S = mean distance. Pure numerics, ENU metres, seconds.
 The advection (RK4) and the diffusion coefficient D(S) are the shared drift physics
 (shared.drift, which cites their sources); this module only picks the drifters' end
 points and measures the errors.
+The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 """
 from __future__ import annotations
 
