@@ -87,6 +87,12 @@ class FlowField:
     n_validation: int = 0
     b: np.ndarray = field(default_factory=lambda: np.zeros(0))   # fitted control values
     window: int = 0
+    # uncertainty (empty [0, 0] when the method gives none): 1-sigma spread of u and v
+    # (m/s) and the per-cell diffusion coefficient for the m field (m^2/s), all float32
+    # [ny, nx] on ``grid`` like u_mps; D_m2s stays the scalar (paper) coefficient
+    u_std_mps: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    v_std_mps: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    D_field_m2s: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
 
 
 @dataclass

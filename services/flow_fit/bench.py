@@ -4,16 +4,24 @@
 Ghia & Shin (1982) (max |deviation| on their centre-line tables), solve times, and the
 cold/warm solve time of each base model of the scenario.
 
-``valun bench flowfit [--deployment A] [--t HH:MM] [--plain-budget-s 60] [--full]``:
-synthetic fixes from the sea simulator's truth (simulators.sea.truth: the deployment's
-drifters advected by the truth current, velocity noise 1 cm/s, GPS noise from the
-scenario), one fit window ending at --t (default: mission 1 start), then for the
-surrogate-accelerated fit, the plain PSO on full solves (paper's procedure, given
---plain-budget-s; --full gives it the paper's 600 s) and two interpolation baselines
-on the same fixes (inverse-distance weighting, thin-plate RBF): fit wall time, E_d,
-validation velocity error, the 10-minute position error of the validation drifters
-(integrated from their true position at t through each field, against the truth), and
-the field's RMS error against the truth over the sea within the open model's circle.
+``valun bench flowfit [--truths 8] [--deployment A] [--t HH:MM] [--paper-budget-s 30]
+[--out FILE]``: N truth flows of the sea simulator (simulators.sea.truth with the
+scenario's [truth] table varied: seed, weak/strong coast-following current, eddy on/off
+and its sense, tide phase; ``TRUTHS``), each observed by the deployment's drifters as
+in the paper (9 fitting, 3 validation; fixes every 10 s, velocity noise 1 cm/s, GPS
+noise from the scenario) up to the window end t (default: mission 1 start). Methods,
+all on the same fixes: ``default`` (services.flow_fit.fit.fit_flow), ``paper`` (PSO on
+full solves, --paper-budget-s), ``ensemble_mean`` (the default's bootstrap mean),
+``idw`` and ``rbf`` (their power / smoothing chosen by the same leave-one-drifter-out
+cross-validation on the fitting drifters, on the default's samples) and ``zero``.
+Per truth and method: validation velocity RMSE, the validation drifters' position
+error after 10 and 60 min (integrated from their true position at t through the steady
+field, against the truth), the far-field error (RMS against the truth over the sea
+cells beyond 1 km from every fitting drifter), fit wall time; the calibration of the
+drifted point distributions (services.flow_fit.uncertainty) with the per-cell D of the
+default and with the paper's D = S^2/(4 T_u): the fraction of validation-drifter
+positions inside the 50 % and 90 % regions after 10 and 60 min. Then mean and spread
+over the truths, the per-truth ratios to IDW and the issue's goals.
 """
 from __future__ import annotations
 
@@ -122,127 +130,258 @@ def _velocity_rms(grid, u, v, xs, ys, us, vs) -> float:
     return float(np.sqrt(np.mean(du * du + dv * dv)))
 
 
-def main(argv: list[str]) -> int:
+# The truths of ``valun bench flowfit``: overrides of the scenario's [truth] table
+# (simulators.sea.truth.TruthParams); the i-th truth for i >= len uses entry i mod len
+# with the seed + 100 * (i // len).
+TRUTHS = (
+    {"seed": 7},                                                                   # the scenario's own
+    {"seed": 8, "mean_speed_mps": 0.04, "tidal_phase_deg": 90.0},                  # weak current
+    {"seed": 9, "mean_speed_mps": 0.14, "tidal_phase_deg": 180.0},                 # strong current
+    {"seed": 10, "eddy_speed_mps": 0.0, "tidal_phase_deg": 270.0},                 # no eddy
+    {"seed": 11, "mean_speed_mps": 0.04, "eddy_speed_mps": 0.0},                   # weak, no eddy
+    {"seed": 12, "mean_speed_mps": 0.14, "eddy_speed_mps": 0.15, "tidal_phase_deg": 90.0},
+    {"seed": 13, "eddy_sign": 1.0, "tidal_phase_deg": 180.0},                      # cyclonic eddy
+    {"seed": 14, "mean_speed_mps": 0.14, "eddy_speed_mps": 0.0, "tidal_phase_deg": 270.0},
+)
+
+
+def truth_overrides(i: int) -> dict:
+    d = dict(TRUTHS[i % len(TRUTHS)])
+    d["seed"] = int(d["seed"]) + 100 * (i // len(TRUTHS))
+    return d
+
+
+def _loo_choice(xs, ys, us, vs, field_fn, options) -> tuple[object, float]:
+    """The option whose field, built without drifter i, best predicts drifter i (RMS
+    vector error over the fitting drifters): the same cross-validation as the default."""
+    best = (None, math.inf)
+    n = len(xs)
+    for opt in options:
+        err = []
+        for i in range(n):
+            k = np.arange(n) != i
+            pu, pv = field_fn(xs[k], ys[k], us[k], vs[k], opt, xs[i:i + 1], ys[i:i + 1])
+            err.append((pu[0] - us[i]) ** 2 + (pv[0] - vs[i]) ** 2)
+        score = float(np.sqrt(np.mean(err)))
+        if score < best[1]:
+            best = (opt, score)
+    return best
+
+
+def _idw_points(xs, ys, us, vs, power, X, Y):
+    d2 = (np.asarray(X)[..., None] - xs) ** 2 + (np.asarray(Y)[..., None] - ys) ** 2
+    w = 1.0 / np.maximum(d2, 1.0) ** (power / 2)
+    return (w * us).sum(-1) / w.sum(-1), (w * vs).sum(-1) / w.sum(-1)
+
+
+def _rbf_points(xs, ys, us, vs, smoothing, X, Y):
+    from scipy.interpolate import RBFInterpolator
+
+    f = RBFInterpolator(np.column_stack([xs, ys]) / 1000.0, np.column_stack([us, vs]), kernel="thin_plate_spline",
+                        smoothing=smoothing)
+    vals = f(np.column_stack([np.ravel(X), np.ravel(Y)]) / 1000.0)
+    return vals[:, 0].reshape(np.shape(X)), vals[:, 1].reshape(np.shape(X))
+
+
+def _stats(vals) -> dict:
+    a = np.array([v for v in vals if v is not None and math.isfinite(v)], float)
+    if not a.size:
+        return {"mean": None, "std": None, "min": None, "max": None, "n": 0}
+    return {"mean": float(a.mean()), "std": float(a.std(ddof=1)) if a.size > 1 else 0.0,
+            "min": float(a.min()), "max": float(a.max()), "n": int(a.size)}
+
+
+def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget_s: float, budget_s, seed: int,
+              n_particles: int = 300, skip_paper: bool = False) -> dict:
+    """Every method on one truth flow (module docstring); a dict of figures."""
+    import copy
+
     from simulators.sea.truth import SeaTruthModel
 
-    from services.flow_fit.drift import advect_rk4
-    from services.flow_fit.fit import fit_flow, fit_plain_pso, flow_model, sample_drifters
+    from services.flow_fit.drift import advect_rk4, diffusion_from_scenario, drift_error, endpoints
+    from services.flow_fit.fit import fit_flow, fit_plain_pso, sample_drifters
     from services.flow_fit.synthetic import truth_fixes
+    from services.flow_fit.uncertainty import diffusion_field, drift_particles, region_rank
 
-    ap = argparse.ArgumentParser(prog="valun bench flowfit")
-    ap.add_argument("--scenario", default="valun_bay")
-    ap.add_argument("--deployment", default="A", help="drifter deployment")
-    ap.add_argument("--t", default=None, help="end of the fit window, local HH:MM (default: mission 1 start)")
-    ap.add_argument("--budget-s", type=float, default=None, help="surrogate fit budget (default flow.fit_budget_s)")
-    ap.add_argument("--plain-budget-s", type=float, default=60.0, help="plain PSO budget")
-    ap.add_argument("--full", action="store_true", help="give the plain PSO the paper's 600 s")
-    ap.add_argument("--skip-plain", action="store_true")
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--open-centre", choices=("box", "search"), default="box",
-                    help="centre of the open model: box centre (default) or the deployment's search area")
-    ap.add_argument("--open-radius-m", type=float, default=None)
-    ap.add_argument("--regularization-mps", type=float, default=None, help="flow.fit_regularization_mps")
-    args = ap.parse_args(argv)
-    scenario = load_scenario(args.scenario)
-    fl = scenario.flow
-    if args.open_centre == "search":
-        dep = next((d for d in scenario.deployments if d.name == args.deployment), scenario.deployments[0])
-        fl["open_centre_m"] = list(scenario.frame.to_enu(dep.center.lat, dep.center.lon))
-    if args.open_radius_m is not None:
-        fl["open_radius_m"] = args.open_radius_m
-    if args.regularization_mps is not None:
-        fl["fit_regularization_mps"] = args.regularization_mps
+    sc = copy.copy(scenario)
+    object.__setattr__(sc, "truth", {**scenario.truth, **overrides})
+    fl = sc.flow
     T_u = float(fl.get("T_u_s", 600.0))
-    window_s = float(fl.get("averaging_window_s", 120.0))
-    t = scenario.clock_to_unix(args.t) if args.t else scenario.missions[0].start_s
-    truth = SeaTruthModel(scenario)
-    t_gen = time.perf_counter()
-    fixes, tracks = truth_fixes(scenario, truth, args.deployment, t - window_s, t + T_u, seed=args.seed)
-    gen_s = time.perf_counter() - t_gen
+    D_min, D_max = float(fl.get("D_min_m2s", 0.0)), float(fl.get("D_max_m2s", math.inf))
+    horizons = (600.0, 3600.0)
+    truth = SeaTruthModel(sc)
+    fixes, tracks = truth_fixes(sc, truth, deployment, t - T_u - 60.0, t + max(horizons), seed=seed)
     fit_fixes = [f for f in fixes if f.t_s <= t]
-    s = sample_drifters(scenario, fit_fixes)
+    grid = sc.grid
+    s = sample_drifters(sc, fit_fixes)
     fit_sel, val_sel = s.roles == "fit", s.roles == "validation"
-    grid = scenario.grid
-    # truth positions at t and t + T_u of the validation drifters
+    xs, ys, us, vs = s.x_m[fit_sel], s.y_m[fit_sel], s.ve_mps[fit_sel], s.vn_mps[fit_sel]
     val_ids = [int(i) for i in s.ids[val_sel]]
+
     def at(did, tt):
         tr = tracks[did]
-        k = int(np.argmin(np.abs(tr[:, 0] - tt)))
-        return tr[k, 1:3]
+        return tr[int(np.argmin(np.abs(tr[:, 0] - tt))), 1:3]
+
     z0 = np.array([at(i, t) for i in val_ids]).reshape(-1, 2)
-    z1 = np.array([at(i, t + T_u) for i in val_ids]).reshape(-1, 2)
-    fm = flow_model(scenario)
-    circle = np.hypot(*(np.stack(grid.meshgrid()) - np.array(fm.open.cp_xy_m.mean(0))[:, None, None])) \
-        <= float(fl.get("open_radius_m", 3000.0))
-    region = grid.sea & circle
+    z_h = {h: np.array([at(i, t + h) for i in val_ids]).reshape(-1, 2) for h in horizons}
+    X, Y = grid.meshgrid()
+    dmin = np.min(np.hypot(X[..., None] - xs, Y[..., None] - ys), axis=-1)
+    far = grid.sea & (dmin > 1000.0)
     tu, tv = truth.velocity_on_grid(t)
 
     def score(u, v) -> dict:
-        pos = advect_rk4(grid, u, v, z0, T_u) if len(z0) else np.zeros((0, 2))
-        return {
-            "E_d_mps": _velocity_rms(grid, u, v, s.x_m[fit_sel], s.y_m[fit_sel], s.ve_mps[fit_sel], s.vn_mps[fit_sel]),
-            "validation_error_mps": _velocity_rms(grid, u, v, s.x_m[val_sel], s.y_m[val_sel], s.ve_mps[val_sel],
-                                                  s.vn_mps[val_sel]),
-            "validation_position_error_10min_m": float(np.hypot(*(pos - z1).T).mean()) if len(z0) else None,
-            "field_rms_error_vs_truth_mps": float(np.sqrt(np.mean((u - tu)[region] ** 2 + (v - tv)[region] ** 2))),
-        }
+        out = {"validation_velocity_rmse_mps": _velocity_rms(grid, u, v, s.x_m[val_sel], s.y_m[val_sel],
+                                                            s.ve_mps[val_sel], s.vn_mps[val_sel]),
+               "far_field_rmse_mps": float(np.sqrt(np.mean((u - tu)[far] ** 2 + (v - tv)[far] ** 2)))}
+        for h in horizons:
+            pos = advect_rk4(grid, u, v, z0, h)
+            out[f"position_error_{int(h // 60)}min_m"] = float(np.hypot(*(pos - z_h[h]).T).mean())
+        return out
 
+    # hindcast drift error of a field over [t - T_u, t] at the fitting drifters (measured fixes)
+    hist: dict[int, list] = {}
+    roles: dict[int, str] = {}
+    for f in fit_fixes:
+        hist.setdefault(f.drifter_id, []).append((f.t_s, f.x_m, f.y_m))
+        roles[f.drifter_id] = f.role
+    ids, a_xy, b_xy, dur = endpoints(hist, t, T_u)
+    fit_ids = [k for k, i in enumerate(ids) if roles[i] == "fit"]
+
+    def hindcast(u, v):
+        de = drift_error(grid, u, v, [ids[k] for k in fit_ids], np.array(["fit"] * len(fit_ids)), a_xy[fit_ids],
+                         b_xy[fit_ids], dur[fit_ids])
+        return de.error_m, a_xy[fit_ids]
+
+    rng = np.random.default_rng(seed + 17)
+
+    def calibration(u, v, D) -> dict:
+        clouds = drift_particles(grid, u, v, D, z0, horizons, T_u, n_particles, rng)
+        out = {}
+        for h in horizons:
+            ranks = [region_rank(clouds[h][k], z_h[h][k]) for k in range(len(z0))]
+            out[f"ranks_{int(h // 60)}min"] = ranks
+            out[f"inside_50_{int(h // 60)}min"] = float(np.mean([r <= 0.5 for r in ranks]))
+            out[f"inside_90_{int(h // 60)}min"] = float(np.mean([r <= 0.9 for r in ranks]))
+        return out
+
+    res: dict = {"truth": overrides, "n_fit": int(fit_sel.sum()), "n_validation": int(val_sel.sum()),
+                 "far_field_cells": int(far.sum())}
+    methods: dict = {}
+    methods["zero"] = score(np.zeros(grid.shape), np.zeros(grid.shape))
+    r = fit_flow(sc, fit_fixes, budget_s=budget_s, seed=seed)
+    d = score(r.u_mps, r.v_mps)
+    d.update(wall_s=r.wall_s, evaluations=r.evaluations, E_d_mps=r.E_d_mps, E_d_surrogate_mps=r.E_d_surrogate_mps,
+             cv_lambda_mps=r.cv.lam_mps, cv_length_m=r.cv.length_m, cv_sigma_mps=r.cv.sigma_mps,
+             cv_score_mps=r.cv.score_mps)
+    methods["default"] = d
+    eu, ev = r.u_mps + r.ens_mean_du_mps, r.v_mps + r.ens_mean_dv_mps
+    methods["ensemble_mean"] = {**score(np.where(grid.sea, eu, 0.0), np.where(grid.sea, ev, 0.0)),
+                                "wall_s": r.wall_s}
+    # uncertainty: the default's per-cell D, and the paper's scalar D, from the same hindcast
+    err, starts = hindcast(r.u_mps, r.v_mps)
+    var0 = grid.bilinear(r.u_std_mps ** 2 + r.v_std_mps ** 2, starts[:, 0], starts[:, 1]) if len(starts) else None
+    Dfield, D_res = diffusion_field(grid, r.u_std_mps, r.v_std_mps, T_u, err, var0, D_min, D_max)
+    S = float(np.mean(err)) if len(err) else math.nan
+    D_paper = diffusion_from_scenario(sc, S, T_u)
+    far_std = float(np.sqrt(np.mean(r.u_std_mps[far] ** 2 + r.v_std_mps[far] ** 2)))
+    near = grid.sea & (dmin < 200.0)
+    near_std = float(np.sqrt(np.mean(r.u_std_mps[near] ** 2 + r.v_std_mps[near] ** 2))) if near.any() else None
+    res["uncertainty"] = {
+        "S_m": S, "D_paper_m2s": D_paper, "D_res_m2s": D_res,
+        "D_field_m2s": _stats(Dfield[grid.sea]), "spread_far_mps": far_std, "spread_near_drifters_mps": near_std,
+        "default_field_D_field": calibration(r.u_mps, r.v_mps, Dfield),
+        "default_field_D_paper": calibration(r.u_mps, r.v_mps, D_paper)}
+    if not skip_paper:
+        p = fit_plain_pso(sc, fit_fixes, budget_s=paper_budget_s, seed=seed)
+        methods["paper"] = {**score(p.u_mps, p.v_mps), "wall_s": p.wall_s, "evaluations": p.evaluations,
+                            "E_d_mps": p.E_d_mps}
+        perr, _ = hindcast(p.u_mps, p.v_mps)
+        pD = diffusion_from_scenario(sc, float(np.mean(perr)) if len(perr) else math.nan, T_u)
+        res["uncertainty"]["paper_field_D_paper"] = calibration(p.u_mps, p.v_mps, pD)
+    t0 = time.perf_counter()
+    power, sc_idw = _loo_choice(xs, ys, us, vs, _idw_points, (1.0, 1.5, 2.0, 3.0, 4.0))
+    iu, iv = _idw_points(xs, ys, us, vs, power, X, Y)
+    methods["idw"] = {**score(np.where(grid.sea, iu, 0.0), np.where(grid.sea, iv, 0.0)),
+                      "wall_s": time.perf_counter() - t0, "cv_power": power, "cv_score_mps": sc_idw}
+    t0 = time.perf_counter()
+    smooth, sc_rbf = _loo_choice(xs, ys, us, vs, _rbf_points, (0.0, 1e-3, 1e-2, 1e-1, 1.0))
+    ru, rv = _rbf_points(xs, ys, us, vs, smooth, X, Y)
+    methods["rbf"] = {**score(np.where(grid.sea, ru, 0.0), np.where(grid.sea, rv, 0.0)),
+                      "wall_s": time.perf_counter() - t0, "cv_smoothing": smooth, "cv_score_mps": sc_rbf}
+    res["methods"] = methods
+    return res
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="valun bench flowfit")
+    ap.add_argument("--scenario", default="valun_bay")
+    ap.add_argument("--truths", type=int, default=8, help="number of truth flows (TRUTHS, cycled with new seeds)")
+    ap.add_argument("--deployment", default="A", help="drifter deployment")
+    ap.add_argument("--t", default=None, help="end of the fit window, local HH:MM (default: mission 1 start)")
+    ap.add_argument("--budget-s", type=float, default=None, help="default fit's trust-region budget")
+    ap.add_argument("--paper-budget-s", type=float, default=30.0, help="plain PSO budget (the paper: 600)")
+    ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--particles", type=int, default=300, help="particles per validation drifter (calibration)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", default=None, help="also write the JSON here")
+    args = ap.parse_args(argv)
+    scenario = load_scenario(args.scenario)
+    t = scenario.clock_to_unix(args.t) if args.t else scenario.missions[0].start_s
     out: dict = {"bench": "flowfit", "load_average_1min_at_start": _load(), "scenario": scenario.name,
-                 "open_centre": args.open_centre, "open_radius_m": fl.get("open_radius_m"),
-                 "regularization_mps": fl.get("fit_regularization_mps", 0.0), "deployment": args.deployment,
-                 "t_valid": scenario.unix_to_clock(t), "n_fit": int(fit_sel.sum()), "n_validation": int(val_sel.sum()),
-                 "fixes": len(fit_fixes), "fix_generation_s": gen_s}
-    # zero-current reference: what "no model" scores
-    out["zero_flow"] = score(np.zeros(grid.shape), np.zeros(grid.shape))
-    # surrogate-accelerated fit (cold: no previous window)
-    c0 = time.process_time()
-    res = fit_flow(scenario, fit_fixes, budget_s=args.budget_s, seed=args.seed)
-    cpu = time.process_time() - c0
-    sur = score(res.u_mps, res.v_mps)
-    sur.update(wall_s=res.wall_s, cpu_s=cpu, evaluations=res.evaluations, surrogate_evaluations=res.surrogate_evaluations,
-               E_d_model_mps=res.E_d_mps, history=[[round(a, 2), n, e] for a, n, e in res.history])
-    out["surrogate"] = sur
-    # warm start from the same window (as the service does window after window)
-    c0 = time.process_time()
-    res2 = fit_flow(scenario, fit_fixes, previous=res, budget_s=args.budget_s, seed=args.seed + 1)
-    out["surrogate_warm"] = {"wall_s": res2.wall_s, "cpu_s": time.process_time() - c0,
-                             "evaluations": res2.evaluations, "E_d_model_mps": res2.E_d_mps}
-    # base model solve times at the fitted b
-    solve = {}
-    for m, bm in zip(fm.models, fm.split(res.b)):
-        t0 = time.perf_counter()
-        sol = m.ns.solve(m.q_of(bm), tol=fm.tol, u_ref_mps=fm.u_ref)
-        solve[m.name] = {"cold_solve_s": time.perf_counter() - t0, "iterations": sol.iterations}
-    out["base_model_solve"] = solve
-    if not args.skip_plain:
-        budget = 600.0 if args.full else args.plain_budget_s
-        c0 = time.process_time()
-        pl = fit_plain_pso(scenario, fit_fixes, budget_s=budget, seed=args.seed)
-        ps = score(pl.u_mps, pl.v_mps)
-        ps["cpu_s"] = time.process_time() - c0
-        # E_d vs time, thinned
-        hist = pl.history
-        marks = sorted({0, len(hist) - 1, *[int(k) for k in np.linspace(0, len(hist) - 1, 12)]})
-        ps.update(budget_s=budget, wall_s=pl.wall_s, evaluations=pl.evaluations, E_d_model_mps=pl.E_d_mps,
-                  E_d_vs_time=[[round(hist[k][0], 1), hist[k][1], hist[k][2]] for k in marks])
-        # when did the plain PSO first reach the surrogate's E_d?
-        reach = next((h[0] for h in hist if h[2] <= res.E_d_mps), None)
-        ps["time_to_reach_surrogate_E_d_s"] = reach
-        out["plain_pso"] = ps
-    xs, ys = s.x_m[fit_sel], s.y_m[fit_sel]
-    us, vs = s.ve_mps[fit_sel], s.vn_mps[fit_sel]
-    t0 = time.perf_counter()
-    iu, iv = idw_field(grid, xs, ys, us, vs)
-    out["idw"] = {**score(iu, iv), "wall_s": time.perf_counter() - t0}
-    t0 = time.perf_counter()
-    ru, rv = rbf_field(grid, xs, ys, us, vs)
-    out["rbf"] = {**score(ru, rv), "wall_s": time.perf_counter() - t0}
-    best_base = min(out["idw"]["validation_error_mps"], out["rbf"]["validation_error_mps"])
-    out["surrogate_beats_baselines_on_validation_velocity"] = bool(sur["validation_error_mps"] < best_base)
-    best_pos = min(out["idw"]["validation_position_error_10min_m"], out["rbf"]["validation_position_error_10min_m"])
-    out["surrogate_beats_baselines_on_validation_position"] = bool(sur["validation_position_error_10min_m"] < best_pos)
-    if "plain_pso" in out:
-        out["surrogate_E_d_not_worse_than_plain_pso"] = bool(res.E_d_mps <= out["plain_pso"]["E_d_model_mps"])
+                 "deployment": args.deployment, "t_valid": scenario.unix_to_clock(t), "truths": args.truths,
+                 "paper_budget_s": args.paper_budget_s, "cpu_count": __import__("os").cpu_count(), "per_truth": []}
+    t_all = time.perf_counter()
+    for i in range(args.truths):
+        r = run_truth(scenario, truth_overrides(i), args.deployment, t, args.paper_budget_s, args.budget_s,
+                      args.seed + i, args.particles, args.skip_paper)
+        r["load_average_1min"] = _load()
+        out["per_truth"].append(r)
+        print(json.dumps(_jsonable({"truth": i, **{m: {k: v for k, v in d.items() if "error" in k or "rmse" in k}
+                                                   for m, d in r["methods"].items()}})), file=__import__("sys").stderr)
+    per = out["per_truth"]
+    names = list(per[0]["methods"])
+    metrics = ("validation_velocity_rmse_mps", "position_error_10min_m", "position_error_60min_m",
+               "far_field_rmse_mps", "wall_s")
+    summary = {m: {k: _stats([p["methods"][m].get(k) for p in per]) for k in metrics} for m in names}
+    ratios = {}
+    for m in names:
+        ratios[m] = {}
+        for k in ("position_error_10min_m", "position_error_60min_m", "far_field_rmse_mps",
+                  "validation_velocity_rmse_mps"):
+            rr = [p["methods"][m][k] / p["methods"]["idw"][k] for p in per if p["methods"]["idw"][k]]
+            ratios[m][k] = {"ratio_of_means": (summary[m][k]["mean"] / summary["idw"][k]["mean"])
+                            if summary["idw"][k]["mean"] else None, **_stats(rr)}
+    calib = {}
+    for case in ("default_field_D_field", "default_field_D_paper", "paper_field_D_paper"):
+        rows = [p["uncertainty"][case] for p in per if case in p["uncertainty"]]
+        if not rows:
+            continue
+        calib[case] = {}
+        for h in ("10min", "60min"):
+            for q in ("50", "90"):
+                ranks = [x for row in rows for x in row[f"ranks_{h}"]]
+                calib[case][f"inside_{q}_{h}"] = float(np.mean([x <= int(q) / 100 for x in ranks]))
+                calib[case]["samples"] = len(ranks)
+    out["summary"] = summary
+    out["ratio_to_idw"] = ratios
+    out["calibration"] = calib
+    dr = ratios["default"]
+    dc = calib.get("default_field_D_field", {})
+    out["goals"] = {
+        "position_10min_mean_ratio_le_0.8": dr["position_error_10min_m"]["ratio_of_means"] <= 0.8,
+        "position_60min_mean_ratio_le_0.8": dr["position_error_60min_m"]["ratio_of_means"] <= 0.8,
+        "position_10min_worst_ratio_le_1.2": dr["position_error_10min_m"]["max"] <= 1.2,
+        "position_60min_worst_ratio_le_1.2": dr["position_error_60min_m"]["max"] <= 1.2,
+        "far_field_ratio_le_0.5": dr["far_field_rmse_mps"]["ratio_of_means"] <= 0.5,
+        "calibration_within_0.1": all(abs(dc.get(f"inside_{q}_{h}", math.nan) - int(q) / 100) <= 0.1
+                                      for q in ("50", "90") for h in ("10min", "60min")),
+        "wall_le_60s_per_window": summary["default"]["wall_s"]["max"] <= 60.0,
+    }
+    out["wall_s_total"] = time.perf_counter() - t_all
     out["load_average_1min_at_end"] = _load()
-    print(json.dumps(_jsonable(out), indent=2))
+    text = json.dumps(_jsonable(out), indent=2)
+    if args.out:
+        from pathlib import Path
+        Path(args.out).write_text(text)
+    print(text)
     return 0

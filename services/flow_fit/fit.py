@@ -1,23 +1,32 @@
-"""Fit the fused surrogate flow w_s = w_b(b_b) + w_o(b_o) to drifter velocities. Pure
-numerics, no I/O.
+"""Fit the fused surrogate flow w_s = w_b(b_b) + w_o(b_o) to drifter velocities, correct
+what it cannot explain, and say how uncertain the result is. Pure numerics, no I/O.
 
-Objective (paper): E_d(b) = sqrt(mean_i |w_measured,i - w_s(b; z_i)|^2) over the fitting
-drifters, b_l <= b <= b_u (|w_t| <= flow.wt_bound_mps, |p0| <= flow.p_bound_m2s2).
-Validation drifters never enter the fit; their RMS velocity error is reported.
+Samples: one per drifter, the linear trend in time of its fixes over the last T_u
+evaluated at its latest fix (``sample_drifters``; the paper averages the fixes of
+flow.averaging_window_s). Validation drifters never enter the fit or any choice.
 
-Speed: one full evaluation (both base models solved by Newton) costs about 0.3 s warm
-and 2 s cold. Instead of spending every PSO evaluation on full solves, the fit runs a
-trust-region loop around true Navier-Stokes solutions:
-  1. solve both models at the centre b_c (warm-started), and from the Newton LU factors
+Default method, ``tr-lsq`` (``fit_flow``): a trust-region bounded least squares around
+true Navier-Stokes solutions, minimising
+    E_d(b)^2 + lambda^2 mean(z^2),   z = b / bound  (the smallest boundary forcing that
+explains the data), E_d(b) = sqrt(mean_i |w_measured,i - w_s(b; z_i)|^2):
+  1. solve both models at the centre b_c (warm-started) and from the Newton LU factors
      get the tangent response G = d w_s(z_i) / d b (16 back-substitutions per model);
-  2. PSO (the paper's optimiser) minimises the linearised E_d within the trust region
-     intersected with the bounds, evaluating a whole swarm in microseconds; its swarm
-     is seeded with b_c and with the exact bounded least-squares minimiser of the
-     linear model (scipy lsq_linear), so PSO starts from the best local answer;
-  3. a true solve at the candidate decides: accepted if the true E_d fell, and the
+  2. the exact minimiser of the linearised objective inside the trust region (scipy
+     lsq_linear, bounded-variable least squares) is the candidate;
+  3. a true solve at the candidate decides: accepted if the true objective fell; the
      region grows or shrinks with the ratio of actual to predicted improvement.
-The reported field is always the true Navier-Stokes solution at the returned b.
-``fit_plain_pso`` is the paper's procedure (PSO on full solves) for the benchmark.
+lambda and the correction's length scale are chosen per window by leave-one-drifter-out
+cross-validation of the whole estimate (surrogate + correction) over the fitting
+drifters on the linearised surrogate (``cv_choose``), before the trust region and again
+at its end. The surrogate's residual at the drifters is then interpolated by the
+divergence-free, coast-consistent Gaussian process of services.flow_fit.residual and
+added to the surrogate: close to an interpolant near the drifters, the Navier-Stokes
+field far from them. The spread of a bootstrap over the fitting drifters (on the
+linearised surrogate) plus the correction's posterior variance is the published
+uncertainty (services.flow_fit.uncertainty).
+
+``fit_plain_pso`` (``--method paper``) is the paper's procedure: PSO on full solves of
+the averaged samples, no correction, no spread.
 """
 from __future__ import annotations
 
@@ -35,6 +44,7 @@ from shared.messages import DrifterFix, FlowField, GridSpec
 from services.flow_fit.models import BaseModel, bounded_model, open_model
 from services.flow_fit.ns import NotConverged, Solution
 from services.flow_fit.pso import pso
+from services.flow_fit.residual import StreamGP
 
 log = logging.getLogger("valun.flow-fit.fit")
 MAX_SPEED_MPS = 3.0
@@ -51,7 +61,8 @@ class FlowFitError(RuntimeError):
 
 @dataclass
 class DrifterSamples:
-    """Per-drifter averages over the averaging window (ENU metres, m/s)."""
+    """One velocity sample per drifter (ENU metres, m/s): its fixes' linear trend in time
+    evaluated at the drifter's last fix time (default), or their average (the paper)."""
 
     ids: np.ndarray
     roles: np.ndarray          # "fit" | "validation"
@@ -59,24 +70,58 @@ class DrifterSamples:
     y_m: np.ndarray
     ve_mps: np.ndarray
     vn_mps: np.ndarray
-    t_s: np.ndarray            # time of the latest fix of each drifter
+    t_s: np.ndarray            # time of the sample (the latest fix of each drifter)
     rejected: dict[int, str] = field(default_factory=dict)   # drifter id -> reason
+    se_mps: np.ndarray | None = None   # standard error of each sample's velocity (per component)
+
+    def __post_init__(self) -> None:
+        if self.se_mps is None:
+            self.se_mps = np.zeros(len(self.ids))
 
     def select(self, mask: np.ndarray) -> "DrifterSamples":
         return DrifterSamples(self.ids[mask], self.roles[mask], self.x_m[mask], self.y_m[mask],
-                              self.ve_mps[mask], self.vn_mps[mask], self.t_s[mask], dict(self.rejected))
+                              self.ve_mps[mask], self.vn_mps[mask], self.t_s[mask], dict(self.rejected),
+                              self.se_mps[mask])
 
     def __len__(self) -> int:
         return len(self.ids)
 
 
+def sample_window_s(scenario, trend: bool | None = None) -> float:
+    """The span of fixes one sample uses: flow.trend_window_s (default T_u: the fixes of
+    the last update period carry the tide's and the eddy's change) with the time trend,
+    flow.averaging_window_s (the paper's average) without."""
+    fl = scenario.flow
+    trend = bool(fl.get("fit_time_trend", True)) if trend is None else trend
+    if trend:
+        return float(fl.get("trend_window_s", fl.get("T_u_s", 600.0)))
+    return float(fl.get("averaging_window_s", 120.0))
+
+
+def _trend(t: np.ndarray, vals: list[np.ndarray], t_eval: float) -> tuple[list[float], float]:
+    """Least-squares line through each of ``vals`` against t, evaluated at t_eval, and
+    the standard error of the first one's value there (from its scatter about the line)."""
+    A = np.column_stack([np.ones_like(t), t - t_eval])
+    coef, *_ = np.linalg.lstsq(A, np.column_stack(vals), rcond=None)
+    res = np.column_stack(vals) - A @ coef
+    dof = max(len(t) - 2, 1)
+    s2 = float(np.mean(np.sum(res[:, :2] ** 2, axis=0) / dof)) if len(vals) >= 2 else float(np.sum(res[:, 0] ** 2) / dof)
+    cov00 = float(np.linalg.inv(A.T @ A)[0, 0])
+    return [float(c) for c in coef[0]], math.sqrt(max(s2 * cov00, 0.0))
+
+
 def sample_drifters(scenario, fixes: list[DrifterFix], t_end_s: float | None = None,
-                    window_s: float | None = None, max_speed_mps: float = MAX_SPEED_MPS) -> DrifterSamples:
-    """Average each drifter's fixes over [t_end - window, t_end] (default: the latest fix
-    time, flow.averaging_window_s). Fixes with non-finite or absurd velocities are
-    dropped; a drifter whose mean position is on land or outside the domain is
-    rejected (reason in ``rejected``)."""
-    window_s = float(scenario.flow.get("averaging_window_s", 120.0) if window_s is None else window_s)
+                    window_s: float | None = None, max_speed_mps: float = MAX_SPEED_MPS,
+                    trend: bool | None = None) -> DrifterSamples:
+    """One sample per drifter from its fixes in [t_end - window, t_end] (default: the
+    latest fix time, ``sample_window_s``). With ``trend`` (default flow.fit_time_trend,
+    True) velocity and position are straight lines in time fitted to the fixes and
+    evaluated at the drifter's last fix (a drifter with fewer than 3 fixes or under 30 s
+    of them is averaged); without, the fixes are averaged (the paper). Fixes with
+    non-finite or absurd velocities are dropped; a drifter whose sample position is on
+    land or outside the domain is rejected (reason in ``rejected``)."""
+    trend = bool(scenario.flow.get("fit_time_trend", True)) if trend is None else trend
+    window_s = sample_window_s(scenario, trend) if window_s is None else float(window_s)
     good = [f for f in fixes if math.isfinite(f.t_s)]
     if t_end_s is None:
         t_end_s = max((f.t_s for f in good), default=0.0)
@@ -98,11 +143,18 @@ def sample_drifters(scenario, fixes: list[DrifterFix], t_end_s: float | None = N
         ok &= np.hypot(np.nan_to_num(ve), np.nan_to_num(vn)) <= max_speed_mps
         x = np.array([f.x_m for f in fl], float)
         y = np.array([f.y_m for f in fl], float)
+        t = np.array([f.t_s for f in fl], float)
         ok &= np.isfinite(x) & np.isfinite(y)
         if not ok.any():
             rejected[did] = "no valid velocity (NaN or absurd)"
             continue
-        xm, ym = float(x[ok].mean()), float(y[ok].mean())
+        t_last = float(t[ok].max())
+        if trend and ok.sum() >= 3 and np.ptp(t[ok]) >= 30.0:
+            (ve_s, vn_s, xm, ym), se = _trend(t[ok], [ve[ok], vn[ok], x[ok], y[ok]], t_last)
+        else:
+            xm, ym, ve_s, vn_s = float(x[ok].mean()), float(y[ok].mean()), float(ve[ok].mean()), float(vn[ok].mean())
+            n = int(ok.sum())
+            se = float(np.sqrt(0.5 * (np.var(ve[ok]) + np.var(vn[ok])) / max(n - 1, 1))) if n > 1 else 0.0
         if not bool(grid.inside(xm, ym)):
             rejected[did] = "outside the domain"
             continue
@@ -110,12 +162,12 @@ def sample_drifters(scenario, fixes: list[DrifterFix], t_end_s: float | None = N
             rejected[did] = "on land"
             continue
         role = fl[-1].role if fl[-1].role in ("fit", "validation") else "fit"
-        rows.append((did, role, xm, ym, float(ve[ok].mean()), float(vn[ok].mean()), max(f.t_s for f in fl)))
+        rows.append((did, role, xm, ym, ve_s, vn_s, t_last, se))
     if not rows:
         return DrifterSamples(np.zeros(0, int), np.zeros(0, "<U10"), *[np.zeros(0)] * 5, rejected=rejected)
-    ids, roles, xs, ys, ves, vns, ts = zip(*rows)
+    ids, roles, xs, ys, ves, vns, ts, ses = zip(*rows)
     return DrifterSamples(np.array(ids), np.array(roles), np.array(xs), np.array(ys), np.array(ves),
-                          np.array(vns), np.array(ts), rejected)
+                          np.array(vns), np.array(ts), rejected, np.array(ses))
 
 
 class FlowModel:
@@ -188,6 +240,17 @@ class FlowModel:
     def point_operators(self, x_m: np.ndarray, y_m: np.ndarray) -> list[tuple[sp.csr_matrix, sp.csr_matrix]]:
         return [m.point_operator(x_m, y_m) for m in self.models]
 
+    def coarse_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Cell centres of scenario.flow_grid (100 m), where the ensemble is evaluated."""
+        X, Y = self.scenario.flow_grid.meshgrid()
+        return X.ravel(), Y.ravel()
+
+    def coarse_tangent(self, sols: tuple[Solution, Solution], scale: np.ndarray) -> np.ndarray:
+        """[2 Nc, n_b] d(u..., v...)/dz at the flow grid's cell centres, z = b / scale."""
+        if getattr(self, "_coarse_ops", None) is None:
+            self._coarse_ops = [sp.vstack([Pu, Pv]).tocsr() for Pu, Pv in self.point_operators(*self.coarse_points())]
+        return np.hstack([m.tangent_response(s, P) for m, s, P in zip(self.models, sols, self._coarse_ops)]) * scale
+
     def grid_field(self, sols: tuple[Solution, Solution]) -> tuple[np.ndarray, np.ndarray]:
         """Fused (u, v) [ny, nx] on scenario.grid (20 m), 0 on land."""
         grid = self.scenario.grid
@@ -239,12 +302,22 @@ class FitResult:
     x_open: np.ndarray | None = None
     history: list[tuple[float, int, float]] = field(default_factory=list)   # (wall s, evaluations, E_d)
     solve_s: dict[str, float] = field(default_factory=dict)
+    method: str = "tr-lsq"
+    E_d_surrogate_mps: float = math.nan     # E_d of the Navier-Stokes surrogate alone (before the correction)
+    cv: "CvChoice | None" = None            # the cross-validated choice of lambda and the correction's length
+    u_std_mps: np.ndarray | None = None     # [ny, nx] spread (1 sigma) of the estimate, per component; None: none
+    v_std_mps: np.ndarray | None = None
+    ens_mean_du_mps: np.ndarray | None = None   # ensemble mean minus the estimate, [ny, nx]
+    ens_mean_dv_mps: np.ndarray | None = None
+    var_at_samples: np.ndarray | None = None    # (var_u + var_v) of the estimate at each sample, (m/s)^2
 
     def to_message(self, t_valid_s: float, grid: GridSpec | None = None, S_m: float = math.nan,
                    S_validation_m: float = math.nan, D_m2s: float = math.nan, window: int = 0,
-                   status: str | None = None, detail: str | None = None) -> FlowField:
+                   status: str | None = None, detail: str | None = None,
+                   D_field_m2s: np.ndarray | None = None) -> FlowField:
         if grid is None:
             raise ValueError("grid (GridSpec of scenario.grid) is required")
+        f32 = (lambda a: np.zeros((0, 0), np.float32) if a is None else np.asarray(a, np.float32))
         return FlowField(
             t_valid_s=float(t_valid_s), grid=grid, u_mps=self.u_mps.astype(np.float32),
             v_mps=self.v_mps.astype(np.float32), status=status or self.status,
@@ -252,7 +325,8 @@ class FitResult:
             validation_error_mps=float(self.validation_error_mps), S_m=float(S_m),
             S_validation_m=float(S_validation_m), D_m2s=float(D_m2s), evaluations=int(self.evaluations),
             wall_s=float(self.wall_s), n_fit=int(self.n_fit), n_validation=int(self.n_validation),
-            b=np.asarray(self.b, np.float64), window=int(window))
+            b=np.asarray(self.b, np.float64), window=int(window), u_std_mps=f32(self.u_std_mps),
+            v_std_mps=f32(self.v_std_mps), D_field_m2s=f32(D_field_m2s))
 
 
 def grid_spec(scenario) -> GridSpec:
@@ -284,8 +358,8 @@ class _Objective:
         return np.hstack([m.tangent_response(s, P) for m, s, P in zip(self.model.models, sols, self.P)])
 
 
-def _prepare(scenario, fixes, min_fit: int | None):
-    s = sample_drifters(scenario, fixes)
+def _prepare(scenario, fixes, min_fit: int | None, trend: bool | None = None):
+    s = sample_drifters(scenario, fixes, trend=trend)
     min_fit = int(scenario.flow.get("min_fit_drifters", 3) if min_fit is None else min_fit)
     fit_s = s.select(s.roles == "fit")
     val_s = s.select(s.roles == "validation")
@@ -332,71 +406,105 @@ def _finish(model: FlowModel, s: DrifterSamples, fit_obj: _Objective, val_obj: _
         history=history)
 
 
-def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = None, budget_s: float | None = None,
-             min_fit: int | None = None, seed: int = 0, max_rounds: int = 40, rel_tol: float = 0.01,
-             regularization_mps: float | None = None) -> FitResult:
-    """Fit the fused surrogate to the drifter fixes of one window (see module docstring).
+LAMBDAS_MPS = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16, 0.32, 0.64)   # candidate regularisation strengths
+LENGTHS_M = (300.0, 600.0, 1200.0, 2400.0)                  # candidate correction lengths
+NUGGET_MPS = 0.003      # sample noise beyond the fixes' scatter (sub-grid flow, the trend's model error)
+SIGMA_FLOOR_MPS = 0.005  # smallest prior spread of the correction
 
-    ``fixes``: the window's DrifterFix messages (averaged per drifter over
-    flow.averaging_window_s before the latest fix); ``previous``: the last window's
-    result (warm start of b and of the Newton solutions); ``budget_s``: wall-time limit
-    (default flow.fit_budget_s). Raises FlowFitError("insufficient_drifters", ...) when
-    too few usable fitting drifters remain. Candidate solves that fail to converge are
-    rejected (the region shrinks); the result is always the best true solution found.
-    Stops at the budget, or when three accepted steps together gained less than
-    ``rel_tol`` of E_d (the remaining valley is flat: further gains overfit the noise).
 
-    ``regularization_mps`` (default flow.fit_regularization_mps, 0 = the paper's plain
-    E_d) adds lambda^2 mean(z^2), z = b / bound, to E_d^2: with 32 control values and
-    18 velocity components from 9 drifters the plain fit is under-determined, and a
-    small lambda keeps unobserved boundary forcing weak. The reported E_d is always the
-    plain one.
-    """
-    t0 = time.perf_counter()
-    budget_s = float(scenario.flow.get("fit_budget_s", 30.0) if budget_s is None else budget_s)
-    deadline = t0 + budget_s
-    model = flow_model(scenario)
-    s, fit_s, val_s = _prepare(scenario, fixes, min_fit)
-    fit_obj = _Objective(model, fit_s)
-    val_obj = _Objective(model, val_s) if len(val_s) else None
-    rng = np.random.default_rng(seed)
-    scale = model.hi.copy()                  # work in z = b / bound, z in [-1, 1]
-    lam = float(scenario.flow.get("fit_regularization_mps", 0.0) if regularization_mps is None else regularization_mps)
-    n_d, n_b = len(fit_s), model.n_b
+@dataclass
+class CvChoice:
+    """Leave-one-drifter-out choice: lambda (m/s), the correction's length (m) and prior
+    spread (m/s), the RMS held-out vector error (m/s) of the chosen estimate and of every
+    candidate [(lambda, length, score)]."""
+
+    lam_mps: float
+    length_m: float
+    sigma_mps: float
+    score_mps: float
+    table: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+def _bvls(G: np.ndarray, r0: np.ndarray, lam: float, rows: np.ndarray, lo, hi) -> np.ndarray:
+    """argmin |G_r z + r0_r|^2 / n_r + lam^2 |z|^2 / n_b over lo <= z <= hi (r: rows)."""
+    n_b = G.shape[1]
+    n_r = max(len(rows) // 2, 1)
+    A = np.vstack([G[rows] / math.sqrt(n_r), lam / math.sqrt(n_b) * np.eye(n_b)])
+    rhs = np.concatenate([-r0[rows] / math.sqrt(n_r), np.zeros(n_b)])
+    return lsq_linear(A, rhs, bounds=(lo, hi), method="bvls").x
+
+
+def _rows(idx: np.ndarray, n: int) -> np.ndarray:
+    return np.concatenate([idx, n + idx])
+
+
+def noise_var(s: DrifterSamples) -> np.ndarray:
+    """Per-sample velocity noise variance (m/s)^2 for the correction."""
+    return np.asarray(s.se_mps, float) ** 2 + NUGGET_MPS ** 2
+
+
+def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBDAS_MPS,
+              lengths=LENGTHS_M) -> CvChoice:
+    """Leave-one-drifter-out cross-validation over (lambda, length) of the estimate
+    "linearised surrogate fitted without drifter i + correction of its residuals",
+    scored at drifter i. The linear model: w(z) - w_meas = G z + r0 (rows u then v).
+    The correction's prior spread for each lambda is the surrogate's own held-out RMS
+    error per component. Among scores within 2 % of the best, the largest lambda and
+    then the longest length win (the smallest forcing, the smoothest correction)."""
+    n = len(s)
+    nv = noise_var(s)
+    table = []
+    sig_of = {}
+    for lam in lams:
+        held = np.empty((n, 2 * n))     # residual w_meas - w at every drifter, fitted without i
+        for i in range(n):
+            keep = np.flatnonzero(np.arange(n) != i)
+            z = _bvls(G, r0, lam, _rows(keep, n), -1.0, 1.0)
+            held[i] = -(G @ z + r0)
+        e_sur = np.array([[held[i, i], held[i, n + i]] for i in range(n)])
+        sigma = max(float(np.sqrt(np.mean(e_sur ** 2))), SIGMA_FLOOR_MPS)
+        sig_of[lam] = sigma
+        for L in lengths:
+            gp = StreamGP(grid, L, sigma)
+            err = np.empty(n)
+            for i in range(n):
+                keep = np.flatnonzero(np.arange(n) != i)
+                post = gp.condition(s.x_m[keep], s.y_m[keep], held[i, keep], held[i, n + keep], nv[keep])
+                cu, cv = post.mean(s.x_m[i:i + 1], s.y_m[i:i + 1])
+                err[i] = (held[i, i] - cu[0]) ** 2 + (held[i, n + i] - cv[0]) ** 2
+            table.append((float(lam), float(L), float(np.sqrt(err.mean()))))
+    best = min(t[2] for t in table)
+    ok = [t for t in table if t[2] <= 1.02 * best]
+    lam, L, score = max(ok, key=lambda t: (t[0], t[1]))
+    return CvChoice(lam, L, sig_of[lam], score, table)
+
+
+def _trust_region(model: FlowModel, fit_obj: "_Objective", lam: float, b_c, sols, deadline: float, delta: float,
+                  max_rounds: int, rel_tol: float, t0: float, history: list) -> tuple[np.ndarray, tuple, int]:
+    """Trust-region bounded least squares on true solves (module docstring); returns
+    (b, solutions, true evaluations)."""
+    scale = model.hi
+    n_b = model.n_b
+    evaluations = 0
 
     def objective(sols_, z_) -> float:
         return math.sqrt(fit_obj.E(sols_) ** 2 + lam * lam * float(np.mean(z_ * z_)))
 
-    b_c, sols = _start(previous, model)
-    evaluations, surrogate_evals = 1, 0
     E_c = objective(sols, b_c / scale)
-    history = [(time.perf_counter() - t0, evaluations, fit_obj.E(sols))]
-    # trust region in z = b / bound; from rest the first steps stay short so Newton
-    # from the tangent prediction converges (a long first step falls back to
-    # pseudo-transient solves costing 5-10x more)
-    delta = DELTA0_WARM if previous is not None else DELTA0_COLD
     gains: list[float] = []
     for _ in range(max_rounds):
         if time.perf_counter() > deadline or delta < 1e-3:
             break
         G = fit_obj.tangent(sols) * scale            # d w / d z
-        w_c = fit_obj.w(sols)
         z_c = b_c / scale
         lo = np.maximum(-1.0, z_c - delta)
         hi = np.minimum(1.0, z_c + delta)
-        r_c = w_c - G @ z_c - fit_obj.w_meas          # linear model: w = r_c + G z + w_meas
-        # objective^2 = |G z + r_c|^2 / n_d + lam^2 |z|^2 / n_b: a bounded least-squares
-        A = np.vstack([G / math.sqrt(n_d), lam / math.sqrt(n_b) * np.eye(n_b)])
-        rhs = np.concatenate([-r_c / math.sqrt(n_d), np.zeros(n_b)])
-        lsq = lsq_linear(A, rhs, bounds=(lo, hi), method="bvls")
-        res = pso(lambda Z: np.sqrt(np.sum((Z @ G.T + r_c) ** 2, axis=1) / n_d + lam * lam * np.mean(Z * Z, axis=1)),
-                  lo, hi, n_particles=40, max_iter=150, seeds=[z_c, lsq.x], rng=rng, deadline=deadline,
-                  stall_iter=20)
-        surrogate_evals += res.evaluations
-        E_pred = res.f
+        r0 = fit_obj.w(sols) - G @ z_c - fit_obj.w_meas
+        z_new = _bvls(G, r0, lam, np.arange(G.shape[0]), lo, hi)
+        n_d = max(G.shape[0] // 2, 1)
+        E_pred = math.sqrt(float(np.sum((G @ z_new + r0) ** 2)) / n_d + lam * lam * float(np.mean(z_new ** 2)))
         if E_c - E_pred < rel_tol * 0.2 * max(E_c, 1e-6):
             break   # the linear model sees no further gain: converged
-        z_new = res.x
         try:
             sols_new = model.solve(z_new * scale, sols, b_c)
             E_new = objective(sols_new, z_new)
@@ -420,17 +528,128 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
         history.append((time.perf_counter() - t0, evaluations, fit_obj.E(sols)))
         log.debug("trust region: objective %.5f predicted %.5f true %.5f rho %.2f step %.3f delta %.3f",
                   E_c, E_pred, E_new, rho, step, delta)
-    return _finish(model, s, fit_obj, val_obj, b_c, sols, evaluations, surrogate_evals, t0, history)
+    return b_c, sols, evaluations
+
+
+def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = None, budget_s: float | None = None,
+             min_fit: int | None = None, seed: int = 0, max_rounds: int = 40, rel_tol: float = 0.01,
+             regularization_mps: float | None = None, residual: bool | None = None,
+             ensemble_members: int | None = None) -> FitResult:
+    """The default estimate of one window (module docstring): trust-region least squares
+    with cross-validated lambda, residual correction, bootstrap spread.
+
+    ``fixes``: the window's DrifterFix messages (sampled per drifter over
+    ``sample_window_s`` before the latest fix); ``previous``: the last window's result
+    (warm start of b and of the Newton solutions); ``budget_s``: wall-time limit of the
+    trust region (default flow.fit_budget_s). ``regularization_mps``: a fixed lambda
+    (default flow.fit_regularization_mps; unset = cross-validated). ``residual`` (default
+    flow.fit_residual_correction, True) adds the correction; ``ensemble_members``
+    (default flow.ensemble_members, 32; 0 = none) sizes the bootstrap. Raises
+    FlowFitError("insufficient_drifters", ...) when too few usable fitting drifters
+    remain. The result's E_d and validation error are those of the final estimate;
+    E_d_surrogate_mps that of the Navier-Stokes part.
+    """
+    from services.flow_fit.uncertainty import bootstrap_spread
+
+    t0 = time.perf_counter()
+    fl = scenario.flow
+    budget_s = float(fl.get("fit_budget_s", 30.0) if budget_s is None else budget_s)
+    deadline = t0 + budget_s
+    model = flow_model(scenario)
+    s, fit_s, val_s = _prepare(scenario, fixes, min_fit)
+    fit_obj = _Objective(model, fit_s)
+    scale = model.hi
+    fixed = fl.get("fit_regularization_mps") if regularization_mps is None else regularization_mps
+    residual = bool(fl.get("fit_residual_correction", True)) if residual is None else residual
+    n_members = int(fl.get("ensemble_members", 32) if ensemble_members is None else ensemble_members)
+    grid = scenario.grid
+
+    def choose(sols_, b_) -> CvChoice:
+        G = fit_obj.tangent(sols_) * scale
+        r0 = fit_obj.w(sols_) - G @ (b_ / scale) - fit_obj.w_meas
+        if fixed is not None:
+            lams = (float(fixed),)
+        else:
+            lams = LAMBDAS_MPS
+        return cv_choose(grid, G, r0, fit_s, lams, LENGTHS_M if residual else (LENGTHS_M[0],))
+
+    b_c, sols = _start(previous, model)
+    evaluations = 1
+    history = [(time.perf_counter() - t0, evaluations, fit_obj.E(sols))]
+    cv = choose(sols, b_c)
+    delta = DELTA0_WARM if previous is not None else DELTA0_COLD
+    b_c, sols, ev = _trust_region(model, fit_obj, cv.lam_mps, b_c, sols, deadline, delta, max_rounds, rel_tol, t0,
+                                  history)
+    evaluations += ev
+    cv2 = choose(sols, b_c)
+    if cv2.lam_mps != cv.lam_mps and time.perf_counter() < deadline:
+        b_c, sols, ev = _trust_region(model, fit_obj, cv2.lam_mps, b_c, sols, deadline, DELTA0_WARM, max_rounds,
+                                      rel_tol, t0, history)
+        evaluations += ev
+        cv2 = choose(sols, b_c)
+    cv = cv2
+    res = _finish(model, s, fit_obj, _Objective(model, val_s) if len(val_s) else None, b_c, sols, evaluations, 0,
+                  t0, history)
+    res.cv = cv
+    res.E_d_surrogate_mps = res.E_d_mps
+    if not residual:
+        return res
+    # correction: the surrogate's residual at the fitting drifters
+    n = len(fit_s)
+    w_fit = fit_obj.w(sols)
+    r = fit_obj.w_meas - w_fit
+    gp = StreamGP(grid, cv.length_m, cv.sigma_mps)
+    post = gp.condition(fit_s.x_m, fit_s.y_m, r[:n], r[n:], noise_var(fit_s))
+    cu, cv_ = post.grid_mean(grid)
+    res.u_mps = np.where(grid.sea, res.u_mps + cu, 0.0)
+    res.v_mps = np.where(grid.sea, res.v_mps + cv_, 0.0)
+    su, sv = post.mean(s.x_m, s.y_m)
+    res.fitted_ve_mps = res.fitted_ve_mps + su
+    res.fitted_vn_mps = res.fitted_vn_mps + sv
+    fit_sel, val_sel = s.roles == "fit", s.roles == "validation"
+    res.E_d_mps = _rms(np.concatenate([res.fitted_ve_mps[fit_sel] - s.ve_mps[fit_sel],
+                                       res.fitted_vn_mps[fit_sel] - s.vn_mps[fit_sel]]))
+    res.validation_error_mps = _rms(np.concatenate([res.fitted_ve_mps[val_sel] - s.ve_mps[val_sel],
+                                                    res.fitted_vn_mps[val_sel] - s.vn_mps[val_sel]])) \
+        if val_sel.any() else math.nan
+    if n_members > 0:
+        G = fit_obj.tangent(sols) * scale
+        r0 = w_fit - G @ (b_c / scale) - fit_obj.w_meas
+        sp_ = bootstrap_spread(scenario, post, G, r0, b_c / scale, cv.lam_mps, model.coarse_tangent(sols, scale),
+                               model.coarse_points(), fit_s, noise_var(fit_s), n_members,
+                               np.random.default_rng(seed), _bvls)
+        res.u_std_mps, res.v_std_mps = sp_.u_std_mps, sp_.v_std_mps
+        res.ens_mean_du_mps, res.ens_mean_dv_mps = sp_.mean_du_mps, sp_.mean_dv_mps
+        res.var_at_samples = grid.bilinear(sp_.u_std_mps ** 2 + sp_.v_std_mps ** 2, s.x_m, s.y_m)
+    res.wall_s = time.perf_counter() - t0
+    return res
+
+
+def estimate_flow(scenario, fixes: list[DrifterFix], method: str = "tr-lsq", previous: FitResult | None = None,
+                  budget_s: float | None = None, min_fit: int | None = None, seed: int = 0) -> FitResult:
+    """One window by ``method``: ``tr-lsq`` (default, ``fit_flow``) or ``paper``
+    (``fit_plain_pso``: PSO on full solves for ``budget_s``, default flow.fit_budget_s)."""
+    if method == "paper":
+        budget = float(scenario.flow.get("fit_budget_s", 30.0) if budget_s is None else budget_s)
+        return fit_plain_pso(scenario, fixes, budget, previous=previous, min_fit=min_fit, seed=seed)
+    if method != "tr-lsq":
+        raise ValueError(f"unknown flow-fit method {method!r} (tr-lsq or paper)")
+    return fit_flow(scenario, fixes, previous=previous, budget_s=budget_s, min_fit=min_fit, seed=seed)
+
+
+METHODS = ("tr-lsq", "paper")
 
 
 def fit_plain_pso(scenario, fixes: list[DrifterFix], budget_s: float, previous: FitResult | None = None,
                   min_fit: int | None = None, seed: int = 0, n_particles: int = 20) -> FitResult:
-    """The paper's procedure: PSO whose every evaluation is a full solve of both base
-    models (warm-started from the best solution so far), until ``budget_s`` runs out."""
+    """The paper's procedure (``--method paper``): the fixes of flow.averaging_window_s
+    averaged per drifter, plain E_d, PSO whose every evaluation is a full solve of both
+    base models (warm-started from the best solution so far), until ``budget_s`` runs
+    out; no correction, no spread."""
     t0 = time.perf_counter()
     deadline = t0 + budget_s
     model = flow_model(scenario)
-    s, fit_s, val_s = _prepare(scenario, fixes, min_fit)
+    s, fit_s, val_s = _prepare(scenario, fixes, min_fit, trend=False)
     fit_obj = _Objective(model, fit_s)
     val_obj = _Objective(model, val_s) if len(val_s) else None
     b0, start = _start(previous, model)
@@ -457,4 +676,6 @@ def fit_plain_pso(scenario, fixes: list[DrifterFix], budget_s: float, previous: 
 
     pso(f, -np.ones(model.n_b), np.ones(model.n_b), n_particles=n_particles, max_iter=10 ** 6,
         seeds=[b0 / model.hi], rng=np.random.default_rng(seed), deadline=deadline, stall_iter=10 ** 6)
-    return _finish(model, s, fit_obj, val_obj, best["b"], best["sols"], counters["evals"], 0, t0, history)
+    res = _finish(model, s, fit_obj, val_obj, best["b"], best["sols"], counters["evals"], 0, t0, history)
+    res.method, res.E_d_surrogate_mps = "paper", res.E_d_mps
+    return res

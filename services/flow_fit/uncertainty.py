@@ -1,0 +1,145 @@
+"""How uncertain the fitted flow is, the per-cell diffusion coefficient that follows, and
+the calibration of a drifted point distribution. Pure numerics, ENU metres, m/s, s.
+
+Spread (``bootstrap_spread``): members from a bootstrap over the fitting drifters
+(Efron & Tibshirani 1993): each resample refits the linearised surrogate (the tangent G
+at the fitted b, same lambda, bounded least squares) and re-conditions the residual
+correction on its own residuals; member - estimate is evaluated on the flow grid
+(100 m) and bilinearly interpolated to the output grid. The published variance per
+component is the bootstrap variance plus the correction's posterior variance given all
+drifters (law of total variance: the bootstrap carries the surrogate's and the
+correction's dependence on which drifters were seen, the posterior variance what no
+drifter constrains). It is small at the drifters and grows away from them, and where
+the boundary forcing is poorly constrained (near the open boundary).
+
+Diffusion (``diffusion_field``): a velocity error dv persisting over the update period
+T_u moves a particle by |dv| T_u; a 2D diffusion gives a mean squared displacement
+4 D T_u (the paper's S^2 = 4 D T_u). So the flow's own uncertainty gives
+D_flow(x) = (var_u + var_v)(x) T_u / 4, and what the drift error S_i of the drifters
+over T_u shows beyond what the spread at their start points predicts is a uniform
+remainder D_res = max(0, mean_i S_i^2 - T_u^2 mean_i var(x_i)) / (4 T_u) (unresolved
+time dependence, sub-grid motion). D(x) = clip(D_res + D_flow(x), D_min, D_max).
+
+Calibration (``drift_particles``, ``region_rank``): particles from a start point drift
+through the steady field with the random walk of the m field's diffusion
+(dX = w dt + grad D dt + sqrt(2 D) dW: the Ito form of dm/dt = div(D grad m) - div(w m)
+that services.gcs.field solves), D growing after T_u as the GCS grows it
+(D(t) = D max(1, t / T_u)). A true position is inside the cloud's q-region when the
+fraction of particles nearer to the cloud's mean (Mahalanobis distance in the cloud's
+covariance) is at most q.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from shared.domain import SeaGrid
+from services.flow_fit.drift import gridded_velocity, rk4_step
+
+
+@dataclass
+class Spread:
+    u_std_mps: np.ndarray      # [ny, nx] on scenario.grid, 0 on land
+    v_std_mps: np.ndarray
+    mean_du_mps: np.ndarray    # ensemble mean minus the estimate
+    mean_dv_mps: np.ndarray
+    members: int
+
+
+def _to_grid(src: SeaGrid, vals: np.ndarray, grid: SeaGrid) -> np.ndarray:
+    X, Y = grid.meshgrid()
+    return np.where(grid.sea, src.bilinear(vals.reshape(src.shape), X, Y), 0.0)
+
+
+def bootstrap_spread(scenario, post, G: np.ndarray, r0: np.ndarray, z_hat: np.ndarray, lam: float,
+                     T_coarse: np.ndarray, coarse_xy: tuple[np.ndarray, np.ndarray], fit_s, noise_var: np.ndarray,
+                     n_members: int, rng: np.random.Generator, bvls: Callable) -> Spread:
+    """See module docstring. ``post``: the correction's posterior given all fitting
+    drifters; G, r0: the linearised surrogate at the drifters (w - w_meas = G z + r0);
+    T_coarse: [2 Nc, n_b] its tangent at the flow grid's cell centres ``coarse_xy``."""
+    n = len(fit_s)
+    xc, yc = coarse_xy
+    nc = len(xc)
+    g_full = np.concatenate(post.mean(xc, yc))
+    devs = np.empty((n_members, 2 * nc))
+    for k in range(n_members):
+        while True:
+            idx = rng.integers(0, n, n)
+            uniq, cnt = np.unique(idx, return_counts=True)
+            if len(uniq) >= min(3, n):
+                break
+        rows = np.concatenate([idx, n + idx])
+        z_k = bvls(G, r0, lam, rows, -1.0, 1.0)
+        r_k = -(G @ z_k + r0)
+        pk = post.gp.condition(fit_s.x_m[uniq], fit_s.y_m[uniq], r_k[uniq], r_k[n + uniq], noise_var[uniq] / cnt)
+        devs[k] = T_coarse @ (z_k - z_hat) + np.concatenate(pk.mean(xc, yc)) - g_full
+    grid = scenario.grid
+    src = scenario.flow_grid
+    mean = devs.mean(axis=0)
+    var = devs.var(axis=0)
+    X, Y = grid.meshgrid()
+    pu, pv = post.var(X, Y)
+    vu = _to_grid(src, var[:nc], grid) + np.where(grid.sea, pu, 0.0)
+    vv = _to_grid(src, var[nc:], grid) + np.where(grid.sea, pv, 0.0)
+    return Spread(np.sqrt(vu), np.sqrt(vv), _to_grid(src, mean[:nc], grid), _to_grid(src, mean[nc:], grid),
+                  n_members)
+
+
+def diffusion_field(grid: SeaGrid, u_std_mps: np.ndarray, v_std_mps: np.ndarray, T_u_s: float,
+                    drift_errors_m=None, var_at_starts=None, D_min_m2s: float = 0.0,
+                    D_max_m2s: float = math.inf) -> tuple[np.ndarray, float]:
+    """(D [ny, nx] m^2/s, D_res m^2/s) from the spread and the drifters' drift errors
+    (module docstring); without drift errors D_res = 0. 0 on land."""
+    var = np.asarray(u_std_mps, float) ** 2 + np.asarray(v_std_mps, float) ** 2
+    D_res = 0.0
+    if drift_errors_m is not None and len(drift_errors_m):
+        e2 = float(np.mean(np.asarray(drift_errors_m, float) ** 2))
+        v0 = float(np.mean(var_at_starts)) if var_at_starts is not None and len(var_at_starts) else 0.0
+        D_res = max(0.0, e2 - T_u_s * T_u_s * v0) / (4.0 * T_u_s)
+    D = np.clip(D_res + var * T_u_s / 4.0, D_min_m2s, D_max_m2s)
+    return np.where(grid.sea, D, 0.0), D_res
+
+
+def drift_particles(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, D_m2s, xy0_m: np.ndarray,
+                    horizons_s, T_u_s: float, n_particles: int, rng: np.random.Generator,
+                    dt_s: float = 30.0) -> dict[float, np.ndarray]:
+    """Clouds {horizon s: [n_starts, n_particles, 2]} of particles released at each start
+    point (module docstring). ``D_m2s``: scalar or [ny, nx] on ``grid``. Particles whose
+    step ends on land stay (stranded), as drifters do in services.flow_fit.drift."""
+    xy0 = np.asarray(xy0_m, float).reshape(-1, 2)
+    horizons = sorted(float(h) for h in horizons_s)
+    D = np.broadcast_to(np.asarray(D_m2s, float), grid.shape).astype(float)
+    Dy, Dx = np.gradient(D, grid.cell_m)
+    f = gridded_velocity(grid, u_mps, v_mps)
+    p = np.repeat(xy0, n_particles, axis=0)
+    out: dict[float, np.ndarray] = {}
+    t = 0.0
+    for h in horizons:
+        while t < h - 1e-9:
+            step = min(dt_s, h - t)
+            grow = max(1.0, (t + 0.5 * step) / T_u_s)
+            x, y = p[:, 0], p[:, 1]
+            Dp = np.maximum(grid.bilinear(D, x, y), 0.0) * grow
+            drift = np.stack([grid.bilinear(Dx, x, y), grid.bilinear(Dy, x, y)], axis=1) * grow
+            nxt = rk4_step(f, p, step) + drift * step + np.sqrt(2.0 * Dp * step)[:, None] * rng.standard_normal(p.shape)
+            ok = (np.asarray(grid.is_sea(nxt[:, 0], nxt[:, 1]), bool)
+                  | ~np.asarray(grid.inside(nxt[:, 0], nxt[:, 1]), bool))
+            p = np.where(ok[:, None], nxt, p)
+            t += step
+        out[h] = p.reshape(len(xy0), n_particles, 2).copy()
+    return out
+
+
+def region_rank(cloud: np.ndarray, xy: np.ndarray) -> float:
+    """Fraction of the cloud's particles [P, 2] nearer to its mean than ``xy`` in the
+    cloud's Mahalanobis distance: ``xy`` is inside the cloud's q-region iff rank <= q."""
+    mu = cloud.mean(axis=0)
+    C = np.cov(cloud.T) + 1e-6 * np.eye(2)
+    Ci = np.linalg.inv(C)
+    d = cloud - mu
+    dp = np.einsum("pi,ij,pj->p", d, Ci, d)
+    e = np.asarray(xy, float) - mu
+    return float(np.mean(dp < e @ Ci @ e))
