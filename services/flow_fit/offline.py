@@ -1,14 +1,17 @@
 """``valun flowfit``: fit a flow offline from a CSV of drifter fixes.
 
     valun flowfit --drifters FIXES.csv --scenario S --out DIR [--budget-s S] [--t-end T]
+                  [--method tr-lsq|paper]
 
-CSV header ``time,id,lat,lon,ve,vn,role``: time ISO 8601 UTC (``2025-06-04T09:20:00Z``)
-or Unix seconds; id the drifter id; ve/vn east/north velocity (m/s); role ``fit`` or
-``validation`` (optional, default fit). The fit uses each drifter's fixes of the
-averaging window (flow.averaging_window_s) before ``--t-end`` (default: the last fix).
-When the file spans at least T_u before that, the drift error S is the hindcast error
-of the fitted field over [t_end - T_u, t_end] (drifters integrated from their positions
-at t_end - T_u) and D follows from it; otherwise S and D are null.
+CSV header ``time,id,lat,lon,ve,vn,role`` (services.mission.fixes, the one reader):
+time ISO 8601 UTC (``2025-06-04T09:20:00Z``) or Unix seconds; id any text (a name, an
+MMSI); ve/vn east/north velocity (m/s); role ``fit``, ``validation`` or empty (= fit).
+The fit uses each drifter's fixes of the sample window (services.flow_fit.fit
+.sample_window_s) before ``--t-end`` (default: the last fix). When the file spans at
+least T_u before that, the drift error S is the hindcast error of the fitted field over
+[t_end - T_u, t_end] (drifters integrated from their positions at t_end - T_u) and D
+(the paper's scalar, and the per-cell field of services.flow_fit.uncertainty) follows
+from it; otherwise S and D are null (the D field then has no drift-error part).
 
 Writes in DIR:
 - flow.nc: CF-1.8 (services.flow_fit.cf), the fused current on scenario.grid:
@@ -23,8 +26,6 @@ Writes in DIR:
 from __future__ import annotations
 
 import argparse
-import csv
-import datetime as dt
 import json
 import logging
 import math
@@ -33,65 +34,30 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.geo import valid_latlon
 from shared.messages import DrifterFix
 from shared.scenario import load_scenario
 
 from services.flow_fit.drift import diffusion_from_scenario, drift_error, endpoints
-from services.flow_fit.fit import FitResult, FlowFitError, fit_flow, flow_model, grid_spec
+from services.flow_fit.fit import METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec, sample_window_s
+from services.flow_fit.uncertainty import diffusion_field
+from services.mission.fixes import parse_time, read_fixes
 
 log = logging.getLogger("valun.flowfit")
 
 
-def parse_time(s: str) -> float:
-    s = s.strip()
-    try:
-        return float(s)
-    except ValueError:
-        pass
-    t = dt.datetime.fromisoformat(s.replace("Z", "+00:00"))
-    if t.tzinfo is None:
-        t = t.replace(tzinfo=dt.timezone.utc)
-    return t.timestamp()
-
-
 def read_fixes_csv(path: Path, scenario) -> tuple[list[DrifterFix], list[str]]:
-    """DrifterFix list from the CSV; bad rows are skipped and described in the second list."""
-    fixes, errors = [], []
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        need = {"time", "id", "lat", "lon", "ve", "vn"}
-        if reader.fieldnames is None or not need <= set(h.strip() for h in reader.fieldnames):
-            raise ValueError(f"{path}: header must contain {sorted(need)} (got {reader.fieldnames})")
-        for n, row in enumerate(reader, start=2):
-            row = {k.strip(): (v or "").strip() for k, v in row.items() if k}
-            try:
-                t = parse_time(row["time"])
-                did = int(row["id"])
-                lat, lon = float(row["lat"]), float(row["lon"])
-                ve, vn = float(row["ve"]), float(row["vn"])
-                role = row.get("role") or "fit"
-                if role not in ("fit", "validation"):
-                    raise ValueError(f"role {role!r}")
-                if not valid_latlon(lat, lon):
-                    raise ValueError(f"position {lat}, {lon}")
-            except (ValueError, KeyError) as exc:
-                errors.append(f"line {n}: {exc}")
-                continue
-            x, y = scenario.frame.to_enu(lat, lon)
-            sog = math.hypot(ve, vn) if math.isfinite(ve) and math.isfinite(vn) else math.nan
-            cog = math.degrees(math.atan2(ve, vn)) % 360.0 if math.isfinite(sog) else math.nan
-            fixes.append(DrifterFix(did, 0, t, lat, lon, x, y, sog, cog, ve, vn, role=role))
-    fixes.sort(key=lambda f: f.t_s)
-    return fixes, errors
+    """DrifterFix list from the CSV (services.mission.fixes.read_fixes, the one reader);
+    bad rows are skipped and described in the second list."""
+    got = read_fixes(path, scenario.frame)
+    return got.fixes, got.errors
 
 
 def write_netcdf(path: Path, scenario, res: FitResult, t_valid_s: float, S_m: float = math.nan,
-                 D_m2s: float = math.nan) -> None:
+                 D_m2s: float = math.nan, D_field_m2s: np.ndarray | None = None) -> None:
     """flow.nc: the fitted field as CF-1.8 (services.flow_fit.cf)."""
     from services.flow_fit.cf import write_flows_netcdf
 
-    msg = res.to_message(t_valid_s, grid_spec(scenario), S_m=S_m, D_m2s=D_m2s)
+    msg = res.to_message(t_valid_s, grid_spec(scenario), S_m=S_m, D_m2s=D_m2s, D_field_m2s=D_field_m2s)
     write_flows_netcdf(path, scenario, [msg], {"E_d_mps": float(res.E_d_mps),
                                                "validation_error_mps": float(res.validation_error_mps)})
 
@@ -145,13 +111,15 @@ def _nan_to_none(v):
     return v
 
 
-def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_end_s: float | None) -> dict:
+def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_end_s: float | None,
+        method: str = "tr-lsq", labels: dict[int, str] | None = None) -> dict:
     fl = scenario.flow
     T_u = float(fl.get("T_u_s", 600.0))
-    window_s = float(fl.get("averaging_window_s", 120.0))
+    window_s = sample_window_s(scenario, None if method != "paper" else False)
     t_end = max(f.t_s for f in fixes) if t_end_s is None else t_end_s
     win = [f for f in fixes if t_end - window_s <= f.t_s <= t_end]
-    res = fit_flow(scenario, win, budget_s=budget_s)
+    res = estimate_flow(scenario, win, method, budget_s=budget_s)
+    labels = labels or {}
     # hindcast drift error of the fitted field over the last T_u of the file
     hist: dict[int, list] = {}
     roles: dict[int, str] = {}
@@ -161,28 +129,45 @@ def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_
             roles[f.drifter_id] = f.role
     ids, a, b, d = endpoints(hist, t_end, T_u, tol_s=max(60.0, window_s))
     S = S_val = D = math.nan
+    errs = starts = None
     if ids:
         de = drift_error(scenario.grid, res.u_mps, res.v_mps, ids, np.array([roles[i] for i in ids]), a, b, d)
         S, S_val = de.S(), de.S("validation")
         D = diffusion_from_scenario(scenario, S, T_u)
+        fit_k = [k for k, i in enumerate(ids) if roles[i] != "validation"]
+        errs, starts = de.error_m[fit_k], a[fit_k]
+    D_field = D_res = None
+    if res.u_std_mps is not None:
+        var0 = (scenario.grid.bilinear(res.u_std_mps ** 2 + res.v_std_mps ** 2, starts[:, 0], starts[:, 1])
+                if starts is not None and len(starts) else None)
+        D_field, D_res = diffusion_field(scenario.grid, res.u_std_mps, res.v_std_mps, T_u, errs, var0,
+                                         float(fl.get("D_min_m2s", 0.0)), float(fl.get("D_max_m2s", math.inf)))
     out.mkdir(parents=True, exist_ok=True)
     summary = {
         "scenario": scenario.name, "t_valid_s": t_end, "E_d_mps": res.E_d_mps,
         "validation_error_mps": res.validation_error_mps, "S_m": S, "S_validation_m": S_val, "D_m2s": D,
-        "D_estimator": fl.get("D_estimator", "paper"), "evaluations": res.evaluations,
+        "D_estimator": fl.get("D_estimator", "paper"), "method": res.method,
+        "E_d_surrogate_mps": res.E_d_surrogate_mps,
+        "cv": None if res.cv is None else {"lambda_mps": res.cv.lam_mps, "length_m": res.cv.length_m,
+                                           "sigma_mps": res.cv.sigma_mps, "score_mps": res.cv.score_mps},
+        "D_res_m2s": D_res,
+        "D_field_m2s": None if D_field is None else {
+            "min": float(D_field[scenario.grid.sea].min()), "mean": float(D_field[scenario.grid.sea].mean()),
+            "max": float(D_field[scenario.grid.sea].max())},
+        "evaluations": res.evaluations,
         "surrogate_evaluations": res.surrogate_evaluations, "wall_s": res.wall_s, "n_fit": res.n_fit,
         "n_validation": res.n_validation, "b": res.b.tolist(),
         "b_layout": "bounded (w_t1, p1, ..., w_tn, pn) then open (same); w_t m/s counter-clockwise, p m^2/s^2",
         "drifters": [
-            {"id": int(i), "role": str(r), "x_m": float(x), "y_m": float(y), "ve_mps": float(ve), "vn_mps": float(vn),
+            {"id": labels.get(int(i), str(int(i))), "role": str(r), "x_m": float(x), "y_m": float(y), "ve_mps": float(ve), "vn_mps": float(vn),
              "fitted_ve_mps": float(fe), "fitted_vn_mps": float(fn)}
             for i, r, x, y, ve, vn, fe, fn in zip(res.samples.ids, res.samples.roles, res.samples.x_m, res.samples.y_m,
                                                    res.samples.ve_mps, res.samples.vn_mps, res.fitted_ve_mps,
                                                    res.fitted_vn_mps)],
-        "rejected": {str(k): v for k, v in res.samples.rejected.items()},
+        "rejected": {labels.get(int(k), str(k)): v for k, v in res.samples.rejected.items()},
     }
     summary = {k: _nan_to_none(v) for k, v in summary.items()}
-    write_netcdf(out / "flow.nc", scenario, res, t_end, S, D)
+    write_netcdf(out / "flow.nc", scenario, res, t_end, S, D, D_field)
     (out / "fit.json").write_text(json.dumps(summary, indent=2))
     write_plot(out / "flow.png", scenario, res,
                f"{scenario.name} {scenario.unix_to_clock(t_end)}: E_d {res.E_d_mps:.3f} m/s, "
@@ -197,10 +182,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--budget-s", type=float, default=None)
     ap.add_argument("--t-end", default=None, help="end of the fitting window (ISO or Unix s; default last fix)")
+    ap.add_argument("--method", choices=METHODS, default="tr-lsq",
+                    help="tr-lsq: trust-region least squares + correction + spread (default); paper: PSO on full solves")
     args = ap.parse_args(argv)
     scenario = load_scenario(args.scenario)
     try:
-        fixes, errors = read_fixes_csv(args.drifters, scenario)
+        got = read_fixes(args.drifters, scenario.frame)
+        fixes, errors = got.fixes, got.errors
     except (OSError, ValueError) as exc:
         print(f"valun flowfit: {exc}", file=sys.stderr)
         return 2
@@ -213,7 +201,8 @@ def main(argv: list[str]) -> int:
         return 2
     flow_model(scenario)
     try:
-        summary = run(scenario, fixes, args.out, args.budget_s, parse_time(args.t_end) if args.t_end else None)
+        summary = run(scenario, fixes, args.out, args.budget_s, parse_time(args.t_end) if args.t_end else None,
+                      args.method, got.labels)
     except FlowFitError as exc:
         print(f"valun flowfit: {exc}", file=sys.stderr)
         return 1

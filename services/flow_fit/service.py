@@ -1,15 +1,19 @@
 """``valun flow-fit``: the remote workstation's flow-fit service.
 
     valun flow-fit --scenario S --state-dir DIR [--budget-s S] [--t-u-s S] [--min-fit N]
+                   [--method tr-lsq|paper]
 
 - Subscribes to every drifter's fixes (``keys.drifter_fix('*')``, DrifterFix) and keeps
   each drifter's recent history.
-- Every T_u (flow.T_u_s) of mission time, at whole multiples of T_u, it fits the fused
-  surrogate (services.flow_fit.fit) on the fixes of the last averaging window
-  (flow.averaging_window_s), warm-started from the previous window, measures the drift
-  error S of the previous field (drifters integrated from their positions at t - T_u)
-  and the diffusion coefficient D, and publishes the FlowField on ``keys.flow_field``
-  on scenario.grid with ``publish_state`` (late joiners get it).
+- Every T_u (flow.T_u_s) of mission time, at whole multiples of T_u, it estimates the
+  flow (services.flow_fit.fit.estimate_flow, ``--method``: the default trust-region
+  least squares with correction and spread, or the paper's PSO) on the fixes of the
+  sample window (``sample_window_s``), warm-started from the previous window, measures
+  the drift error S of the previous field (drifters integrated from their positions at
+  t - T_u), the paper's scalar D and the per-cell D field (services.flow_fit
+  .uncertainty.diffusion_field, from the spread and the drift errors), and publishes
+  the FlowField (with u_std_mps / v_std_mps / D_field_m2s) on ``keys.flow_field`` on
+  scenario.grid with ``publish_state`` (late joiners get it).
 - Bad windows (too few usable fitting drifters, drifters on land/outside, NaN or absurd
   velocities, a fit that fails) are reported: the last good field is re-published with
   the window's status and detail in FlowField.status/detail, and in the ServiceStatus;
@@ -41,7 +45,8 @@ from shared.messages import DrifterFix, FlowField, ServiceStatus
 from shared.scenario import load_scenario
 
 from services.flow_fit.drift import diffusion_from_scenario, drift_error, endpoints
-from services.flow_fit.fit import FitResult, FlowFitError, fit_flow, flow_model, grid_spec
+from services.flow_fit.fit import METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec, sample_window_s
+from services.flow_fit.uncertainty import diffusion_field
 
 log = logging.getLogger("valun.flow-fit")
 SERVICE = "flow-fit"
@@ -59,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--averaging-window-s", type=float, default=None)
     ap.add_argument("--min-fit", type=int, default=None, help="fewest fitting drifters (default flow.min_fit_drifters or 3)")
     ap.add_argument("--status-interval", type=float, default=2.0, help="wall seconds between ServiceStatus")
+    ap.add_argument("--method", choices=METHODS, default="tr-lsq",
+                    help="tr-lsq: trust-region least squares + correction + spread (default); paper: PSO on full solves")
     return ap
 
 
@@ -68,7 +75,9 @@ class FlowFitService:
         self.keys = Keys(scenario.name)
         fl = scenario.flow
         self.T_u = float(args.t_u_s or fl.get("T_u_s", 600.0))
-        self.window_s = float(args.averaging_window_s or fl.get("averaging_window_s", 120.0))
+        self.method = getattr(args, "method", "tr-lsq")
+        self.window_s = float(args.averaging_window_s or sample_window_s(scenario, False if self.method == "paper"
+                                                                          else None))
         self.grid_spec = grid_spec(scenario)
         self.counters: Counter[str] = Counter()
         self.lock = threading.Lock()
@@ -114,14 +123,14 @@ class FlowFitService:
         self.window += 1
         snap = self._snapshot()
         fixes = [f for fl in snap.values() for f in fl if t - self.window_s <= f.t_s <= t]
-        S_all, S_val = self._drift_error(snap, t)
+        S_all, S_val, errs, starts = self._drift_error(snap, t)
         D = diffusion_from_scenario(self.scenario, S_all, self.T_u)
         prev = self.last_good.result if self.last_good else None
         status, detail = "ok", ""
         res: FitResult | None = None
         try:
-            res = fit_flow(self.scenario, fixes, previous=prev, budget_s=self.args.budget_s,
-                           min_fit=self.args.min_fit)
+            res = estimate_flow(self.scenario, fixes, self.method, previous=prev, budget_s=self.args.budget_s,
+                                min_fit=self.args.min_fit)
             speed = float(np.nanmax(np.hypot(res.u_mps, res.v_mps))) if res.u_mps.size else 0.0
             if not (math.isfinite(res.E_d_mps) and math.isfinite(speed)) or speed > MAX_FIELD_SPEED_MPS:
                 status, detail = "failed", f"fit produced an unusable field (E_d {res.E_d_mps}, max speed {speed})"
@@ -140,7 +149,16 @@ class FlowFitService:
                             "n_fixes": len(fixes), "S_m": S_all, "S_validation_m": S_val, "D_m2s": D}
         if status == "ok" and res is not None:
             self.counters["fits_ok"] += 1
-            msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail)
+            D_field = None
+            if res.u_std_mps is not None:
+                g, fl = self.scenario.grid, self.scenario.flow
+                var0 = (g.bilinear(res.u_std_mps ** 2 + res.v_std_mps ** 2, starts[:, 0], starts[:, 1])
+                        if len(starts) else None)
+                D_field, _ = diffusion_field(g, res.u_std_mps, res.v_std_mps, self.T_u, errs if len(errs) else None,
+                                             var0, float(fl.get("D_min_m2s", 0.0)),
+                                             float(fl.get("D_max_m2s", math.inf)))
+            msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail,
+                                 D_field_m2s=D_field)
             self.last_good = FlitState(res, msg)
             self.last_window.update(E_d_mps=res.E_d_mps, validation_error_mps=res.validation_error_mps,
                                     evaluations=res.evaluations, wall_s=res.wall_s)
@@ -160,19 +178,24 @@ class FlowFitService:
         self.bus.publish_state(self.keys.flow_field, msg)
         return msg
 
-    def _drift_error(self, snap: dict[int, list[DrifterFix]], t: float) -> tuple[float, float]:
-        """S (all, validation) of the previous good field over [t - T_u, t]."""
+    def _drift_error(self, snap: dict[int, list[DrifterFix]], t: float
+                     ) -> tuple[float, float, np.ndarray, np.ndarray]:
+        """S (all, validation) of the previous good field over [t - T_u, t], and the
+        fitting drifters' errors (m) with their start points [n, 2] (for the D field)."""
+        none = (math.nan, math.nan, np.zeros(0), np.zeros((0, 2)))
         if self.last_good is None:
-            return math.nan, math.nan
+            return none
         hist = {k: [(f.t_s, f.x_m, f.y_m) for f in v] for k, v in snap.items()}
         roles = {k: (v[-1].role if v else "fit") for k, v in snap.items()}
-        ids, a, b, d = endpoints(hist, t, self.T_u, tol_s=max(60.0, self.window_s))
+        ids, a, b, d = endpoints(hist, t, self.T_u,
+                                 tol_s=max(60.0, float(self.scenario.flow.get("averaging_window_s", 120.0))))
         if not ids:
-            return math.nan, math.nan
+            return none
         msg = self.last_good.message
         de = drift_error(self.scenario.grid, msg.u_mps.astype(float), msg.v_mps.astype(float), ids,
                          np.array([roles[i] for i in ids]), a, b, d)
-        return de.S(), de.S("validation")
+        fit_k = np.array([roles[i] != "validation" for i in ids], bool)
+        return de.S(), de.S("validation"), de.error_m[fit_k], a[fit_k]
 
     # --- checkpoint -------------------------------------------------------------------------
     def _checkpoint(self) -> None:
@@ -186,6 +209,7 @@ class FlowFitService:
         tmp = self.state_dir / (CHECKPOINT + ".tmp.npz")
         try:
             np.savez(tmp, b=r.b, u=m.u_mps, v=m.v_mps, x_bounded=r.x_bounded, x_open=r.x_open,
+                     u_std=m.u_std_mps, v_std=m.v_std_mps, D_field=m.D_field_m2s,
                      meta=json.dumps(meta, default=float))
             os.replace(tmp, self.state_dir / CHECKPOINT)
         except OSError as exc:
@@ -200,6 +224,8 @@ class FlowFitService:
             with np.load(path) as z:
                 meta = json.loads(str(z["meta"]))
                 u, v = z["u"], z["v"]
+                extra = {k: z[f].astype(np.float32) for k, f in (("u_std_mps", "u_std"), ("v_std_mps", "v_std"),
+                                                                  ("D_field_m2s", "D_field")) if f in z.files}
                 if u.shape != (self.grid_spec.ny, self.grid_spec.nx):
                     raise ValueError(f"checkpoint grid {u.shape} is not this scenario's")
                 res = FitResult(u.astype(float), v.astype(float), meta["E_d_mps"], meta["validation_error_mps"],
@@ -214,7 +240,7 @@ class FlowFitService:
                         "ok", "restored from checkpoint", float(meta["E_d_mps"]), float(meta["validation_error_mps"]),
                         float(meta["S_m"]), float(meta["S_validation_m"]), float(meta["D_m2s"]),
                         int(meta["evaluations"]), float(meta["wall_s"]), int(meta["n_fit"]),
-                        int(meta["n_validation"]), np.asarray(res.b, float), self.window)
+                        int(meta["n_validation"]), np.asarray(res.b, float), self.window, **extra)
         self.last_good = FlitState(res, msg)
         self.bus.publish_state(self.keys.flow_field, msg)
         self.counters["restored"] += 1

@@ -3,14 +3,16 @@ the calibration of a drifted point distribution. Pure numerics, ENU metres, m/s,
 
 Spread (``bootstrap_spread``): members from a bootstrap over the fitting drifters
 (Efron & Tibshirani 1993): each resample refits the linearised surrogate (the tangent G
-at the fitted b, same lambda, bounded least squares) and re-conditions the residual
-correction on its own residuals; member - estimate is evaluated on the flow grid
-(100 m) and bilinearly interpolated to the output grid. The published variance per
-component is the bootstrap variance plus the correction's posterior variance given all
-drifters (law of total variance: the bootstrap carries the surrogate's and the
-correction's dependence on which drifters were seen, the posterior variance what no
-drifter constrains). It is small at the drifters and grows away from them, and where
-the boundary forcing is poorly constrained (near the open boundary).
+at the fitted b, same lambda, bounded least squares), and the residual correction
+conditioned on every drifter's residual under that member's surrogate is added (the
+measured velocities stay measured: near a drifter every member agrees with it);
+member - estimate is evaluated on the flow grid (100 m) and bilinearly interpolated to
+the output grid. The published variance per component is the bootstrap variance plus
+the correction's posterior variance given all drifters (law of total variance: the
+bootstrap carries the surrogate's dependence on which drifters were seen, the
+posterior variance what no drifter constrains). It is small at the drifters and grows
+away from them, and where the boundary forcing is poorly constrained (near the open
+boundary).
 
 Diffusion (``diffusion_field``): a velocity error dv persisting over the update period
 T_u moves a particle by |dv| T_u; a 2D diffusion gives a mean squared displacement
@@ -35,6 +37,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+import scipy.linalg as sla
 
 from shared.domain import SeaGrid
 from services.flow_fit.drift import gridded_velocity, rk4_step
@@ -63,19 +66,16 @@ def bootstrap_spread(scenario, post, G: np.ndarray, r0: np.ndarray, z_hat: np.nd
     n = len(fit_s)
     xc, yc = coarse_xy
     nc = len(xc)
-    g_full = np.concatenate(post.mean(xc, yc))
+    Kco = post.gp.cov(xc, yc, post.x, post.y)          # the correction's mean is linear in the residuals
     devs = np.empty((n_members, 2 * nc))
     for k in range(n_members):
         while True:
             idx = rng.integers(0, n, n)
-            uniq, cnt = np.unique(idx, return_counts=True)
-            if len(uniq) >= min(3, n):
+            if len(np.unique(idx)) >= min(3, n):
                 break
-        rows = np.concatenate([idx, n + idx])
-        z_k = bvls(G, r0, lam, rows, -1.0, 1.0)
-        r_k = -(G @ z_k + r0)
-        pk = post.gp.condition(fit_s.x_m[uniq], fit_s.y_m[uniq], r_k[uniq], r_k[n + uniq], noise_var[uniq] / cnt)
-        devs[k] = T_coarse @ (z_k - z_hat) + np.concatenate(pk.mean(xc, yc)) - g_full
+        z_k = bvls(G, r0, lam, np.concatenate([idx, n + idx]), -1.0, 1.0)
+        r_k = -(G @ z_k + r0)                          # every drifter's residual under member k's surrogate
+        devs[k] = T_coarse @ (z_k - z_hat) + Kco @ sla.cho_solve(post.cho, r_k - post.r)
     grid = scenario.grid
     src = scenario.flow_grid
     mean = devs.mean(axis=0)

@@ -12,7 +12,10 @@ Evolution: dm/dt = D lap(m) - div(w m), a finite-volume scheme on cell faces:
   upwind (inside) value and let nothing in (outside the box is unsearched water of
   unknown m, taken as 0). What leaves is added to ``mass_out``.
 - diffusion: central two-point flux D (m_L - m_R) / h^2 per face; none across the coast
-  and none across the open edges (zero-gradient open boundary).
+  and none across the open edges (zero-gradient open boundary). D is one value, or one
+  per cell (``set_diffusion`` with an [ny, nx] array, e.g. the flow fit's D field, which
+  is larger where the flow is uncertain); a face then takes the mean of its two cells'
+  D (the flux form div(D grad m)).
 - explicit sub-steps, each limited so that no cell can lose more than ``cfl`` of its
   mass in a sub-step (which with the limiter's bound of 2 keeps m >= 0), so the scheme
   is conservative to round-off: sum(m) + mass_out + mass_sensed is constant.
@@ -150,6 +153,7 @@ class ProbabilityField:
     mass_sensed: float = 0.0
     m0_total: float = 1.0
     substeps_done: int = 0
+    D_cells_m2s: np.ndarray | None = field(default=None, repr=False)   # per-cell D, or None (set_diffusion)
     _uf: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
     _vf: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
     _cs: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
@@ -189,10 +193,20 @@ class ProbabilityField:
         """The face velocities in use (uf [ny, nx+1], vf [ny+1, nx], m/s)."""
         return self._uf, self._vf
 
-    def set_diffusion(self, D_m2s: float) -> None:
-        if not (math.isfinite(D_m2s) and D_m2s >= 0):
-            raise ValueError(f"bad diffusion coefficient {D_m2s!r}")
-        self.D_m2s = float(D_m2s)
+    def set_diffusion(self, D_m2s) -> None:
+        """D (m^2/s): a scalar, or an [ny, nx] array on this grid (per cell). With an array
+        ``D_m2s`` is its largest value (what bounds the sub-step) and ``D_cells_m2s`` the
+        array; with a scalar ``D_cells_m2s`` is None."""
+        D = np.asarray(D_m2s, float)
+        if D.ndim == 0:
+            if not (math.isfinite(float(D)) and D >= 0):
+                raise ValueError(f"bad diffusion coefficient {D_m2s!r}")
+            self.D_m2s, self.D_cells_m2s = float(D), None
+            return
+        if D.shape != self.grid.shape or not np.all(np.isfinite(D)) or np.any(D < 0):
+            raise ValueError(f"bad diffusion field: shape {D.shape} (grid {self.grid.shape}), "
+                             f"finite {bool(np.all(np.isfinite(D)))}, min {float(np.min(D)) if D.size else None}")
+        self.D_m2s, self.D_cells_m2s = float(D.max()), D
 
     # --- accounts -----------------------------------------------------------------------
     @property
@@ -280,6 +294,10 @@ class ProbabilityField:
             k = self.D_m2s * dt / (h * h)
             cxm = self._cx[j0:j1, i0:i1 + 1].copy()
             cym = self._cy[j0:j1 + 1, i0:i1].copy()
+            if self.D_cells_m2s is not None:   # per face: the mean of its two cells' D, relative to D_m2s
+                Dc = self.D_cells_m2s[j0:j1, i0:i1] / self.D_m2s
+                cxm[:, 1:-1] *= 0.5 * (Dc[:, :-1] + Dc[:, 1:])
+                cym[1:-1, :] *= 0.5 * (Dc[:-1, :] + Dc[1:, :])
             cxm[:, 0] = cxm[:, -1] = 0.0   # box edges have none anyway; window edges closed
             cym[0, :] = cym[-1, :] = 0.0
             Fx = Fx + k * cxm * (m_left - m_right)
@@ -311,7 +329,8 @@ class ProbabilityField:
         """Everything needed to restore this field (arrays and scalars, for np.savez)."""
         return {"m": self.m, "t_s": self.t_s, "D_m2s": self.D_m2s, "scheme": self.scheme, "cfl": self.cfl,
                 "mass_out": self.mass_out, "mass_sensed": self.mass_sensed, "m0_total": self.m0_total,
-                "substeps_done": self.substeps_done, "uf": self._uf, "vf": self._vf}
+                "substeps_done": self.substeps_done, "uf": self._uf, "vf": self._vf,
+                "D_cells": np.zeros((0, 0)) if self.D_cells_m2s is None else self.D_cells_m2s}
 
     @classmethod
     def from_state(cls, grid: SeaGrid, st: dict) -> "ProbabilityField":
@@ -322,6 +341,8 @@ class ProbabilityField:
                 cfl=float(st["cfl"]), mass_out=float(st["mass_out"]), mass_sensed=float(st["mass_sensed"]),
                 m0_total=float(st["m0_total"]), substeps_done=int(st["substeps_done"]))
         f._uf, f._vf = np.asarray(st["uf"], float), np.asarray(st["vf"], float)
+        if "D_cells" in st and np.size(st["D_cells"]):
+            f.set_diffusion(np.asarray(st["D_cells"], float))
         return f
 
     def copy(self) -> "ProbabilityField":
@@ -341,3 +362,17 @@ def resample_flow(grid: SeaGrid, src_x0_m: float, src_y0_m: float, src_cell_m: f
     u = src.bilinear(np.nan_to_num(u_mps), X, Y)
     v = src.bilinear(np.nan_to_num(v_mps), X, Y)
     return np.where(grid.sea, u, 0.0), np.where(grid.sea, v, 0.0)
+
+
+def resample_cells(grid: SeaGrid, src_x0_m: float, src_y0_m: float, src_cell_m: float,
+                   values: np.ndarray) -> np.ndarray:
+    """A cell-centred scalar field (e.g. the flow fit's D field) given on another regular
+    ENU grid, bilinearly interpolated onto ``grid`` (clamped at the source edges; NaN
+    read as 0); 0 on this grid's land. The same grid is returned unchanged."""
+    values = np.nan_to_num(np.asarray(values, float))
+    sny, snx = values.shape
+    if (src_x0_m, src_y0_m, src_cell_m, snx, sny) == (grid.x0_m, grid.y0_m, grid.cell_m, grid.nx, grid.ny):
+        return np.where(grid.sea, values, 0.0)
+    src = SeaGrid(src_x0_m, src_y0_m, src_cell_m, snx, sny, np.ones((sny, snx), bool))
+    X, Y = grid.meshgrid()
+    return np.where(grid.sea, src.bilinear(values, X, Y), 0.0)

@@ -33,7 +33,7 @@ import numpy as np
 import shapely
 
 from services.gcs.baselines import PatternController
-from services.gcs.field import ProbabilityField, face_velocities, initial_uniform_disc, resample_flow
+from services.gcs.field import ProbabilityField, face_velocities, initial_uniform_disc, resample_cells, resample_flow
 from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, m_centroid
 from services.gcs.sensing import Sensor, capture_footprint
 from services.gcs.timeline import CaptureEvent, FieldTimeline, FlowEpoch
@@ -162,7 +162,10 @@ class Station:
             return False
         lu, lv = self.cfg.leeway_mps
         uf, vf = face_velocities(self.grid, np.where(self.grid.sea, uu + lu, 0.0), np.where(self.grid.sea, vv + lv, 0.0))
-        if math.isfinite(msg.D_m2s) and msg.D_m2s >= 0:
+        Dc = np.asarray(msg.D_field_m2s, float)
+        if Dc.shape == u.shape and np.isfinite(Dc).all() and (Dc >= 0).all():   # per-cell D of the flow fit
+            D_base = np.minimum(resample_cells(self.grid, g.x0_m, g.y0_m, g.cell_m, Dc), self.D_max)
+        elif math.isfinite(msg.D_m2s) and msg.D_m2s >= 0:
             D_base = float(min(msg.D_m2s, self.D_max))
         elif math.isfinite(msg.S_m):
             D_base = estimate_D(self.scenario, msg.S_m, self.T_u)
@@ -375,7 +378,8 @@ class Station:
         meta["timeline"] = {
             "base_k": base, "head_k": tl.k,
             "flows": [{"k_from": e.k_from, "t_valid_s": e.t_valid_s, "window": e.window,
-                       "D_base_m2s": e.D_base_m2s, "detail": e.detail} for e in epochs],
+                       "D_base_m2s": e.D_base_m2s if np.ndim(e.D_base_m2s) == 0 else None, "detail": e.detail}
+                      for e in epochs],
             "captures": [{"k": c.k, "t_s": c.t_s, "capture_id": c.capture_id, "uav_id": c.uav_id,
                           "corners_m": np.asarray(c.corners_m).tolist()} for c in caps],
             "pass_memory": {str(u): [shapely.to_wkb(p, hex=True) for p in polys] for u, polys in memory.items()},
@@ -383,6 +387,7 @@ class Station:
         arrays: dict[str, np.ndarray] = {}
         for n, e in enumerate(epochs[1:], 1):     # epoch 0's faces are the saved field's
             arrays[f"flow{n}_uf"], arrays[f"flow{n}_vf"] = e.uf_mps, e.vf_mps
+        arrays.update({f"flow{n}_D": e.D_base_m2s for n, e in enumerate(epochs) if np.ndim(e.D_base_m2s)})
         return fld, meta, arrays
 
     def meta(self) -> dict:
@@ -411,11 +416,13 @@ class Station:
         memory = {int(u): [shapely.from_wkb(w) for w in ws] for u, ws in tlm.get("pass_memory", {}).items()}
         self.sensor.restore_pass_memory(memory)
         e0 = flows[0]
+        D_of = (lambda n, e: np.asarray(arrays[f"flow{n}_D"], float) if e["D_base_m2s"] is None
+                else float(e["D_base_m2s"]))
         self.timeline = self._timeline(fld, None if e0["t_valid_s"] is None else float(e0["t_valid_s"]),
-                                       int(e0["window"]), float(e0["D_base_m2s"]), str(e0["detail"]))
+                                       int(e0["window"]), D_of(0, e0), str(e0["detail"]))
         for n, e in enumerate(flows[1:], 1):
             self.timeline.insert_flow(FlowEpoch(int(e["k_from"]), float(e["t_valid_s"]), int(e["window"]),
-                                                float(e["D_base_m2s"]), np.asarray(arrays[f"flow{n}_uf"], float),
+                                                D_of(n, e), np.asarray(arrays[f"flow{n}_uf"], float),
                                                 np.asarray(arrays[f"flow{n}_vf"], float), str(e["detail"])))
         for c in tlm["captures"]:
             self.timeline.insert_capture(CaptureEvent(int(c["k"]), float(c["t_s"]), str(c["capture_id"]),

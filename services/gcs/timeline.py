@@ -43,7 +43,7 @@ class FlowEpoch:
     k_from: int                      # first lattice index whose step it drives
     t_valid_s: float | None          # None: the no-flow start (D_base constant)
     window: int
-    D_base_m2s: float
+    D_base_m2s: float | np.ndarray   # scalar, or per cell [ny, nx] (ProbabilityField.set_diffusion)
     uf_mps: np.ndarray = field(repr=False)
     vf_mps: np.ndarray = field(repr=False)
     detail: str = ""
@@ -56,14 +56,16 @@ class FlowEpoch:
     def order(self) -> tuple[int, float, int]:
         return (self.k_from, *self.identity)
 
-    def D_at(self, t_s: float, T_u_s: float, D_max_m2s: float) -> float:
-        """D(t) = D_base * max(1, (t - t_valid) / T_u), capped at D_max (m^2/s)."""
+    def D_at(self, t_s: float, T_u_s: float, D_max_m2s: float) -> float | np.ndarray:
+        """D(t) = D_base * max(1, (t - t_valid) / T_u), capped at D_max (m^2/s), per cell
+        when D_base is."""
         if self.t_valid_s is None:
             return self.D_base_m2s
-        return float(min(D_max_m2s, self.D_base_m2s * max(1.0, (t_s - self.t_valid_s) / T_u_s)))
+        D = np.minimum(D_max_m2s, self.D_base_m2s * max(1.0, (t_s - self.t_valid_s) / T_u_s))
+        return float(D) if np.ndim(D) == 0 else D
 
     def same_as(self, other: "FlowEpoch") -> bool:
-        return (self.identity == other.identity and self.D_base_m2s == other.D_base_m2s
+        return (self.identity == other.identity and np.array_equal(self.D_base_m2s, other.D_base_m2s)
                 and np.array_equal(self.uf_mps, other.uf_mps) and np.array_equal(self.vf_mps, other.vf_mps))
 
 
@@ -145,7 +147,8 @@ class FieldTimeline:
         k_from = max(natural, self.oldest_kept)
         if k_from > natural:
             self.counters["flows_beyond_replay"] += 1
-        new = FlowEpoch(k_from, float(t_valid_s), int(window), float(D_base_m2s), uf_mps, vf_mps, detail)
+        D = float(D_base_m2s) if np.ndim(D_base_m2s) == 0 else np.asarray(D_base_m2s, float)
+        new = FlowEpoch(k_from, float(t_valid_s), int(window), D, uf_mps, vf_mps, detail)
         old = next((e for e in self.flows if e.identity == new.identity), None)
         if old is not None:
             if old.same_as(new):

@@ -3,9 +3,12 @@
 
 CSV columns ``time,id,lat,lon,ve,vn,role``: ``time`` ISO 8601 UTC
 (``2025-06-04T08:10:00Z``; on reading, UTC Unix seconds and times without a zone, taken
-as UTC, are accepted too), ``id`` the scenario's drifter id,
+as UTC, are accepted too), ``id`` the drifter's id: the scenario's drifter id when
+written, any text (a name, an MMSI) when read,
 ``lat``/``lon`` WGS84 degrees, ``ve``/``vn`` the velocity east/north in m/s (from the
-beacon's SOG/COG), ``role`` fit | validation | unknown. Rows are in time order.
+beacon's SOG/COG), ``role`` fit | validation | unknown (optional when read: empty or absent = unknown,
+which the fit uses as fit). Rows are in time order. ``read_fixes`` is the one reader
+(``valun flowfit --drifters`` uses it too).
 """
 from __future__ import annotations
 
@@ -14,10 +17,11 @@ import datetime as dt
 import json
 import math
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from shared.geo import LocalFrame
+from shared.geo import LocalFrame, valid_latlon
 from shared.messages import DrifterFix
 
 CSV_COLUMNS = ("time", "id", "lat", "lon", "ve", "vn", "role")
@@ -44,7 +48,8 @@ def iso_utc(t_s: float) -> str:
     return t.isoformat(timespec=spec).replace("+00:00", "Z")
 
 
-def _parse_time(text: str) -> float:
+def parse_time(text: str) -> float:
+    """ISO 8601 (``Z`` or an offset; no zone = UTC) or Unix seconds -> UTC Unix seconds."""
     text = text.strip()
     try:
         return float(text)
@@ -55,27 +60,84 @@ def _parse_time(text: str) -> float:
         return t.timestamp()
 
 
-def read_csv(path: str | Path, frame: LocalFrame | None = None) -> list[DrifterFix]:
-    """Read a fixes CSV back into DrifterFix messages (ENU filled in when ``frame`` is
-    given, else NaN). Raises ValueError naming the line of a bad row."""
-    out = []
+ROLES = ("fit", "validation", "unknown")
+
+
+@dataclass
+class FixesFile:
+    """What ``read_fixes`` found: the fixes in time order, the bad rows (``"line N: why"``)
+    and the drifter labels {drifter_id: the id as written in the file}."""
+
+    fixes: list[DrifterFix]
+    errors: list[str]
+    labels: dict[int, str]
+
+
+def read_fixes(path: str | Path, frame: LocalFrame | None = None) -> FixesFile:
+    """The one reader of the fixes CSV (module docstring). ``id`` may be any text
+    (a name, an MMSI): an integer id keeps its value as drifter_id, other ids get
+    integers above the largest integer id, in order of first appearance. A row with a
+    bad time, position (not WGS84), velocity or role (fit | validation | unknown |
+    empty = unknown) is skipped and described in ``errors``; NaN velocities are kept
+    (the fit drops them). ENU is filled in when ``frame`` is given, else NaN. Raises
+    ValueError when the header lacks a column."""
+    rows, errors = [], []
     with open(path, newline="") as fh:
         r = csv.DictReader(fh)
-        missing = [c for c in CSV_COLUMNS if c not in (r.fieldnames or [])]
+        names = [h.strip() for h in (r.fieldnames or [])]
+        missing = [c for c in CSV_COLUMNS if c not in names and c != "role"]
         if missing:
             raise ValueError(f"{path}: missing columns {missing} (need {','.join(CSV_COLUMNS)})")
         for n, row in enumerate(r, start=2):
+            row = {k.strip(): (v or "").strip() for k, v in row.items() if k}
             try:
+                t = parse_time(row["time"])
+                label = row["id"]
+                if not label:
+                    raise ValueError("empty id")
                 lat, lon = float(row["lat"]), float(row["lon"])
                 ve, vn = float(row["ve"]), float(row["vn"])
-                x, y = frame.to_enu(lat, lon) if frame is not None else (math.nan, math.nan)
-                sog = math.hypot(ve, vn)
-                cog = math.degrees(math.atan2(ve, vn)) % 360.0
-                out.append(DrifterFix(int(row["id"]), 0, _parse_time(row["time"]), lat, lon, x, y, sog, cog, ve, vn,
-                                      role=row["role"] or "unknown"))
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"{path}:{n}: bad row {row}: {exc}") from exc
-    return out
+                role = row.get("role") or "unknown"
+                if role not in ROLES:
+                    raise ValueError(f"role {role!r} (one of {', '.join(ROLES)})")
+                if not valid_latlon(lat, lon):
+                    raise ValueError(f"position {lat}, {lon}")
+                if not math.isfinite(t):
+                    raise ValueError(f"time {row['time']!r}")
+            except (ValueError, KeyError, TypeError) as exc:
+                errors.append(f"line {n}: {exc}")
+                continue
+            rows.append((t, label, lat, lon, ve, vn, role))
+    numeric = {}
+    for row in rows:
+        try:
+            numeric[row[1]] = int(row[1])
+        except ValueError:
+            pass
+    ids = dict(numeric)
+    nxt = max(numeric.values(), default=0) + 1
+    for row in rows:
+        if row[1] not in ids:
+            ids[row[1]] = nxt
+            nxt += 1
+    out = []
+    for t, label, lat, lon, ve, vn, role in rows:
+        x, y = frame.to_enu(lat, lon) if frame is not None else (math.nan, math.nan)
+        sog = math.hypot(ve, vn) if math.isfinite(ve) and math.isfinite(vn) else math.nan
+        cog = math.degrees(math.atan2(ve, vn)) % 360.0 if math.isfinite(sog) else math.nan
+        out.append(DrifterFix(ids[label], 0, t, lat, lon, float(x), float(y), sog, cog, ve, vn, role=role))
+    out.sort(key=lambda f: (f.t_s, f.drifter_id))
+    return FixesFile(out, errors, {v: k for k, v in ids.items()})
+
+
+def read_csv(path: str | Path, frame: LocalFrame | None = None) -> list[DrifterFix]:
+    """``read_fixes`` that refuses a file with a bad row: raises ValueError naming the
+    line of the first one."""
+    got = read_fixes(path, frame)
+    if got.errors:
+        line, _, why = got.errors[0].partition(": ")
+        raise ValueError(f"{path}:{line.removeprefix('line ')}: bad row: {why}")
+    return got.fixes
 
 
 def to_geojson(fixes: Iterable[DrifterFix]) -> dict:

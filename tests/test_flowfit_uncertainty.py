@@ -1,0 +1,172 @@
+"""The default estimate's parts: time-trend samples, the cross-validated choice, the
+divergence-free coast-consistent residual correction, the bootstrap spread, the per-cell
+D and the m field that takes it, and the calibration measure."""
+import math
+
+import numpy as np
+import pytest
+
+from shared.messages import DrifterFix, FlowField, decode, encode
+from shared.scenario import load_scenario
+from services.flow_fit.fit import (DrifterSamples, cv_choose, fit_flow, grid_spec, sample_drifters)
+from services.flow_fit.residual import StreamGP
+from services.flow_fit.uncertainty import diffusion_field, drift_particles, region_rank
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario("valun_bay")
+
+
+def _samples(xs, ys, ve, vn):
+    n = len(xs)
+    return DrifterSamples(np.arange(1, n + 1), np.array(["fit"] * n), np.asarray(xs, float), np.asarray(ys, float),
+                          np.asarray(ve, float), np.asarray(vn, float), np.zeros(n), {}, np.full(n, 0.002))
+
+
+def test_time_trend_sample_is_the_velocity_at_the_last_fix(scenario):
+    x0, y0 = 0.0, 0.0
+    assert scenario.grid.is_sea(x0, y0)
+    fixes = []
+    for k in range(61):                       # 600 s of fixes, the current turning steadily
+        t = 1000.0 + 10.0 * k
+        ve, vn = 0.05 + 1e-4 * (t - 1000.0), -0.02
+        lat, lon = scenario.frame.to_latlon(x0, y0)
+        fixes.append(DrifterFix(1, 1, t, lat, lon, x0, y0, 0.0, 0.0, ve, vn))
+    s = sample_drifters(scenario, fixes)
+    assert s.ve_mps[0] == pytest.approx(0.05 + 0.06, abs=1e-9)       # at t = 1600, not the mean 0.08
+    avg = sample_drifters(scenario, fixes, trend=False)                # the paper: the last 120 s averaged
+    assert avg.ve_mps[0] == pytest.approx(0.05 + 1e-4 * 540, abs=1e-9)
+
+
+def test_residual_correction_interpolates_is_divergence_free_and_zero_on_land(scenario):
+    g = scenario.grid
+    xs, ys = np.array([0.0, 600.0, -500.0, 200.0]), np.array([0.0, 400.0, 800.0, -900.0])
+    assert np.all(g.is_sea(xs, ys))
+    ru, rv = np.array([0.03, -0.01, 0.02, 0.0]), np.array([0.0, 0.02, -0.015, 0.01])
+    post = StreamGP(g, 600.0, 0.03).condition(xs, ys, ru, rv, 1e-6)
+    mu, mv = post.mean(xs, ys)
+    assert np.abs(mu - ru).max() < 2e-3 and np.abs(mv - rv).max() < 2e-3      # exact-ish at the drifters
+    U, V = post.grid_mean(g)
+    assert np.all(U[~g.sea] == 0) and np.all(V[~g.sea] == 0)
+    # a stream function's velocity: the discrete divergence is small against |grad w|
+    h = g.cell_m
+    div = (U[1:-1, 2:] - U[1:-1, :-2]) / (2 * h) + (V[2:, 1:-1] - V[:-2, 1:-1]) / (2 * h)
+    grad = np.abs(U[1:-1, 2:] - U[1:-1, :-2]) / (2 * h) + np.abs(V[2:, 1:-1] - V[:-2, 1:-1]) / (2 * h)
+    inner = g.sea[1:-1, 1:-1] & (g.distance_to_coast_m[1:-1, 1:-1] > 3 * h)
+    assert np.abs(div[inner]).mean() < 0.05 * grad[inner].mean()
+    # the spread: small at the drifters, the prior far away
+    X, Y = g.meshgrid()
+    far = g.sea & (g.distance_to_coast_m > 1500) & (np.min(np.hypot(X[..., None] - xs, Y[..., None] - ys), -1) > 3000)
+    assert far.any()
+    vu, vv = post.var(np.array([xs[0], X[far][0]]), np.array([ys[0], Y[far][0]]))
+    assert math.sqrt(vu[0]) < 0.003 and math.sqrt(vu[1]) > 0.02
+
+
+def test_cross_validation_prefers_weak_forcing_unless_the_data_need_it(scenario):
+    rng = np.random.default_rng(3)
+    g = scenario.grid
+    xs, ys = rng.uniform(-1500, 1500, 9), rng.uniform(-1500, 1500, 9)
+    xs, ys = xs[g.is_sea(xs, ys)], ys[g.is_sea(xs, ys)]
+    n = len(xs)
+    G = rng.normal(0, 0.05, (2 * n, 6))         # a linear "surrogate" of 6 values
+    z_true = np.array([0.8, -0.6, 0.5, 0.0, 0.3, -0.4])
+    w = G @ z_true + rng.normal(0, 0.001, 2 * n)
+    s = _samples(xs, ys, w[:n], w[n:])
+    # w - w_meas = G z + r0 with r0 = -w_meas
+    explained = cv_choose(g, G, -np.concatenate([s.ve_mps, s.vn_mps]), s)
+    assert explained.lam_mps <= 0.01, explained.table
+    # data the surrogate cannot explain (noise unrelated to G): the smallest forcing wins
+    w2 = rng.normal(0, 0.03, 2 * n)
+    s2 = _samples(xs, ys, w2[:n], w2[n:])
+    unexplained = cv_choose(g, G, -w2, s2)
+    assert unexplained.lam_mps > explained.lam_mps and unexplained.lam_mps >= 0.08
+
+
+@pytest.fixture(scope="module")
+def fitted(scenario):
+    from simulators.sea.truth import SeaTruthModel
+    from services.flow_fit.synthetic import truth_fixes
+
+    t = scenario.missions[0].start_s
+    truth = SeaTruthModel(scenario)
+    fixes, _ = truth_fixes(scenario, truth, "A", t - 620.0, t, interval_s=20.0, seed=5)
+    res = fit_flow(scenario, fixes, budget_s=10, ensemble_members=16)
+    return truth, t, res
+
+
+def test_default_fit_has_a_spread_that_grows_away_from_the_drifters(scenario, fitted):
+    truth, t, res = fitted
+    g = scenario.grid
+    s = res.samples
+    fit = s.roles == "fit"
+    assert res.cv is not None and res.cv.lam_mps > 0 and res.method == "tr-lsq"
+    # the correction makes the estimate close to the fitting drifters' velocities
+    assert res.E_d_mps < 0.5 * res.E_d_surrogate_mps
+    X, Y = g.meshgrid()
+    dmin = np.min(np.hypot(X[..., None] - s.x_m[fit], Y[..., None] - s.y_m[fit]), axis=-1)
+    sd = np.hypot(res.u_std_mps, res.v_std_mps)
+    near, far = g.sea & (dmin < 150), g.sea & (dmin > 2000)
+    assert near.any() and far.any()
+    assert np.median(sd[far]) > 2 * np.median(sd[near]), (np.median(sd[far]), np.median(sd[near]))
+    assert np.all(res.u_std_mps[~g.sea] == 0)
+    D, D_res = diffusion_field(g, res.u_std_mps, res.v_std_mps, 600.0, np.array([10.0, 20.0]),
+                               np.array([1e-6, 1e-6]), 0.05, 20.0)
+    assert D_res == pytest.approx((250.0 - 600.0 ** 2 * 1e-6) / 2400.0)
+    assert np.median(D[far]) > np.median(D[near]) >= 0.05
+    msg = res.to_message(t, grid_spec(scenario), D_m2s=0.1, D_field_m2s=D)
+    back = decode(encode(msg), FlowField)
+    assert back.u_std_mps.shape == g.shape and back.D_field_m2s.dtype == np.float32
+    assert np.allclose(back.D_field_m2s, D, rtol=1e-6)
+
+
+def test_per_cell_D_spreads_m_only_where_it_is_large(scenario):
+    from services.gcs.field import ProbabilityField, resample_cells
+    from services.gcs.timeline import FlowEpoch
+
+    g = scenario.grid
+    X, Y = g.meshgrid()
+    m = np.zeros(g.shape)
+    for cx in (-800.0, 800.0):                  # two point masses in open water
+        j, i = g.cell_index(cx, 0.0)
+        assert g.sea[j, i]
+        m[j, i] = 0.5
+    D = np.where(X > 0, 5.0, 0.05)
+    f = ProbabilityField(g, m.copy())
+    f.set_diffusion(D)
+    assert f.D_m2s == 5.0 and f.D_cells_m2s is D
+    f.step(600.0)
+    assert f.total == pytest.approx(1.0, abs=1e-12)
+    def spread(mask):
+        w = f.m * mask
+        cx = (w * X).sum() / w.sum()
+        return math.sqrt((w * ((X - cx) ** 2 + Y ** 2)).sum() / w.sum())
+    left, right = spread(X < 0), spread(X > 0)
+    assert right > 4 * left, (left, right)
+    assert right == pytest.approx(math.sqrt(4 * 5.0 * 600.0), rel=0.25)   # 2D: <r^2> = 4 D t
+    back = ProbabilityField.from_state(g, f.state())
+    assert np.array_equal(back.D_cells_m2s, D)
+    with pytest.raises(ValueError):
+        f.set_diffusion(np.full((3, 3), 1.0))
+    # another grid's D, interpolated; the timeline's growth with age works per cell
+    fg = scenario.flow_grid
+    Dc = resample_cells(g, fg.x0_m, fg.y0_m, fg.cell_m, np.full(fg.shape, 2.0))
+    assert np.allclose(Dc[g.sea], 2.0)
+    ep = FlowEpoch(0, 0.0, 1, D, np.zeros((g.ny, g.nx + 1)), np.zeros((g.ny + 1, g.nx)))
+    assert np.array_equal(ep.D_at(1800.0, 600.0, 10.0), np.minimum(10.0, 3 * D))
+
+
+def test_region_rank_is_calibrated_for_the_cloud_itself(scenario):
+    g = scenario.grid
+    rng = np.random.default_rng(0)
+    u, v = np.where(g.sea, 0.05, 0.0), np.zeros(g.shape)
+    start = np.array([[0.0, 0.0]])
+    clouds = drift_particles(g, u, v, 1.0, start, (600.0,), 600.0, 400, rng)
+    c = clouds[600.0][0]
+    assert c[:, 0].mean() == pytest.approx(30.0, abs=5.0)
+    assert np.sqrt(np.mean(np.sum((c - c.mean(0)) ** 2, axis=1))) == pytest.approx(math.sqrt(4 * 600.0), rel=0.15)
+    # points drawn from the same law land inside the 50 % / 90 % regions that often
+    truth = drift_particles(g, u, v, 1.0, np.repeat(start, 200, axis=0), (600.0,), 600.0, 1, rng)[600.0][:, 0]
+    ranks = np.array([region_rank(c, p) for p in truth])
+    assert np.mean(ranks <= 0.5) == pytest.approx(0.5, abs=0.1)
+    assert np.mean(ranks <= 0.9) == pytest.approx(0.9, abs=0.07)
