@@ -79,7 +79,7 @@ def test_fixes_csv_round_trip_and_errors(tmp_path):
     got = fixes_io.read_csv(p)
     assert [f.t_s - SC.clock_to_unix("10:10") for f in got] == [0.0, 1.5, 2.0]
     assert math.isnan(got[0].x_m) and got[2].role == "unknown"
-    p.write_text("time,id,lat,lon,ve,vn,role\n1.0,x,44.9,14.3,0,0,fit\n")
+    p.write_text("time,id,lat,lon,ve,vn,role\n1.0,3,north,14.3,0,0,fit\n")
     with pytest.raises(ValueError, match=":2: bad row"):
         fixes_io.read_csv(p)
     p.write_text("time,id,lat\n")

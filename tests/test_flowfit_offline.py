@@ -31,7 +31,9 @@ def outputs(tmp_path_factory):
             # half the rows with ISO times, half with Unix seconds; role column optional
             ts = (dt.datetime.fromtimestamp(f.t_s, dt.timezone.utc).isoformat().replace("+00:00", "Z")
                   if k % 2 else f"{f.t_s:.1f}")
-            w.writerow([ts, f.drifter_id, f"{f.lat:.7f}", f"{f.lon:.7f}", f"{f.ve_mps:.4f}", f"{f.vn_mps:.4f}",
+            # ids as a field team writes them: a name, an MMSI, plain numbers
+            did = {1: "buoy north", 2: "972000002"}.get(f.drifter_id, f.drifter_id)
+            w.writerow([ts, did, f"{f.lat:.7f}", f"{f.lon:.7f}", f"{f.ve_mps:.4f}", f"{f.vn_mps:.4f}",
                         "" if f.role == "fit" and k % 3 == 0 else f.role])
         w.writerow(["garbage", "x", "1", "2", "3", "4", "fit"])      # a bad row: skipped, logged
     out = d / "out"
@@ -49,6 +51,8 @@ def test_fit_json(outputs):
     for k in ("E_d_mps", "validation_error_mps", "S_m", "S_validation_m", "D_m2s", "evaluations", "wall_s", "b"):
         assert k in fit
     assert fit["n_fit"] == 9 and fit["n_validation"] == 3
+    ids = {d["id"] for d in fit["drifters"]}
+    assert {"buoy north", "972000002", "3"} <= ids and len(ids) == 12
     assert len(fit["b"]) == 2 * (sc.flow["n_cp_bounded"] + sc.flow["n_cp_open"])
     assert 0 < fit["E_d_mps"] < 0.2 and fit["S_m"] > 0
     assert sc.flow["D_min_m2s"] <= fit["D_m2s"] <= sc.flow["D_max_m2s"]

@@ -60,8 +60,9 @@ def test_sea_sim_gateway_flow_fit_fields_scored_against_truth(services, bus, tmp
     clock = MissionClock(t0, 20.0)
     services.env["VALUN_CLOCK"] = clock.to_env()
     udp = free_port(socket.SOCK_DGRAM)
-    fields = Collector()
+    fields, fixes = Collector(), Collector()
     bus.subscribe(KEYS.flow_field, fields, FlowField)
+    bus.subscribe(KEYS.drifter_fix("*"), fixes, DrifterFix)
     ff = services.start("flow-fit", "--scenario", "valun_bay", "--state-dir", str(tmp_path / "ff"),
                         "--t-u-s", str(T_U), "--budget-s", "10", "--status-interval", "0.5")
     gw = services.start("gateway", "--scenario", "valun_bay", "--udp", f"127.0.0.1:{udp}",
@@ -81,13 +82,32 @@ def test_sea_sim_gateway_flow_fit_fields_scored_against_truth(services, bus, tmp
     assert math.isfinite(second.validation_error_mps) and second.n_validation == 3
     truth = truth_current(bus)
     assert truth is not None
-    sea = SCENARIO.grid.sea
-    err = float(np.sqrt(np.mean((second.u_mps - truth.u_mps)[sea] ** 2 + (second.v_mps - truth.v_mps)[sea] ** 2)))
-    ref = float(np.sqrt(np.mean(truth.u_mps[sea] ** 2 + truth.v_mps[sea] ** 2)))
+    # what the feature promises: near the drifters the field is the measured current (well
+    # inside the zero-current error), its spread grows away from them, and m gets a
+    # per-cell D from it
+    g = SCENARIO.grid
+    with fixes.lock:
+        last = {}
+        for f in fixes.items:
+            if f.t_s <= second.t_valid_s and f.role == "fit":
+                last[f.drifter_id] = f
+    xy = np.array([[f.x_m, f.y_m] for f in last.values()])
+    assert len(xy) >= 3
+    X, Y = g.meshgrid()
+    dmin = np.min(np.hypot(X[..., None] - xy[:, 0], Y[..., None] - xy[:, 1]), axis=-1)
+    near, far = g.sea & (dmin < 400.0), g.sea & (dmin > 2000.0)
+    err = float(np.sqrt(np.mean((second.u_mps - truth.u_mps)[near] ** 2 + (second.v_mps - truth.v_mps)[near] ** 2)))
+    ref = float(np.sqrt(np.mean(truth.u_mps[near] ** 2 + truth.v_mps[near] ** 2)))
     print(f"\nflow-fit window {second.window}: E_d {second.E_d_mps:.4f} m/s, validation "
           f"{second.validation_error_mps:.4f} m/s, S {second.S_m:.1f} m (validation {second.S_validation_m:.1f} m), "
-          f"D {second.D_m2s:.3f} m2/s; field RMS error vs truth {err:.4f} m/s (truth RMS speed {ref:.4f})")
-    assert err < 2.0 * ref
+          f"D {second.D_m2s:.3f} m2/s; field RMS error vs truth within 400 m of the fitting drifters {err:.4f} m/s "
+          f"(zero current: {ref:.4f})")
+    assert err < 0.6 * ref     # measured 0.39; a zero field scores 1
+    assert second.u_std_mps.shape == g.shape and second.D_field_m2s.shape == g.shape
+    sd = np.hypot(second.u_std_mps, second.v_std_mps)
+    assert np.median(sd[far]) > 1.5 * np.median(sd[near])
+    D = second.D_field_m2s[g.sea]
+    assert SCENARIO.flow["D_min_m2s"] - 1e-6 <= D.min() and D.max() <= SCENARIO.flow["D_max_m2s"] + 1e-6
     late = bus.get_latest(KEYS.flow_field, FlowField)     # late joiners get the field
     assert late and late[0].window >= second.window
 

@@ -170,3 +170,25 @@ def test_region_rank_is_calibrated_for_the_cloud_itself(scenario):
     ranks = np.array([region_rank(c, p) for p in truth])
     assert np.mean(ranks <= 0.5) == pytest.approx(0.5, abs=0.1)
     assert np.mean(ranks <= 0.9) == pytest.approx(0.9, abs=0.07)
+
+
+def test_fixes_csv_ids_may_be_any_text(tmp_path, scenario):
+    from services.mission.fixes import read_fixes
+
+    p = tmp_path / "f.csv"
+    p.write_text("time,id,lat,lon,ve,vn,role\n"
+                 "2025-06-04T08:10:00Z,Vela 1,44.9,14.3,0.1,0,fit\n"
+                 "2025-06-04T08:10:10Z,972000005,44.9,14.3,0.1,0,validation\n"
+                 "2025-06-04T08:10:20Z,7,44.9,14.3,nan,nan,\n"
+                 "2025-06-04T08:10:30Z,Vela 1,44.9,14.3,0.1,0,fit\n"
+                 "2025-06-04T08:10:40Z,,44.9,14.3,0.1,0,fit\n"
+                 "2025-06-04T08:10:50Z,8,95.0,14.3,0.1,0,fit\n"
+                 "2025-06-04T08:11:00Z,9,44.9,14.3,0.1,0,drifting\n")
+    got = read_fixes(p, scenario.frame)
+    assert len(got.fixes) == 4 and len(got.errors) == 3
+    assert [e.split(":")[0] for e in got.errors] == ["line 6", "line 7", "line 8"]
+    ids = [f.drifter_id for f in got.fixes]
+    assert ids[1] == 972000005 and ids[2] == 7 and ids[0] == ids[3] > 972000005
+    assert got.labels[ids[0]] == "Vela 1" and got.labels[7] == "7"
+    assert got.fixes[2].role == "unknown" and math.isnan(got.fixes[2].sog_mps)
+    assert math.isfinite(got.fixes[0].x_m)
