@@ -16,7 +16,8 @@ from services.uav_agent.link import Rate, TlogWriter  # noqa: E402
 from services.uav_agent.statemachine import AgentConfig, MissionStateMachine, Observation, State  # noqa: E402
 from shared.geo import LocalFrame  # noqa: E402
 from shared.messages import ImageCapture, UavCommand, UavTelemetry  # noqa: E402
-from simulators.uav.vehicle import CameraTimer, GpsNoise, OutageSchedule, Vehicle, VehicleParams  # noqa: E402
+from simulators.uav.vehicle import (PARAMS, CameraTimer, GpsNoise, MissionItem, OutageSchedule, Vehicle,  # noqa: E402
+                                    VehicleParams)
 
 T0 = 1_749_032_400.0
 
@@ -111,13 +112,95 @@ def test_battery_endurance_and_failsafes():
     v.s.battery_frac = 0.101
     fly(v, 20.0, every=1.0)
     assert v.s.mode == "RTL" and "failsafe_battery_rtl" in v.pop_events()
-    # command-link loss: RTL after failsafe_link_s without the link
+    # GCS failsafe, as ArduCopter: off by default (FS_GCS_ENABLE 0) ...
+    off = flying(failsafe_link_s=5.0)
+    off.set_velocity_target(0, 8, 0)
+    off.step_to(off.s.t_s + 30.0)
+    assert off.s.mode == "GUIDED" and not any(e.startswith("failsafe") for e in off.pop_events())
+    # ... and with FS_GCS_ENABLE = 1: RTL after FS_GCS_TIMEOUT without the GCS's heartbeat
     w = flying(failsafe_link_s=5.0)
+    assert w.set_param("FS_GCS_ENABLE", 1)[0] and w.get_param("FS_GCS_TIMEOUT") == 5.0
     w.set_velocity_target(0, 8, 0)
     w.step_to(w.s.t_s + 4.0)
     assert w.s.mode == "GUIDED"
     w.step_to(w.s.t_s + 2.0)
     assert w.s.mode == "RTL" and "failsafe_link_rtl" in w.pop_events()
+    # no GCS ever heard: no GCS failsafe, whatever FS_GCS_ENABLE says
+    n = Vehicle(VehicleParams(fs_gcs_enable=1), 0.0, 0.0, T0)
+    assert n.set_mode("GUIDED")[0] and n.arm()[0] and n.takeoff(20.0)[0]
+    n.step_to(T0 + 60.0)
+    assert n.s.mode == "GUIDED" and n.s.alt_m > 19.0
+    # FS_GCS_ENABLE 5: LAND instead
+    la = flying(fs_gcs_enable=5, failsafe_link_s=3.0)
+    la.step_to(la.s.t_s + 4.0)
+    assert la.s.mode == "LAND" and "failsafe_link_land" in la.pop_events()
+    # the low-battery failsafe by voltage (BATT_LOW_VOLT, resting pack voltage) and its action
+    bv = flying()
+    assert bv.set_param("BATT_LOW_MAH", 0)[0] and bv.set_param("BATT_CRT_MAH", 0)[0]
+    assert bv.set_param("BATT_LOW_VOLT", 21.6)[0] and bv.set_param("BATT_FS_LOW_ACT", 1)[0]
+    bv.s.battery_frac = 0.16          # 6 x (3.5 + 0.65 x 0.16) = 21.62 V
+    fly(bv, 5.0, every=1.0)
+    assert bv.s.mode == "GUIDED"
+    bv.s.battery_frac = 0.14          # 21.55 V
+    fly(bv, 2.0, every=1.0)
+    assert bv.s.mode == "LAND" and "failsafe_battery_land" in bv.pop_events()
+
+
+def test_parameters_units_and_ranges():
+    """The ArduCopter subset in its documented units: RTL_ALT and WPNAV_* in cm and cm/s,
+    FS_GCS_TIMEOUT in s, BATT_*_MAH in mAh; refused out of range or unknown."""
+    v = Vehicle(VehicleParams(), 0.0, 0.0, T0)
+    names = [d.name for d in PARAMS]
+    for n in ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "RTL_ALT", "WPNAV_SPEED", "BATT_LOW_VOLT", "BATT_FS_LOW_ACT"):
+        assert n in names
+    assert v.get_param("FS_GCS_ENABLE") == 0
+    assert v.get_param("RTL_ALT") == 3000.0 and v.get_param("WPNAV_SPEED") == 1000.0
+    assert v.set_param("RTL_ALT", 4500)[0] and v.p.rtl_alt_m == 45.0
+    assert v.set_param("WPNAV_SPEED", 650)[0] and v.p.guided_speed_mps == 6.5
+    assert v.set_param("BATT_LOW_MAH", 3060)[0] and abs(v.p.low_battery_frac - 0.2) < 1e-9
+    assert v.get_param("BATT_LOW_MAH") == 3060.0
+    assert not v.set_param("FS_GCS_TIMEOUT", 1.0)[0] and v.get_param("FS_GCS_TIMEOUT") == 5.0
+    assert not v.set_param("NO_SUCH_PARAM", 1)[0]
+    assert not v.set_param("SYSID_THISMAV", 3)[0]
+    # the vehicle obeys them: RTL climbs to RTL_ALT, guided targets at WPNAV_SPEED
+    w = flying(alt=20.0)
+    assert w.set_param("RTL_ALT", 4000)[0] and w.set_param("WPNAV_SPEED", 500)[0]
+    w.set_position_target(400.0, 0.0, 20.0)
+    fly(w, 40.0, every=1.0)
+    assert 4.5 < w.s.ground_speed_mps <= 5.01
+    w.set_mode("RTL")
+    top = max(st[3] for st in fly(w, 60.0, every=1.0))
+    assert 39.0 < top < 42.0
+
+
+def test_auto_mission_items():
+    """AUTO flies take-off, waypoints at WPNAV_SPEED / DO_CHANGE_SPEED, camera items and
+    RTL, reporting each item reached."""
+    v = Vehicle(VehicleParams(), 0.0, 0.0, T0)
+    items = [MissionItem(0, 16, has_position=False), MissionItem(1, 22, alt_m=30.0),
+             MissionItem(2, 2000, (0.0, 2.0, 0.0, 0.0), has_position=False),
+             MissionItem(3, 16, x_m=300.0, y_m=0.0, alt_m=30.0), MissionItem(4, 178, (0.0, 5.0, 0.0, 0.0)),
+             MissionItem(5, 16, x_m=300.0, y_m=300.0, alt_m=30.0), MissionItem(6, 2001, has_position=False),
+             MissionItem(7, 20, has_position=False)]
+    assert not v.set_mode("AUTO")[0]                   # no mission yet
+    v.set_mission(items)
+    assert v.set_mode("GUIDED")[0] and v.arm()[0] and v.set_mode("AUTO")[0]
+    events, speeds = [], {}
+    t = T0
+    while v.s.armed and t < T0 + 600:
+        t += 0.5
+        v.step_to(t)
+        events += v.pop_events()
+        speeds.setdefault(v.mission_seq, []).append(v.s.ground_speed_mps)
+    assert not v.s.armed and math.hypot(v.s.x_m, v.s.y_m) < 2.0 and v.s.mode == "AUTO"
+    reached = [int(e.split(":")[1]) for e in events if e.startswith("mission_item_reached:")]
+    assert reached[:3] == [1, 3, 5]
+    assert "camera_start:2:0" in events and "camera_stop" in events
+    assert 9.5 < max(speeds[3]) <= 10.01 and 4.5 < max(speeds[5]) <= 5.01   # WPNAV_SPEED, then 5 m/s
+    # AUTO from the ground without a take-off first: refused
+    w = Vehicle(VehicleParams(), 0.0, 0.0, T0)
+    w.set_mission([items[0], items[3]])
+    assert w.set_mode("GUIDED")[0] and w.arm()[0] and not w.set_mode("AUTO")[0]
 
 
 def test_camera_timer_gps_noise_and_outages():

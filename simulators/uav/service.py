@@ -37,8 +37,8 @@ from shared.clock import MissionClock
 from shared.keys import Keys
 from shared.messages import ClockState, SeaTruth, ServiceStatus
 from shared.scenario import Scenario, load_scenario
-from simulators.uav.vehicle import (MODE_NAMES, MODE_NUMBERS, CameraTimer, GpsNoise, OutageSchedule, Vehicle,
-                                    VehicleParams)
+from simulators.uav.vehicle import (MODE_NAMES, MODE_NUMBERS, NAV_COMMANDS, PARAM_BY_NAME, PARAMS, CameraTimer,
+                                    GpsNoise, MissionItem, OutageSchedule, Vehicle, VehicleParams)
 
 log = logging.getLogger("valun.sim_uav")
 
@@ -64,11 +64,28 @@ SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR
 # Stream rates (Hz, mission time) like ArduPilot's SRn_* defaults for a telemetry radio.
 STREAM_HZ = {"HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "GPS_RAW_INT": 5.0,
              "GLOBAL_POSITION_INT": 10.0, "ATTITUDE": 10.0, "VFR_HUD": 4.0, "HOME_POSITION": 0.2,
-             "CAMERA_CAPTURE_STATUS": 1.0}
+             "CAMERA_CAPTURE_STATUS": 1.0, "MISSION_CURRENT": 1.0}
 
-CELLS = 6                  # 6S pack
-PACK_CAPACITY_MAH = 15_300.0
 CRUISE_CURRENT_A = 28.0
+MAV_PARAM_TYPES = {"INT8": mavlink.MAV_PARAM_TYPE_INT8, "INT16": mavlink.MAV_PARAM_TYPE_INT16,
+                   "INT32": mavlink.MAV_PARAM_TYPE_INT32, "REAL32": mavlink.MAV_PARAM_TYPE_REAL32}
+# frames of mission items and COMMAND_INT whose z is above home / above sea level
+FRAMES_REL = (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+              mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
+FRAMES_AMSL = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT)
+MISSION_UPLOAD_RETRY_WALL_S = 0.5
+MISSION_UPLOAD_TRIES = 10
+
+
+@dataclass
+class _Upload:
+    """A mission upload in progress (MISSION_COUNT received, items being requested)."""
+
+    count: int
+    src: tuple[int, int]
+    items: list[MissionItem]
+    last_request_wall: float = 0.0
+    tries: int = 0
 
 
 @dataclass
@@ -116,7 +133,8 @@ class SimUav:
         self.counters: dict[str, int] = {k: 0 for k in (
             "rx_packets", "rx_bad", "rx_dropped_outage", "tx_dropped_outage", "commands", "commands_rejected",
             "targets", "targets_rejected", "captures", "captures_failed", "images_written", "render_errors",
-            "render_skipped", "objects_rendered", "failsafes", "sea_truth")}
+            "render_skipped", "objects_rendered", "failsafes", "sea_truth", "params_set", "params_rejected",
+            "missions_uploaded", "mission_items_rejected")}
         self.streams = {name: Rate(hz, max_wall_hz) for name, hz in STREAM_HZ.items()}
         self.conn = open_mavlink(url, source_system=uav_id, source_component=mavlink.MAV_COMP_ID_AUTOPILOT1,
                                  signing_key=signing_key)
@@ -133,6 +151,8 @@ class SimUav:
         self.stop = threading.Event()
         self._last_status_wall = 0.0
         self._rejected_log_wall = 0.0
+        self._upload: _Upload | None = None
+        self.vehicle.p.sysid_thismav = uav_id
 
     # ------------------------------------------------------------------ radio ------
     def _write(self, buf: bytes) -> None:
@@ -155,10 +175,11 @@ class SimUav:
             # step exactly to each due capture so that its pose is the pose at that time
             while self.camera.capturing and self.camera.next_s is not None and self.camera.next_s <= now:
                 tc = self.camera.next_s
-                self.vehicle.step_to(tc)
+                self._step_to(tc)
                 self._capture(*self.camera.take())
-            self.vehicle.step_to(now)
+            self._step_to(now)
             self._events()
+            self._upload_retry()
             self._send_streams(now)
             self._send_finished_captures()
             self._status()
@@ -169,6 +190,16 @@ class SimUav:
         self._jobs.put(None)
         self._worker.join(5)
         self._send_finished_captures()
+
+    def _step_to(self, t_s: float) -> None:
+        """Step the vehicle; a distance trigger (DO_SET_CAM_TRIGG_DIST) takes its image at
+        the pose where it fired."""
+        v = self.vehicle
+        for _ in range(100_000):
+            v.step_to(t_s)
+            if not v.pop_trigger():
+                return
+            self._capture(v.s.t_s, self.camera.take_now())
 
     def close(self) -> None:
         try:
@@ -199,7 +230,9 @@ class SimUav:
             if msg.get_srcSystem() == self.uav_id:
                 continue
             self.counters["rx_packets"] += 1
-            self.vehicle.heard_command_link(now)
+            if mtype == "HEARTBEAT" and msg.get_srcSystem() == int(self.vehicle.p.sysid_mygcs):
+                # ArduCopter's GCS failsafe counts from the last heartbeat of SYSID_MYGCS
+                self.vehicle.heard_gcs_heartbeat(now)
             try:
                 self._handle(msg, mtype)
             except Exception:
@@ -221,7 +254,17 @@ class SimUav:
             if not self._for_me(msg.target_system):
                 return
             self.counters["commands"] += 1
-            self._ack(msg.command, self._command(msg), msg)
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+            self._ack(msg.command, self._command(msg.command, p, None), msg)
+        elif mtype == "COMMAND_INT":
+            if not self._for_me(msg.target_system):
+                return
+            self.counters["commands"] += 1
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+            self._ack(msg.command, self._command(msg.command, p, msg.frame), msg)
+        elif mtype.startswith("MISSION_") or mtype.startswith("PARAM_"):
+            if getattr(msg, "target_system", 0) in (0, self.uav_id):
+                self._protocol(msg, mtype)
         elif mtype == "SET_MODE":
             if not self._for_me(msg.target_system):
                 return
@@ -235,9 +278,31 @@ class SimUav:
             if self._for_me(msg.target_system):
                 self._target_local(msg)
 
-    def _command(self, msg: Any) -> int:
-        v, c = self.vehicle, msg.command
-        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+    def _command(self, c: int, p: tuple[float, ...], frame: int | None) -> int:
+        """One command from COMMAND_LONG (``frame`` None, p5/p6 floats) or COMMAND_INT
+        (``frame`` given, p5/p6 = x/y integers, degE7 for positions); the MAV_RESULT."""
+        v = self.vehicle
+        if c == mavlink.MAV_CMD_DO_REPOSITION:
+            if frame is None:
+                return MAV_RESULT_UNSUPPORTED     # as ArduPilot: a position command is COMMAND_INT only
+            xyz = self._global_to_local(frame, p[4] / 1e7, p[5] / 1e7, p[6])
+            if xyz is None:
+                return MAV_RESULT_DENIED
+            change = bool(int(p[1]) & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE)
+            ok, why = v.goto(*xyz, speed_mps=p[0] if p[0] > 0 else None, change_mode=change)
+            log.info("reposition to %.0f %.0f at %.0f m: %s", *xyz, why)
+            return MAV_RESULT_ACCEPTED if ok else MAV_RESULT_DENIED
+        if c == mavlink.MAV_CMD_MISSION_START:
+            if int(p[0]) > 0:
+                v.set_mission_current(int(p[0]))
+            ok, why = v.set_mode("AUTO")
+            log.info("mission start: %s", why)
+            return MAV_RESULT_ACCEPTED if ok else MAV_RESULT_DENIED
+        if c == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
+            return MAV_RESULT_ACCEPTED if v.set_mission_current(int(p[0]))[0] else MAV_RESULT_DENIED
+        if c == mavlink.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
+            return MAV_RESULT_ACCEPTED if v.set_camera_trigger_distance(float(p[0]), p[2] >= 0.5)[0] else \
+                MAV_RESULT_DENIED
         if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             ok, why = v.arm() if p[0] >= 0.5 else v.disarm(force=int(p[1]) == FORCE_DISARM_MAGIC)
             log.info("%s: %s", "arm" if p[0] >= 0.5 else "disarm", why)
@@ -289,6 +354,180 @@ class SimUav:
             self._send(name, self.clock.now())
             return MAV_RESULT_ACCEPTED
         return MAV_RESULT_UNSUPPORTED
+
+    def _global_to_local(self, frame: int, lat: float, lon: float, z: float) -> tuple[float, float, float] | None:
+        """(x_m, y_m ENU, alt_m above home) of a global position in ``frame``; None if the
+        frame is not a global one."""
+        if frame in FRAMES_AMSL:
+            alt = z - self.home_alt_m
+        elif frame in FRAMES_REL:
+            alt = z     # over the sea, terrain height is the home height (0)
+        else:
+            return None
+        x, y = self.frame.to_enu(lat, lon)
+        return float(x), float(y), float(alt)
+
+    # ------------------------------------------------- mission and parameter protocols --
+    def _protocol(self, msg: Any, mtype: str) -> None:
+        """The MAVLink mission protocol (upload, download, clear, set current; guided
+        go-to by MISSION_ITEM(_INT) current = 2) and the parameter protocol."""
+        mav, v = self.conn.mav, self.vehicle
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        mission_type = getattr(msg, "mission_type", 0)
+        if mtype in ("MISSION_ITEM_INT", "MISSION_ITEM") and msg.current == 2:
+            self._guided_item(msg, mtype, src)
+        elif mtype.startswith("MISSION_") and mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
+            # no geofence or rally points in the simulator: empty lists, uploads refused
+            if mtype == "MISSION_REQUEST_LIST":
+                mav.mission_count_send(*src, 0, mission_type)
+            elif mtype in ("MISSION_COUNT", "MISSION_CLEAR_ALL"):
+                mav.mission_ack_send(*src, mavlink.MAV_MISSION_ACCEPTED if mtype == "MISSION_CLEAR_ALL" or
+                                     msg.count == 0 else mavlink.MAV_MISSION_UNSUPPORTED, mission_type)
+        elif mtype == "MISSION_COUNT":
+            if msg.count == 0:
+                v.set_mission([])
+                self._upload = None
+                mav.mission_ack_send(*src, mavlink.MAV_MISSION_ACCEPTED, 0)
+                return
+            self._upload = _Upload(int(msg.count), src, [])
+            self._request_next()
+        elif mtype in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+            up = self._upload
+            if up is None:
+                mav.mission_ack_send(*src, mavlink.MAV_MISSION_ERROR, 0)
+                return
+            if msg.seq != len(up.items):
+                self._request_next()
+                return
+            item = self._mission_item(msg, mtype)
+            if item is None:
+                self.counters["mission_items_rejected"] += 1
+                self._upload = None
+                mav.mission_ack_send(*src, mavlink.MAV_MISSION_UNSUPPORTED_FRAME, 0)
+                return
+            up.items.append(item)
+            up.tries = 0
+            if len(up.items) < up.count:
+                self._request_next()
+                return
+            v.set_mission(up.items)
+            self._upload = None
+            self.counters["missions_uploaded"] += 1
+            log.info("mission of %d items received", len(up.items))
+            mav.mission_ack_send(*src, mavlink.MAV_MISSION_ACCEPTED, 0)
+        elif mtype == "MISSION_REQUEST_LIST":
+            mav.mission_count_send(*src, max(len(v.mission), 1), 0)
+        elif mtype in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            self._send_item(int(msg.seq), src, as_int=mtype == "MISSION_REQUEST_INT")
+        elif mtype == "MISSION_CLEAR_ALL":
+            v.set_mission([])
+            self._upload = None
+            mav.mission_ack_send(*src, mavlink.MAV_MISSION_ACCEPTED, 0)
+        elif mtype == "MISSION_SET_CURRENT":
+            v.set_mission_current(int(msg.seq))
+        elif mtype == "PARAM_REQUEST_LIST":
+            for k, d in enumerate(PARAMS):
+                self._param_value(d.name, k)
+        elif mtype == "PARAM_REQUEST_READ":
+            name = _param_name(msg.param_id)
+            if msg.param_index >= 0 and msg.param_index < len(PARAMS):
+                name = PARAMS[msg.param_index].name
+            if name in PARAM_BY_NAME:
+                self._param_value(name)
+        elif mtype == "PARAM_SET":
+            name = _param_name(msg.param_id)
+            if name not in PARAM_BY_NAME:
+                self.counters["params_rejected"] += 1
+                log.warning("PARAM_SET of unknown parameter %r", name)
+                return
+            ok, why = v.set_param(name, float(msg.param_value))
+            self.counters["params_set" if ok else "params_rejected"] += 1
+            (log.info if ok else log.warning)("param %s", why)
+            if not ok:
+                mav.statustext_send(mavlink.MAV_SEVERITY_WARNING, why.encode()[:50])
+            self._param_value(name)   # the value now in force, as ArduPilot answers
+
+    def _param_value(self, name: str, index: int | None = None) -> None:
+        d = PARAM_BY_NAME[name]
+        k = index if index is not None else PARAMS.index(d)
+        self.conn.mav.param_value_send(name.encode(), float(self.vehicle.get_param(name)),
+                                       MAV_PARAM_TYPES[d.mav_type], len(PARAMS), k)
+
+    def _request_next(self) -> None:
+        up = self._upload
+        if up is None:
+            return
+        up.last_request_wall = time.monotonic()
+        up.tries += 1
+        self.conn.mav.mission_request_int_send(*up.src, len(up.items), 0)
+
+    def _upload_retry(self) -> None:
+        up = self._upload
+        if up is None or time.monotonic() - up.last_request_wall < MISSION_UPLOAD_RETRY_WALL_S:
+            return
+        if up.tries >= MISSION_UPLOAD_TRIES:
+            log.warning("mission upload abandoned at item %d of %d", len(up.items), up.count)
+            self.conn.mav.mission_ack_send(*up.src, mavlink.MAV_MISSION_OPERATION_CANCELLED, 0)
+            self._upload = None
+            return
+        self._request_next()
+
+    def _mission_item(self, msg: Any, mtype: str) -> MissionItem | None:
+        """A received MISSION_ITEM(_INT) in the vehicle's frame; None for a frame it cannot fly."""
+        if mtype == "MISSION_ITEM_INT":
+            xi, yi = int(msg.x), int(msg.y)
+        else:
+            xi, yi = int(round(msg.x * 1e7)), int(round(msg.y * 1e7))
+        params = (float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4))
+        wire = (int(msg.frame), xi, yi, float(msg.z))
+        item = MissionItem(int(msg.seq), int(msg.command), params, autocontinue=bool(msg.autocontinue), wire=wire)
+        if msg.command not in NAV_COMMANDS or msg.seq == 0:
+            item.has_position = False
+            return item
+        if xi == 0 and yi == 0:
+            item.has_position = False
+            if msg.frame in FRAMES_AMSL:
+                item.alt_m = float(msg.z) - self.home_alt_m
+            elif msg.frame in FRAMES_REL or msg.frame == mavlink.MAV_FRAME_MISSION:
+                item.alt_m = float(msg.z)
+            else:
+                return None
+            return item
+        xyz = self._global_to_local(int(msg.frame), xi / 1e7, yi / 1e7, float(msg.z))
+        if xyz is None:
+            return None
+        item.x_m, item.y_m, item.alt_m = xyz
+        return item
+
+    def _send_item(self, seq: int, src: tuple[int, int], as_int: bool) -> None:
+        v = self.vehicle
+        if seq == 0:   # item 0 is the home position (AMSL), as ArduPilot sends it
+            lat, lon = self.frame.to_latlon(*v.home)
+            wire = (mavlink.MAV_FRAME_GLOBAL, int(round(lat * 1e7)), int(round(lon * 1e7)), self.home_alt_m)
+            cmd, params, auto = mavlink.MAV_CMD_NAV_WAYPOINT, (0.0, 0.0, 0.0, 0.0), 1
+        elif seq < len(v.mission):
+            it = v.mission[seq]
+            wire, cmd, params, auto = it.wire, it.command, it.params, int(it.autocontinue)
+        else:
+            self.conn.mav.mission_ack_send(*src, mavlink.MAV_MISSION_INVALID_SEQUENCE, 0)
+            return
+        current = int(seq == v.mission_seq)
+        if as_int:
+            self.conn.mav.mission_item_int_send(*src, seq, wire[0], cmd, current, auto, *params, wire[1], wire[2],
+                                                wire[3], 0)
+        else:
+            self.conn.mav.mission_item_send(*src, seq, wire[0], cmd, current, auto, *params, wire[1] / 1e7,
+                                            wire[2] / 1e7, wire[3], 0)
+
+    def _guided_item(self, msg: Any, mtype: str, src: tuple[int, int]) -> None:
+        """MISSION_ITEM(_INT) with current = 2: ArduPilot's guided go-to (GUIDED only)."""
+        self.counters["commands"] += 1
+        lat, lon = (msg.x / 1e7, msg.y / 1e7) if mtype == "MISSION_ITEM_INT" else (msg.x, msg.y)
+        xyz = self._global_to_local(int(msg.frame), lat, lon, float(msg.z))
+        ok, why = (False, f"unsupported frame {msg.frame}") if xyz is None else (
+            self.vehicle.goto(*xyz) if self.vehicle.s.mode == "GUIDED" else (False, "not in GUIDED"))
+        log.info("guided go-to %.7f %.7f %.1f m: %s", lat, lon, msg.z, why)
+        self.conn.mav.mission_ack_send(*src, mavlink.MAV_MISSION_ACCEPTED if ok else mavlink.MAV_MISSION_ERROR, 0)
 
     def _reject_target(self, why: str) -> None:
         self.counters["targets_rejected"] += 1
@@ -360,6 +599,24 @@ class SimUav:
                 self.conn.mav.statustext_send(mavlink.MAV_SEVERITY_INFO, ev.replace("_", " ").encode()[:50])
             elif ev == "velocity_target_expired":
                 log.info("velocity target expired: holding position")
+            elif ev.startswith("mission_current:"):
+                self.conn.mav.mission_current_send(int(ev.split(":")[1]), len(self.vehicle.mission))
+            elif ev.startswith("mission_item_reached:"):
+                seq = int(ev.split(":")[1])
+                log.info("mission item %d reached", seq)
+                self.conn.mav.mission_item_reached_send(seq)
+            elif ev.startswith("camera_start:"):
+                _, interval, total = ev.split(":")
+                ok, why = self.camera.start(self.vehicle.s.t_s, float(interval), int(total))
+                log.info("mission: camera every %s s: %s", interval, why)
+            elif ev == "camera_stop":
+                self.camera.stop()
+                log.info("mission: camera stop")
+            elif ev == "mission_complete":
+                log.info("mission complete")
+                self.conn.mav.statustext_send(mavlink.MAV_SEVERITY_INFO, b"mission complete")
+            elif ev.startswith("mission_item_skipped:"):
+                log.warning("mission item %s: command %s not simulated, skipped", *ev.split(":")[1:])
 
     # ---------------------------------------------------------------- camera -------
     def _reported_xy(self, now: float) -> tuple[float, float]:
@@ -465,7 +722,7 @@ class SimUav:
             if s.armed:
                 base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
             status = mavlink.MAV_STATE_ACTIVE if s.armed else mavlink.MAV_STATE_STANDBY
-            if s.armed and s.battery_frac <= v.p.low_battery_frac:
+            if s.armed and v._battery_failsafe:
                 status = mavlink.MAV_STATE_CRITICAL
             mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base,
                                MODE_NUMBERS[s.mode], status)
@@ -473,14 +730,15 @@ class SimUav:
             mav.sys_status_send(SENSORS, SENSORS, SENSORS, 200, self._voltage_mv(), self._current_ca(),
                                 int(round(s.battery_frac * 100)), 0, 0, 0, 0, 0, 0)
         elif name == "BATTERY_STATUS":
-            cell = self._voltage_mv() // CELLS
+            cells = int(v.p.cells)
+            cell = self._voltage_mv() // cells
             frac = s.battery_frac
-            state = (mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL if frac <= v.p.critical_battery_frac else
-                     mavlink.MAV_BATTERY_CHARGE_STATE_LOW if frac <= v.p.low_battery_frac else
+            state = (mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL if v._battery_failsafe == "critical" else
+                     mavlink.MAV_BATTERY_CHARGE_STATE_LOW if v._battery_failsafe == "low" else
                      mavlink.MAV_BATTERY_CHARGE_STATE_OK)
             mav.battery_status_send(0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767,
-                                    [cell] * CELLS + [65535] * (10 - CELLS), self._current_ca(),
-                                    int((1 - frac) * PACK_CAPACITY_MAH), -1, int(round(frac * 100)),
+                                    [cell] * cells + [65535] * (10 - cells), self._current_ca(),
+                                    int((1 - frac) * v.p.battery_capacity_mah), -1, int(round(frac * 100)),
                                     int(v.time_remaining_s), state)
         elif name == "GPS_RAW_INT":
             x, y = self._reported_xy(now)
@@ -510,16 +768,15 @@ class SimUav:
             mav.camera_capture_status_send(boot_ms, 3 if cam.capturing else 0, 0,
                                            cam.interval_s if cam.capturing else 0.0, 0, 64_000.0,
                                            len(self.captured))
+        elif name == "MISSION_CURRENT":
+            mav.mission_current_send(v.mission_seq, len(v.mission))
         elif name == "HOME_POSITION":
             lat, lon = self.frame.to_latlon(*v.home)
             mav.home_position_send(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(self.home_alt_m * 1000)),
                                    0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(now * 1e6))
 
     def _voltage_mv(self) -> int:
-        """6S LiPo: about 4.15 V per cell full, 3.5 V empty, sagging under load."""
-        s = self.vehicle.s
-        cell = 3.5 + 0.65 * s.battery_frac - (0.08 * self.vehicle.power_rel if s.armed else 0.0)
-        return int(cell * CELLS * 1000)
+        return int(self.vehicle.pack_voltage_v() * 1000)
 
     def _current_ca(self) -> int:
         s = self.vehicle.s
@@ -540,6 +797,12 @@ class SimUav:
             log.warning("status publish failed: %s", exc)
 
 
+def _param_name(param_id: Any) -> str:
+    if isinstance(param_id, (bytes, bytearray)):
+        param_id = param_id.decode(errors="replace")
+    return str(param_id).split("\x00")[0].strip()
+
+
 def _msg_name(msg_id: int) -> str:
     cls = mavlink.mavlink_map.get(msg_id)
     return cls.msgname if cls is not None else ""
@@ -552,6 +815,16 @@ def _load_renderer() -> tuple[Any, Any] | None:
         log.warning("no image renderer (%s): captures are reported without images", exc)
         return None
     return render_capture, SceneObject
+
+
+def _parse_param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise ValueError(f"--param {text!r}: expected NAME=VALUE")
+    try:
+        return name.strip().upper(), float(value)
+    except ValueError:
+        raise ValueError(f"--param {text!r}: the value must be a number") from None
 
 
 def _bus_configured() -> bool:
@@ -571,7 +844,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="radio outage START mission seconds after start for DUR seconds (repeatable)")
     ap.add_argument("--gps-noise-m", type=float, default=0.0, help="GPS error standard deviation per axis (m)")
     ap.add_argument("--failsafe-link-s", type=float, default=5.0,
-                    help="RTL after this many mission seconds without the command link (0: off)")
+                    help="FS_GCS_TIMEOUT: the GCS failsafe (when FS_GCS_ENABLE is set) after this many mission "
+                         "seconds without a heartbeat of the ground station")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="initial value of an ArduCopter parameter (repeatable), e.g. FS_GCS_ENABLE=1")
     ap.add_argument("--battery-frac", type=float, default=1.0, help="initial battery charge (0..1)")
     ap.add_argument("--endurance-s", type=float, default=None, help="default: scenario.uavs[].endurance_s")
     ap.add_argument("--max-speed-mps", type=float, default=15.0)
@@ -593,6 +869,7 @@ def main(argv: list[str]) -> int:
         outages = [OutageSchedule.parse(o) for o in args.link_outage]
         if not 0.0 <= args.capture_fail_rate <= 1.0:
             raise ValueError("--capture-fail-rate must be within 0..1")
+        initial = [_parse_param(a) for a in args.param]
     except (KeyError, ValueError) as exc:
         log.error("%s", exc)
         return 2
@@ -600,6 +877,12 @@ def main(argv: list[str]) -> int:
     clock = MissionClock.from_env()
     params = VehicleParams(max_speed_mps=args.max_speed_mps, cruise_speed_mps=spec.speed_mps,
                            endurance_s=args.endurance_s or spec.endurance_s, failsafe_link_s=args.failsafe_link_s)
+    probe = Vehicle(params, 0.0, 0.0, 0.0)
+    for name, value in initial:
+        ok, why = probe.set_param(name, value)
+        if not ok:
+            log.error("--param: %s", why)
+            return 2
     bus = None
     keys = Keys(scenario.name)
     if _bus_configured() and not args.no_bus:

@@ -7,11 +7,18 @@ Frames and units: positions are the mission's ENU frame (``x_m`` east, ``y_m`` n
 mission time (UTC Unix seconds): the vehicle integrates in mission time, so an
 accelerated mission clock runs the flight faster without changing it.
 
-The behaviour follows ArduCopter's guided interface as far as Valun uses it: modes
-GUIDED (4), LOITER (5), RTL (6), LAND (9); a guided velocity target is dropped after
-``velocity_timeout_s`` (3 s) and the vehicle then holds position; take-off only in GUIDED
-while armed on the ground; RTL climbs to ``rtl_alt_m``, flies home, lands and disarms;
-failsafe RTL on low battery and on loss of the command link.
+The behaviour follows ArduCopter (Copter 4.x) as far as Valun and a ground station use
+it: modes AUTO (3), GUIDED (4), LOITER (5), RTL (6), LAND (9); a guided velocity target
+is dropped after ``velocity_timeout_s`` (3 s) and the vehicle then holds position;
+take-off only in GUIDED while armed on the ground; RTL climbs to ``rtl_alt_m``, flies
+home, lands and disarms; AUTO flies the uploaded mission (``MissionItem``: NAV_WAYPOINT,
+NAV_TAKEOFF, NAV_RETURN_TO_LAUNCH, NAV_LAND, DO_CHANGE_SPEED, camera items); battery
+failsafes by BATT_LOW_MAH / BATT_CRT_MAH / BATT_LOW_VOLT / BATT_CRT_VOLT with the
+BATT_FS_*_ACT actions; the GCS failsafe (FS_GCS_ENABLE, off by default as in ArduCopter)
+counts from the last HEARTBEAT of the ground station SYSID_MYGCS and only once one was
+heard. ``PARAMS`` is the ArduCopter parameter subset the vehicle obeys (names, units and
+value meanings as ArduPilot's Copter parameter reference documents them:
+https://ardupilot.org/copter/docs/parameters.html).
 """
 from __future__ import annotations
 
@@ -23,7 +30,7 @@ import numpy as np
 GRAVITY_MPS2 = 9.80665
 
 # ArduCopter custom mode numbers
-MODE_NUMBERS: dict[str, int] = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
+MODE_NUMBERS: dict[str, int] = {"STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 MODE_NAMES: dict[int, str] = {v: k for k, v in MODE_NUMBERS.items()}
 
 
@@ -39,15 +46,25 @@ class VehicleParams:
     land_final_mps: float = 0.7          # descent rate below land_slow_alt_m
     land_slow_alt_m: float = 10.0
     vert_accel_mps2: float = 2.5
-    guided_speed_mps: float = 10.0       # speed towards guided position targets
-    rtl_speed_mps: float = 10.0
+    guided_speed_mps: float = 10.0       # WPNAV_SPEED: AUTO and guided position targets
+    rtl_speed_mps: float = 0.0           # RTL_SPEED (0: guided_speed_mps)
     rtl_alt_m: float = 30.0              # RTL climbs to this height if lower
     cruise_speed_mps: float = 8.0        # the speed at which endurance_s is rated
     endurance_s: float = 1500.0          # flight time from full to empty at cruise speed
     hover_power_frac: float = 0.8        # power at hover relative to cruise
     low_battery_frac: float = 0.10       # failsafe RTL below this charge
     critical_battery_frac: float = 0.04  # failsafe LAND below this charge
-    failsafe_link_s: float = 5.0         # RTL after this long without the command link (0: off)
+    failsafe_link_s: float = 5.0         # FS_GCS_TIMEOUT: GCS failsafe after this long without its heartbeat
+    fs_gcs_enable: int = 0               # FS_GCS_ENABLE: 0 off (ArduCopter's default), 1 RTL, 5 LAND, ...
+    sysid_mygcs: int = 255               # SYSID_MYGCS: the ground station whose heartbeats count
+    battery_capacity_mah: float = 15_300.0
+    batt_low_volt: float = 0.0           # BATT_LOW_VOLT (V, resting pack voltage; 0 off)
+    batt_crt_volt: float = 0.0           # BATT_CRT_VOLT
+    batt_fs_low_act: int = 2             # BATT_FS_LOW_ACT: 0 none, 1 land, 2 RTL, ...
+    batt_fs_crt_act: int = 1             # BATT_FS_CRT_ACT
+    wp_radius_m: float = 2.0             # WPNAV_RADIUS: a waypoint is reached within this distance
+    cells: int = 6                       # 6S LiPo pack
+    sysid_thismav: int = 1
     velocity_timeout_s: float = 3.0      # a guided velocity target expires after this
     drag_tilt_per_mps2: float = 0.02     # tilt needed against drag: tan(tilt) = c v|v| / g
     max_step_s: float = 0.05             # integration sub-step
@@ -90,6 +107,88 @@ class _Target:
     t_set_s: float = 0.0
 
 
+# MAVLink command ids used in missions (common.xml)
+NAV_WAYPOINT, NAV_RETURN_TO_LAUNCH, NAV_LAND, NAV_TAKEOFF = 16, 20, 21, 22
+DO_CHANGE_SPEED, DO_SET_CAM_TRIGG_DIST = 178, 206
+IMAGE_START_CAPTURE, IMAGE_STOP_CAPTURE = 2000, 2001
+NAV_COMMANDS = (NAV_WAYPOINT, NAV_RETURN_TO_LAUNCH, NAV_LAND, NAV_TAKEOFF)
+
+
+@dataclass
+class MissionItem:
+    """One mission item in the vehicle's frame: ``x_m``/``y_m`` ENU, ``alt_m`` above home;
+    ``has_position`` False where latitude and longitude were 0 (ArduPilot: "here").
+    ``wire`` keeps the item as received (frame, x, y, z as in MISSION_ITEM_INT) so that a
+    download returns what was uploaded."""
+
+    seq: int
+    command: int
+    params: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    x_m: float = 0.0
+    y_m: float = 0.0
+    alt_m: float = 0.0
+    has_position: bool = True
+    autocontinue: bool = True
+    wire: tuple[int, int, int, float] = (0, 0, 0, 0.0)   # frame, x (degE7), y (degE7), z
+
+
+@dataclass(frozen=True)
+class ParamDef:
+    """An ArduCopter parameter the simulator obeys: its value is ``field`` x ``scale``
+    (``field`` in the core's SI units; e.g. RTL_ALT cm = rtl_alt_m x 100)."""
+
+    name: str
+    field: str
+    scale: float
+    mav_type: str            # INT8 | INT16 | INT32 | REAL32 (MAV_PARAM_TYPE_*)
+    lo: float
+    hi: float
+    units: str
+    doc: str
+    read_only: bool = False
+
+
+PARAMS: tuple[ParamDef, ...] = (
+    ParamDef("SYSID_THISMAV", "sysid_thismav", 1, "INT16", 1, 255, "", "MAVLink system id of this vehicle", True),
+    ParamDef("SYSID_MYGCS", "sysid_mygcs", 1, "INT16", 1, 255, "", "system id of the ground station whose "
+             "heartbeats keep the GCS failsafe off"),
+    ParamDef("FS_GCS_ENABLE", "fs_gcs_enable", 1, "INT8", 0, 7, "", "GCS failsafe: 0 disabled, 1 RTL, 2 continue "
+             "in AUTO else RTL, 3 SmartRTL or RTL (RTL here), 4 SmartRTL or LAND (RTL here), 5 LAND, 6 DO_LAND_START "
+             "or RTL (RTL here), 7 brake or LAND (LAND here)"),
+    ParamDef("FS_GCS_TIMEOUT", "failsafe_link_s", 1, "REAL32", 2, 120, "s", "GCS failsafe after this long "
+             "without a heartbeat of SYSID_MYGCS"),
+    ParamDef("RTL_ALT", "rtl_alt_m", 100, "INT32", 0, 300000, "cm", "RTL climbs to this altitude above home "
+             "first (0: return at the current altitude)"),
+    ParamDef("RTL_SPEED", "rtl_speed_mps", 100, "INT16", 0, 2000, "cm/s", "RTL ground speed (0: WPNAV_SPEED)"),
+    ParamDef("WPNAV_SPEED", "guided_speed_mps", 100, "REAL32", 10, 2000, "cm/s", "horizontal speed in AUTO and "
+             "towards guided position targets"),
+    ParamDef("WPNAV_SPEED_UP", "climb_mps", 100, "REAL32", 10, 1000, "cm/s", "climb rate"),
+    ParamDef("WPNAV_SPEED_DN", "descent_mps", 100, "REAL32", 10, 500, "cm/s", "descent rate"),
+    ParamDef("WPNAV_RADIUS", "wp_radius_m", 100, "REAL32", 5, 1000, "cm", "a waypoint is reached within this "
+             "distance"),
+    ParamDef("LAND_SPEED", "land_final_mps", 100, "INT16", 30, 200, "cm/s", "descent rate of the final landing "
+             "stage (below 10 m)"),
+    ParamDef("BATT_CAPACITY", "battery_capacity_mah", 1, "INT32", 0, 1_000_000, "mAh", "battery capacity"),
+    ParamDef("BATT_LOW_MAH", "low_battery_frac", 0, "REAL32", 0, 1_000_000, "mAh", "low-battery failsafe when "
+             "the remaining capacity falls below this (0: off)"),
+    ParamDef("BATT_CRT_MAH", "critical_battery_frac", 0, "REAL32", 0, 1_000_000, "mAh", "critical-battery "
+             "failsafe when the remaining capacity falls below this (0: off)"),
+    ParamDef("BATT_LOW_VOLT", "batt_low_volt", 1, "REAL32", 0, 100, "V", "low-battery failsafe when the "
+             "(sag-compensated) pack voltage falls below this (0: off)"),
+    ParamDef("BATT_CRT_VOLT", "batt_crt_volt", 1, "REAL32", 0, 100, "V", "critical-battery failsafe voltage "
+             "(0: off)"),
+    ParamDef("BATT_FS_LOW_ACT", "batt_fs_low_act", 1, "INT8", 0, 7, "", "low-battery action: 0 none, 1 LAND, "
+             "2 RTL, 3 SmartRTL or RTL, 4 SmartRTL or LAND, 5 terminate, 6 DO_LAND_START or RTL, 7 brake or LAND "
+             "(SmartRTL, DO_LAND_START: RTL here; terminate, brake: LAND here)"),
+    ParamDef("BATT_FS_CRT_ACT", "batt_fs_crt_act", 1, "INT8", 0, 7, "", "critical-battery action (as "
+             "BATT_FS_LOW_ACT)"),
+)
+PARAM_BY_NAME: dict[str, ParamDef] = {d.name: d for d in PARAMS}
+# FS_GCS_ENABLE / BATT_FS_*_ACT value -> the mode the simulator switches to
+_FS_GCS_MODE = {1: "RTL", 2: "RTL", 3: "RTL", 4: "RTL", 5: "LAND", 6: "RTL", 7: "LAND"}
+_BATT_ACT_MODE = {1: "LAND", 2: "RTL", 3: "RTL", 4: "RTL", 5: "LAND", 6: "RTL", 7: "LAND"}
+
+
 def _wrap180(a_deg: float) -> float:
     return (a_deg + 180.0) % 360.0 - 180.0
 
@@ -116,6 +215,93 @@ class Vehicle:
         self.speed_override_mps: float | None = None
         self.distance_flown_m = 0.0
         self.power_rel = 0.0          # power draw relative to cruise (for the current)
+        self.mission: list[MissionItem] = []   # item 0 is home (ArduPilot's convention)
+        self.mission_seq = 0                   # the current mission item
+        self._auto_started_seq = -1            # the item whose execution has begun
+        self._auto_hold_until: float | None = None
+        self._auto_done = False
+        self.cam_trigg_dist_m = 0.0            # DO_SET_CAM_TRIGG_DIST (0: off)
+        self._next_trigger_m = 0.0
+        self._triggered = False
+
+    # -------------------------------------------------------------- parameters -------
+    def get_param(self, name: str) -> float:
+        """An ArduCopter parameter's value in its documented units (KeyError if unknown)."""
+        d = PARAM_BY_NAME[name]
+        v = float(getattr(self.p, d.field))
+        if d.name in ("BATT_LOW_MAH", "BATT_CRT_MAH"):
+            return round(v * self.p.battery_capacity_mah, 1)
+        return round(v * d.scale, 6)
+
+    def set_param(self, name: str, value: float) -> tuple[bool, str]:
+        """Set a parameter (documented units); out-of-range or read-only values are refused."""
+        d = PARAM_BY_NAME.get(name)
+        if d is None:
+            return False, f"unknown parameter {name}"
+        if d.read_only:
+            return False, f"{name} is read-only in the simulator"
+        if not (math.isfinite(value) and d.lo <= value <= d.hi):
+            return False, f"{name} = {value} outside {d.lo}..{d.hi} {d.units}"
+        if d.mav_type != "REAL32":
+            value = float(round(value))
+        if d.name in ("BATT_LOW_MAH", "BATT_CRT_MAH"):
+            setattr(self.p, d.field, value / max(self.p.battery_capacity_mah, 1.0))
+        elif d.mav_type != "REAL32" and d.scale == 1:
+            setattr(self.p, d.field, int(value))
+        else:
+            setattr(self.p, d.field, value / d.scale)
+        return True, f"{name} = {value:g}"
+
+    # ---------------------------------------------------------------- mission --------
+    def set_mission(self, items: list[MissionItem]) -> None:
+        """Replace the mission (item 0: home). The current item becomes 1 (the first after home)."""
+        self.mission = list(items)
+        self.mission_seq = 1 if len(items) > 1 else 0
+        self._auto_started_seq = -1
+        self._auto_done = False
+        self._events.append(f"mission_current:{self.mission_seq}")
+
+    def set_mission_current(self, seq: int) -> tuple[bool, str]:
+        if not 0 <= seq < max(len(self.mission), 1):
+            return False, f"no mission item {seq}"
+        self.mission_seq = seq
+        self._auto_started_seq = -1
+        self._auto_done = False
+        self._events.append(f"mission_current:{seq}")
+        return True, f"mission item {seq}"
+
+    def goto(self, x_m: float, y_m: float, alt_m: float | None, speed_mps: float | None = None,
+             change_mode: bool = False) -> tuple[bool, str]:
+        """A guided go-to (MAV_CMD_DO_REPOSITION, MISSION_ITEM_INT current = 2): with
+        ``change_mode`` an airborne vehicle switches to GUIDED first."""
+        if change_mode and self.airborne and self.s.mode != "GUIDED":
+            self.set_mode("GUIDED")
+        if speed_mps is not None and speed_mps > 0 and math.isfinite(speed_mps):
+            self.speed_override_mps = min(float(speed_mps), self.p.max_speed_mps)
+        return self.set_position_target(x_m, y_m, self.s.alt_m if alt_m is None else alt_m)
+
+    def set_camera_trigger_distance(self, dist_m: float, trigger_now: bool = False) -> tuple[bool, str]:
+        """DO_SET_CAM_TRIGG_DIST: one image every ``dist_m`` metres flown (0: off)."""
+        if not (math.isfinite(dist_m) and dist_m >= 0):
+            return False, "bad distance"
+        self.cam_trigg_dist_m = float(dist_m)
+        self._next_trigger_m = self.distance_flown_m + dist_m
+        if trigger_now:
+            self._triggered = True
+        return True, "camera trigger distance"
+
+    def pop_trigger(self) -> bool:
+        """True once after a distance trigger (the state is the pose at that moment)."""
+        t, self._triggered = self._triggered, False
+        return t
+
+    # ---------------------------------------------------------------- battery --------
+    def pack_voltage_v(self, loaded: bool = True) -> float:
+        """LiPo pack voltage: about 4.15 V per cell full, 3.5 V empty, sagging under load
+        (``loaded`` False: the sag-compensated resting voltage)."""
+        s = self.s
+        cell = 3.5 + 0.65 * s.battery_frac - (0.08 * self.power_rel if (s.armed and loaded) else 0.0)
+        return cell * self.p.cells
 
     # ---------------------------------------------------------------- commands -------
     def pop_events(self) -> list[str]:
@@ -152,6 +338,8 @@ class Vehicle:
         name = MODE_NAMES.get(mode) if isinstance(mode, int) else str(mode).upper()
         if name not in MODE_NUMBERS:
             return False, f"unsupported mode {mode!r}"
+        if name == "AUTO" and len(self.mission) < 2:
+            return False, "no mission"
         if name in ("RTL", "LAND") and not self.airborne:
             if self.s.armed:
                 # on the ground: ArduPilot lands (i.e. stays) and disarms
@@ -170,6 +358,18 @@ class Vehicle:
             self._enter_rtl()
         if name == "LOITER" or (name == "GUIDED" and prev != "GUIDED"):
             self._hold_here()
+        if name == "AUTO":
+            if self.airborne:
+                self._hold_here()
+            elif self.s.armed:
+                first = next((it for it in self.mission[1:] if it.command in NAV_COMMANDS), None)
+                if first is None or first.command != NAV_TAKEOFF:
+                    self.s.mode = prev
+                    return False, "AUTO on the ground needs a mission starting with a take-off"
+                # as ArduCopter with AUTO_OPTIONS "take off without raising the throttle"
+                self.s.on_ground = False
+            self._auto_started_seq = -1
+            self._auto_done = False
         return True, name
 
     def takeoff(self, alt_m: float) -> tuple[bool, str]:
@@ -214,10 +414,13 @@ class Vehicle:
                                yaw_deg=yaw_deg, yaw_rate_dps=yaw_rate_dps, t_set_s=self.s.t_s)
         return True, "velocity"
 
-    def heard_command_link(self, t_s: float) -> None:
-        """A valid packet from the ground arrived (resets the link-loss failsafe)."""
+    def heard_gcs_heartbeat(self, t_s: float) -> None:
+        """A HEARTBEAT of the ground station SYSID_MYGCS arrived (the GCS failsafe counts
+        from the last one; before the first, there is no GCS failsafe)."""
         self._link_last_s = t_s
         self._link_failsafe_done = False
+
+    heard_command_link = heard_gcs_heartbeat
 
     @property
     def link_silence_s(self) -> float | None:
@@ -238,6 +441,8 @@ class Vehicle:
         while self.s.t_s < t_s - 1e-9:
             dt = min(self.p.max_step_s, t_s - self.s.t_s)
             self._step(dt)
+            if self._triggered:
+                break      # a distance trigger: the caller takes the image at this pose
         return self.s
 
     def _hold_here(self) -> None:
@@ -255,23 +460,27 @@ class Vehicle:
     def _failsafes(self) -> None:
         if not self.airborne:
             return
-        frac = self.s.battery_frac
-        if frac <= self.p.critical_battery_frac and self._battery_failsafe != "critical":
+        p, frac, volt = self.p, self.s.battery_frac, self.pack_voltage_v(loaded=False)
+        crit = (p.critical_battery_frac > 0 and frac <= p.critical_battery_frac) or (0 < volt <= p.batt_crt_volt)
+        low = (p.low_battery_frac > 0 and frac <= p.low_battery_frac) or (0 < volt <= p.batt_low_volt)
+        if crit and self._battery_failsafe != "critical":
             self._battery_failsafe = "critical"
-            if self.s.mode != "LAND":
-                self.set_mode("LAND")
-                self._events.append("failsafe_battery_land")
-        elif frac <= self.p.low_battery_frac and not self._battery_failsafe:
+            self._failsafe_to(_BATT_ACT_MODE.get(p.batt_fs_crt_act), "failsafe_battery")
+        elif low and not self._battery_failsafe:
             self._battery_failsafe = "low"
-            if self.s.mode not in ("RTL", "LAND"):
-                self.set_mode("RTL")
-                self._events.append("failsafe_battery_rtl")
-        if (self.p.failsafe_link_s > 0 and self._link_last_s is not None and not self._link_failsafe_done
-                and self.s.t_s - self._link_last_s > self.p.failsafe_link_s):
+            self._failsafe_to(_BATT_ACT_MODE.get(p.batt_fs_low_act), "failsafe_battery")
+        if (p.fs_gcs_enable and p.failsafe_link_s > 0 and self._link_last_s is not None
+                and not self._link_failsafe_done and self.s.t_s - self._link_last_s > p.failsafe_link_s):
             self._link_failsafe_done = True
-            if self.s.mode not in ("RTL", "LAND"):
-                self.set_mode("RTL")
-                self._events.append("failsafe_link_rtl")
+            if not (p.fs_gcs_enable == 2 and self.s.mode == "AUTO"):
+                self._failsafe_to(_FS_GCS_MODE.get(int(p.fs_gcs_enable)), "failsafe_link")
+
+    def _failsafe_to(self, mode: str | None, event: str) -> None:
+        """Switch to the failsafe's mode (never from LAND to RTL; None: no action)."""
+        if mode is None or self.s.mode == mode or self.s.mode == "LAND":
+            return
+        self.set_mode(mode)
+        self._events.append(f"{event}_{mode.lower()}")
 
     def _horizontal_to(self, x_m: float, y_m: float, speed_mps: float) -> tuple[float, float]:
         """Desired velocity towards a point, slowing so that it can stop there."""
@@ -296,20 +505,119 @@ class Vehicle:
         if mode == "LAND":
             return 0.0, 0.0, -self._descent_limit(), None, None
         if mode == "RTL":
-            if self._rtl_phase == "climb":
-                if s.alt_m >= self._rtl_cruise_alt - 0.5:
-                    self._rtl_phase = "return"
-                else:
-                    ve, vn = self._horizontal_to(self._rtl_xy[0], self._rtl_xy[1], p.rtl_speed_mps)
-                    return ve, vn, p.climb_mps, None, None
-            if self._rtl_phase == "return":
-                if math.hypot(self.home[0] - s.x_m, self.home[1] - s.y_m) < 2.0 and s.ground_speed_mps < 0.5:
-                    self._rtl_phase = "land"
-                else:
-                    ve, vn = self._horizontal_to(*self.home, self.speed_override_mps or p.rtl_speed_mps)
-                    return ve, vn, self._vertical_to(self._rtl_cruise_alt), None, None
-            ve, vn = self._horizontal_to(*self.home, 2.0)
-            return ve, vn, -self._descent_limit(), None, None
+            return self._rtl_desired()
+        if mode == "AUTO":
+            got = self._auto_desired()
+            if got is not None:
+                return got
+        return self._target_desired()
+
+    def _rtl_desired(self) -> tuple[float, float, float, float | None, float | None]:
+        s, p = self.s, self.p
+        rtl_speed = p.rtl_speed_mps or p.guided_speed_mps
+        if self._rtl_phase == "climb":
+            if s.alt_m >= self._rtl_cruise_alt - 0.5:
+                self._rtl_phase = "return"
+            else:
+                ve, vn = self._horizontal_to(self._rtl_xy[0], self._rtl_xy[1], rtl_speed)
+                return ve, vn, p.climb_mps, None, None
+        if self._rtl_phase == "return":
+            if math.hypot(self.home[0] - s.x_m, self.home[1] - s.y_m) < 2.0 and s.ground_speed_mps < 0.5:
+                self._rtl_phase = "land"
+            else:
+                ve, vn = self._horizontal_to(*self.home, self.speed_override_mps or rtl_speed)
+                return ve, vn, self._vertical_to(self._rtl_cruise_alt), None, None
+        ve, vn = self._horizontal_to(*self.home, 2.0)
+        return ve, vn, -self._descent_limit(), None, None
+
+    def _advance_mission(self) -> None:
+        it = self.mission[self.mission_seq]
+        if it.command in NAV_COMMANDS:
+            self._events.append(f"mission_item_reached:{it.seq}")
+        if self.mission_seq + 1 < len(self.mission):
+            self.mission_seq += 1
+            self._events.append(f"mission_current:{self.mission_seq}")
+        else:
+            self._auto_done = True
+            self._events.append("mission_complete")
+            self._hold_here()
+        self._auto_started_seq = -1
+        self._auto_hold_until = None
+
+    def _auto_desired(self) -> tuple[float, float, float, float | None, float | None] | None:
+        """AUTO: execute mission items from ``mission_seq``; None: fly the ``_target``
+        (a hold after the mission's end)."""
+        s, p = self.s, self.p
+        for _ in range(len(self.mission) + 1):     # DO items complete at once
+            if self._auto_done or not self.mission:
+                return None
+            if self.mission_seq == 0:               # home is not flown
+                self.mission_seq = 1 if len(self.mission) > 1 else 0
+                if self.mission_seq == 0:
+                    return None
+            it = self.mission[self.mission_seq]
+            start = self._auto_started_seq != it.seq
+            self._auto_started_seq = it.seq
+            c = it.command
+            if c == NAV_TAKEOFF:
+                if start:
+                    s.on_ground = False
+                    self._target = _Target("takeoff", s.x_m, s.y_m, max(it.alt_m, 1.0), t_set_s=s.t_s)
+                if s.alt_m >= max(it.alt_m, 1.0) - 0.5:
+                    self._advance_mission()
+                    continue
+                return self._vertical_only(self._target.x_m, self._target.y_m, self._target.alt_m)
+            if c == NAV_WAYPOINT:
+                if start:
+                    x, y = (it.x_m, it.y_m) if it.has_position else (s.x_m, s.y_m)
+                    alt = it.alt_m if it.alt_m > 0 else s.alt_m
+                    self._target = _Target("position", x, y, max(alt, 1.0), t_set_s=s.t_s)
+                t = self._target
+                if (math.hypot(t.x_m - s.x_m, t.y_m - s.y_m) <= max(p.wp_radius_m, 0.5)
+                        and abs(t.alt_m - s.alt_m) < 1.0):
+                    if self._auto_hold_until is None:
+                        self._auto_hold_until = s.t_s + max(it.params[0], 0.0)
+                    if s.t_s >= self._auto_hold_until:
+                        self._advance_mission()
+                        continue
+                speed = self.speed_override_mps or p.guided_speed_mps
+                ve, vn = self._horizontal_to(t.x_m, t.y_m, speed)
+                return ve, vn, self._vertical_to(t.alt_m), None, None
+            if c == NAV_RETURN_TO_LAUNCH:
+                if start:
+                    self._enter_rtl()
+                return self._rtl_desired()
+            if c == NAV_LAND:
+                if start:
+                    x, y = (it.x_m, it.y_m) if it.has_position else (s.x_m, s.y_m)
+                    self._target = _Target("position", x, y, s.alt_m, t_set_s=s.t_s)
+                t = self._target
+                if math.hypot(t.x_m - s.x_m, t.y_m - s.y_m) > 2.0:
+                    ve, vn = self._horizontal_to(t.x_m, t.y_m, self.speed_override_mps or p.guided_speed_mps)
+                    return ve, vn, 0.0, None, None
+                ve, vn = self._horizontal_to(t.x_m, t.y_m, 2.0)
+                return ve, vn, -self._descent_limit(), None, None
+            # DO items: act and go on
+            if c == DO_CHANGE_SPEED:
+                if it.params[1] > 0 and math.isfinite(it.params[1]):
+                    self.speed_override_mps = min(float(it.params[1]), p.max_speed_mps)
+            elif c == IMAGE_START_CAPTURE:
+                self._events.append(f"camera_start:{it.params[1]:g}:{int(it.params[2])}")
+            elif c == IMAGE_STOP_CAPTURE:
+                self._events.append("camera_stop")
+            elif c == DO_SET_CAM_TRIGG_DIST:
+                self.set_camera_trigger_distance(float(it.params[0]), bool(it.params[2]))
+            else:
+                self._events.append(f"mission_item_skipped:{it.seq}:{c}")
+            self._advance_mission()
+        return None
+
+    def _vertical_only(self, x_m: float, y_m: float, alt_m: float):
+        ve, vn = self._horizontal_to(x_m, y_m, 2.0)
+        return ve, vn, self._vertical_to(alt_m), None, None
+
+    def _target_desired(self) -> tuple[float, float, float, float | None, float | None]:
+        s, p = self.s, self.p
         t = self._target
         if t is None:
             return 0.0, 0.0, 0.0, None, None
@@ -375,6 +683,9 @@ class Vehicle:
         s.y_m += 0.5 * (vn0 + s.vn_mps) * dt
         s.alt_m += s.vu_mps * dt
         self.distance_flown_m += s.ground_speed_mps * dt
+        if self.cam_trigg_dist_m > 0 and self.distance_flown_m >= self._next_trigger_m:
+            self._next_trigger_m += self.cam_trigg_dist_m
+            self._triggered = True
         # tilt from acceleration and drag, in the body frame
         ae, an = dve / dt, dvn / dt
         h = math.radians(s.heading_deg)
@@ -444,6 +755,12 @@ class CameraTimer:
     def stop(self) -> None:
         self.next_s = None
         self.remaining = None
+
+    def take_now(self) -> int:
+        """An image outside the interval schedule (a distance trigger): its index."""
+        idx = self.image_count
+        self.image_count += 1
+        return idx
 
     def take(self) -> tuple[float, int]:
         """Consume the due capture: returns (capture time, image index)."""
