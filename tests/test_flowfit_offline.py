@@ -67,7 +67,7 @@ def test_cf_netcdf_read_by_xarray(outputs):
         assert ds["u"].attrs["units"] == "m s-1"
         assert ds["lat"].attrs["standard_name"] == "latitude" and ds["lon"].attrs["standard_name"] == "longitude"
         assert "lat" in ds["u"].coords and "lon" in ds["u"].coords
-        assert ds["u"].shape == (1, sc.grid.ny, sc.grid.nx)
+        assert ds["u"].shape == (3, sc.grid.ny, sc.grid.nx)   # the window's start, middle and end of validity
         assert ds["crs"].attrs["grid_mapping_name"] == "transverse_mercator"
         assert np.datetime64(ds["time"].values[0], "s").astype(int) == int(sc.missions[0].start_s)
         # land is missing, sea has the field; lat/lon match the scenario frame
@@ -92,8 +92,8 @@ def test_several_windows_in_one_cf_file(tmp_path):
                        E_d_mps=0.01 * k, D_m2s=0.5) for k, t in ((2, 1200.0), (1, 600.0))]
     write_flows_netcdf(tmp_path / "flows.nc", sc, flows)
     with xr.open_dataset(tmp_path / "flows.nc") as ds:
-        assert ds["u"].shape == (2, g.ny, g.nx)
+        assert ds["u"].shape == (6, g.ny, g.nx)   # each window at its start, middle and end of validity
         # sorted by validity time
-        assert np.nanmax(ds["u"].values[0]) == pytest.approx(0.1) and np.nanmax(ds["u"].values[1]) == pytest.approx(0.2)
-        assert list(ds["E_d"].values) == pytest.approx([0.01, 0.02])
+        assert np.nanmax(ds["u"].values[0]) == pytest.approx(0.1) and np.nanmax(ds["u"].values[3]) == pytest.approx(0.2)
+        assert list(ds["E_d"].values) == pytest.approx([0.01] * 3 + [0.02] * 3)
         assert ds["v"].attrs["standard_name"] == "northward_sea_water_velocity"

@@ -84,7 +84,8 @@ class UavAgent:
     def __init__(self, scenario: Scenario, uav_id: int, url: str, state_dir: Path, clock: MissionClock, bus: Any,
                  *, signing_key: bytes | None = None, on_gcs_loss: str = "hold", vehicle_sysid: int | None = None,
                  command_timeout_s: float = 10.0, fence_margin_m: float = 50.0, ack_grace_s: float = 12.0,
-                 max_setpoint_wall_hz: float = 150.0, baud: int = 57600) -> None:
+                 max_setpoint_wall_hz: float = 150.0, baud: int = 57600,
+                 vehicle_params: dict[str, float] | None = None) -> None:
         self.scenario, self.uav_id, self.clock, self.bus = scenario, uav_id, clock, bus
         self.keys = Keys(scenario.name)
         self.frame = scenario.frame
@@ -131,6 +132,12 @@ class UavAgent:
         self._wake = threading.Event()
         self._last_status_wall = 0.0
         self._bad_log_wall = 0.0
+        # vehicle parameters the agent sets at connect (PARAM_SET until PARAM_VALUE confirms):
+        # FS_GCS_ENABLE, because ArduCopter's GCS failsafe is off unless it is set
+        self.params_wanted: dict[str, float] = dict(vehicle_params or {})
+        self.params_confirmed: set[str] = set()
+        self._param_tries = 0
+        self._param_last_wall = -math.inf
 
     # ------------------------------------------------------------ bus inputs -------
     def on_command(self, _key: str, cmd: UavCommand) -> None:
@@ -248,6 +255,14 @@ class UavAgent:
             # images the camera has taken that never reached us (lost at the end of a run)
             for idx in range(self.max_image_index + 1, int(msg.image_count)):
                 self.missing.setdefault(idx, [-math.inf, 0])
+        elif mtype == "PARAM_VALUE":
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+            name = name.split("\x00")[0]
+            want = self.params_wanted.get(name)
+            if want is not None and abs(float(msg.param_value) - want) <= 1e-3 * max(1.0, abs(want)):
+                if name not in self.params_confirmed:
+                    log.info("vehicle parameter %s = %g", name, want)
+                self.params_confirmed.add(name)
         elif mtype == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             log.info("vehicle: %s", text.rstrip("\x00"))
@@ -302,6 +317,33 @@ class UavAgent:
             del self.missing[idx]
             self.counters["captures_unrecovered"] += 1
             log.error("capture %d-%d never arrived from the vehicle", self.uav_id, idx)
+
+    PARAM_RETRY_WALL_S = 1.0
+    PARAM_TRIES = 10
+
+    @property
+    def params_ready(self) -> bool:
+        """The wanted parameters are confirmed, or the vehicle never answered them (a
+        vehicle without them, e.g. not ArduPilot: logged once, then the mission goes on)."""
+        return set(self.params_wanted) <= self.params_confirmed or self._param_tries >= self.PARAM_TRIES
+
+    def set_vehicle_params(self, now: float) -> None:
+        """PARAM_SET of each wanted parameter not yet confirmed by a PARAM_VALUE, once a
+        second (wall) while the vehicle is heard, up to PARAM_TRIES times."""
+        if self.params_ready or now - self.v.heartbeat_t > 2.0:
+            return
+        if time.monotonic() - self._param_last_wall < self.PARAM_RETRY_WALL_S:
+            return
+        self._param_last_wall = time.monotonic()
+        self._param_tries += 1
+        for name, value in self.params_wanted.items():
+            if name not in self.params_confirmed:
+                ptype = mavlink.MAV_PARAM_TYPE_REAL32 if value != int(value) else mavlink.MAV_PARAM_TYPE_INT32
+                self.conn.mav.param_set_send(self.vehicle_sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, name.encode(),
+                                             float(value), ptype)
+        if self.params_ready:
+            log.error("vehicle did not confirm parameters %s: flying with its own settings",
+                      sorted(set(self.params_wanted) - self.params_confirmed))
 
     def _command_long(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
@@ -365,7 +407,7 @@ class UavAgent:
             armed=v.armed, mode=v.mode, alt_m=v.alt_m if math.isfinite(v.alt_m) else 0.0,
             battery_remaining_s=v.battery_remaining_s, dist_home_m=self._dist_home(xy), camera_on=v.camera_on,
             gcs_alive=self.gcs_alive, command=cmd, command_age_s=now - rx_t, operator_home=home,
-            outside_fence=outside)
+            outside_fence=outside, vehicle_ready=self.params_ready)
 
     def control(self, now: float) -> None:
         obs = self.observe(now)
@@ -458,6 +500,7 @@ class UavAgent:
         while not self.stop.is_set():
             now = self.clock.now()
             self._receive(now)
+            self.set_vehicle_params(now)
             self.control(now)
             self.request_missing_captures(now)
             scale = self.clock.scale
@@ -524,6 +567,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fence-margin-m", type=float, default=50.0)
     ap.add_argument("--max-setpoint-wall-hz", type=float, default=150.0,
                     help="cap on the guided-target stream in wall time (8 Hz mission time below it)")
+    ap.add_argument("--fs-gcs-enable", type=int, default=1,
+                    help="FS_GCS_ENABLE the agent sets on the vehicle at connect (ArduCopter: 0 off, 1 RTL, "
+                         "5 LAND; its default is off); -1 leaves the vehicle's setting")
+    ap.add_argument("--vehicle-param", action="append", default=[], metavar="NAME=VALUE",
+                    help="another vehicle parameter to set at connect (repeatable), e.g. FS_GCS_TIMEOUT=5")
     ap.add_argument("--ack-grace-s", type=float, default=12.0,
                     help="wall seconds the GCS must stay alive after a record for it to count as delivered")
     return ap
@@ -535,6 +583,12 @@ def main(argv: list[str]) -> int:
     try:
         scenario.uav(args.id)
         key = parse_signing_key(args.signing_key) if args.signing_key else None
+        vehicle_params = {"FS_GCS_ENABLE": float(args.fs_gcs_enable)} if args.fs_gcs_enable >= 0 else {}
+        for text in args.vehicle_param:
+            name, sep, value = text.partition("=")
+            if not sep:
+                raise ValueError(f"--vehicle-param {text!r}: expected NAME=VALUE")
+            vehicle_params[name.strip().upper()] = float(value)
     except (KeyError, ValueError) as exc:
         log.error("%s", exc)
         return 2
@@ -551,7 +605,7 @@ def main(argv: list[str]) -> int:
                      on_gcs_loss=args.on_gcs_loss, vehicle_sysid=args.vehicle_sysid,
                      command_timeout_s=args.command_timeout_s, fence_margin_m=args.fence_margin_m,
                      ack_grace_s=args.ack_grace_s, max_setpoint_wall_hz=args.max_setpoint_wall_hz,
-                     baud=args.baud)
+                     baud=args.baud, vehicle_params=vehicle_params)
     bus.subscribe(keys.uav_command(args.id), agent.on_command, expect=UavCommand, maxsize=100)
     bus.subscribe(keys.operator_action(f"uav-{args.id}"), agent.on_operator, expect=OperatorAction, maxsize=100)
     bus.subscribe(keys.clock, lambda _k, st: clock.update(st), expect=ClockState, maxsize=10)

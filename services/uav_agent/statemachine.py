@@ -66,6 +66,7 @@ class Observation:
     command_age_s: float = math.inf
     operator_home: bool = False        # operator asked to send the UAV home
     outside_fence: bool = False        # beyond the geofence by more than its margin
+    vehicle_ready: bool = True         # the agent's vehicle set-up (parameters, mission upload) is done
 
 
 @dataclass
@@ -131,7 +132,7 @@ class MissionStateMachine:
         if self.state == S.PREFLIGHT:
             # a UAV launches on the GCS's order only: before the search starts (the GCS
             # sends no command) it stays on the ground with its battery full
-            if self.gcs_lost(o) or o.command.action not in ("search", "resume"):
+            if self.gcs_lost(o) or o.command.action not in ("search", "resume") or not o.vehicle_ready:
                 return []
             if o.mode == "GUIDED":
                 self._go(t, S.ARMING)
