@@ -112,3 +112,25 @@ def test_user_pymavlink_script_flies_the_simulator(tmp_path):
     assert images >= 6                           # 3 s wall x 8 = 24 mission s at one per 2 s
     assert "reached position target" in out and "landed and disarmed in mode 6" in out
     assert len(list((tmp_path / "img").glob("*.jpg"))) >= images
+
+
+def test_script_without_heartbeat_is_not_sent_home(tmp_path):
+    """simulators/uav/examples/stream_velocity.py sends no HEARTBEAT (as most published
+    pymavlink examples): with FS_GCS_ENABLE = 1 the vehicle still never heard a GCS, so,
+    as ArduCopter, it has no GCS failsafe and flies the setpoints for 40 mission s (8 x
+    the FS_GCS_TIMEOUT of 5 s)."""
+    port = udp_port()
+    sim = _sim(tmp_path, port, 4.0, "--param", "FS_GCS_ENABLE=1", "--failsafe-link-s", "5")
+    try:
+        r = subprocess.run([sys.executable, str(REPO / "simulators/uav/examples/stream_velocity.py"), "--connect",
+                            f"udpin:127.0.0.1:{port}", "--alt", "15", "--vn", "4", "--stream-s", "10"],
+                           capture_output=True, text=True, timeout=120, env=dict(os.environ, MAVLINK20="1"))
+    finally:
+        sim.stop()
+    out = r.stdout
+    assert r.returncode == 0, out + r.stderr + sim.log_path.read_text()
+    assert "armed" in out and "at 1" in out
+    last = next(line for line in out.splitlines() if line.startswith("mode "))
+    assert last.startswith("mode GUIDED custom_mode 4"), last
+    assert 3.5 < float(last.split()[-2]) < 4.5, last
+    assert "FAILSAFE" not in sim.log_path.read_text()
