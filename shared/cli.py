@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "web": ("services.web.server:main", "live GCS map in the browser"),
     "demo": ("services.mission.demo:main", "run the Valun Bay search mission end to end"),
     "bench": ("shared.bench:main", "benchmarks printing JSON: flowfit | solver | field | detector | mission"),
+    "plan": ("services.uav_agent.plan:main", "write the IAMSAR pattern as a QGroundControl .plan and a waypoint file"),
 }
 
 

@@ -32,6 +32,7 @@ import numpy as np
 from services.uav_agent.guidance import Fence, GuidanceConfig, Setpoint, guide
 from services.uav_agent.journal import Journal
 from services.uav_agent.link import Rate, TlogWriter, mavlink, open_mavlink, parse_signing_key
+from services.uav_agent.mission_upload import MissionUploader, WireItem
 from services.uav_agent.statemachine import Action, AgentConfig, MissionStateMachine, Observation, State
 from shared.camera import footprint_enu, quat_to_matrix
 from shared.clock import MissionClock
@@ -42,7 +43,7 @@ from shared.scenario import Scenario, load_scenario
 
 log = logging.getLogger("valun.uav_agent")
 
-MODE_NUMBERS = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
+MODE_NUMBERS = {"STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 MODE_NAMES = {v: k for k, v in MODE_NUMBERS.items()}
 MASK_VELOCITY_YAW = 0b0000_1001_1100_0111   # use vx, vy, vz, yaw
 MASK_POSITION_YAW = 0b0000_1001_1111_1000   # use lat, lon, alt, yaw
@@ -85,7 +86,7 @@ class UavAgent:
                  *, signing_key: bytes | None = None, on_gcs_loss: str = "hold", vehicle_sysid: int | None = None,
                  command_timeout_s: float = 10.0, fence_margin_m: float = 50.0, ack_grace_s: float = 12.0,
                  max_setpoint_wall_hz: float = 150.0, baud: int = 57600,
-                 vehicle_params: dict[str, float] | None = None) -> None:
+                 vehicle_params: dict[str, float] | None = None, mission: list[WireItem] | None = None) -> None:
         self.scenario, self.uav_id, self.clock, self.bus = scenario, uav_id, clock, bus
         self.keys = Keys(scenario.name)
         self.frame = scenario.frame
@@ -96,7 +97,12 @@ class UavAgent:
         self.sm = MissionStateMachine(AgentConfig(takeoff_alt_m=self.spec.altitude_m,
                                                   camera_interval_s=scenario.camera.interval_s,
                                                   on_gcs_loss=on_gcs_loss, command_timeout_s=command_timeout_s,
-                                                  reserve_s=self.spec.reserve_s))
+                                                  reserve_s=self.spec.reserve_s,
+                                                  flight_mode="AUTO" if mission else "GUIDED"))
+        # AUTO mode: the mission (e.g. `valun plan`'s) is uploaded before the launch and flown
+        # by the vehicle itself; the agent streams no guided setpoints then
+        self.uploader = MissionUploader(mission) if mission else None
+        self._upload_failed_wall = -math.inf
         state_dir.mkdir(parents=True, exist_ok=True)
         stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(clock.now()))
         self.tlog = TlogWriter(state_dir / f"uav{uav_id}-{stamp}.tlog")
@@ -255,6 +261,18 @@ class UavAgent:
             # images the camera has taken that never reached us (lost at the end of a run)
             for idx in range(self.max_image_index + 1, int(msg.image_count)):
                 self.missing.setdefault(idx, [-math.inf, 0])
+        elif mtype in ("MISSION_REQUEST_INT", "MISSION_REQUEST") and self.uploader is not None:
+            it = self.uploader.on_request(int(msg.seq), time.monotonic())
+            if it is not None:
+                self.conn.mav.mission_item_int_send(self.vehicle_sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, it.seq, it.frame,
+                                                    it.command, 0, it.autocontinue, it.p1, it.p2, it.p3, it.p4, it.x,
+                                                    it.y, it.z, 0)
+        elif mtype == "MISSION_ACK" and self.uploader is not None and msg.mission_type == 0:
+            self.uploader.on_ack(int(msg.type))
+            if self.uploader.state == "done":
+                log.info("mission of %d items uploaded", self.uploader.count)
+            elif self.uploader.state == "failed":
+                log.error("mission upload failed: %s", self.uploader.detail)
         elif mtype == "PARAM_VALUE":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
             name = name.split("\x00")[0]
@@ -345,6 +363,26 @@ class UavAgent:
             log.error("vehicle did not confirm parameters %s: flying with its own settings",
                       sorted(set(self.params_wanted) - self.params_confirmed))
 
+    def upload_mission(self, now: float) -> None:
+        """Drive the mission upload (services.uav_agent.mission_upload) once the vehicle is
+        heard; a failed upload starts again after 3 s (wall)."""
+        up = self.uploader
+        if up is None or up.state == "done" or now - self.v.heartbeat_t > 2.0:
+            return
+        if up.state == "failed":
+            if not math.isfinite(self._upload_failed_wall):
+                self._upload_failed_wall = time.monotonic()
+            if time.monotonic() - self._upload_failed_wall < 3.0:
+                return
+            self._upload_failed_wall = -math.inf
+            up.restart()
+        if up.poll(time.monotonic()):
+            self.conn.mav.mission_count_send(self.vehicle_sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, up.count, 0)
+
+    @property
+    def vehicle_ready(self) -> bool:
+        return self.params_ready and (self.uploader is None or self.uploader.state == "done")
+
     def _command_long(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
         self.conn.mav.command_long_send(self.vehicle_sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, command, 0, *p)
@@ -407,7 +445,7 @@ class UavAgent:
             armed=v.armed, mode=v.mode, alt_m=v.alt_m if math.isfinite(v.alt_m) else 0.0,
             battery_remaining_s=v.battery_remaining_s, dist_home_m=self._dist_home(xy), camera_on=v.camera_on,
             gcs_alive=self.gcs_alive, command=cmd, command_age_s=now - rx_t, operator_home=home,
-            outside_fence=outside, vehicle_ready=self.params_ready)
+            outside_fence=outside, vehicle_ready=self.vehicle_ready)
 
     def control(self, now: float) -> None:
         obs = self.observe(now)
@@ -501,6 +539,8 @@ class UavAgent:
             now = self.clock.now()
             self._receive(now)
             self.set_vehicle_params(now)
+            if self.params_ready:
+                self.upload_mission(now)
             self.control(now)
             self.request_missing_captures(now)
             scale = self.clock.scale
@@ -527,6 +567,23 @@ class UavAgent:
             self.conn.close()
         except Exception:
             pass
+
+
+def read_mission_file(path: Path) -> list[WireItem]:
+    """A .plan (JSON) or QGC WPL 110 file as the upload's items (home first)."""
+    import json
+
+    from services.uav_agent import mission_files as mf
+    from services.uav_agent.mission_upload import wire_items
+
+    text = Path(path).read_text()
+    if text.lstrip().startswith("{"):
+        home, items = mf.parse_qgc_plan(json.loads(text))
+    else:
+        home, items = mf.parse_qgc_wpl(text)
+    if not items:
+        raise ValueError(f"{path}: no mission items")
+    return wire_items(home, items)
 
 
 def connect_bus(stop: threading.Event, timeout_s: float = math.inf, retry_s: float = 2.0) -> Any:
@@ -572,6 +629,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "5 LAND; its default is off); -1 leaves the vehicle's setting")
     ap.add_argument("--vehicle-param", action="append", default=[], metavar="NAME=VALUE",
                     help="another vehicle parameter to set at connect (repeatable), e.g. FS_GCS_TIMEOUT=5")
+    ap.add_argument("--mission-file", type=Path, default=None,
+                    help="fly this mission in AUTO instead of streaming guided setpoints: a QGroundControl .plan or "
+                         "a QGC WPL 110 waypoint file (e.g. from `valun plan`), uploaded before the launch")
     ap.add_argument("--ack-grace-s", type=float, default=12.0,
                     help="wall seconds the GCS must stay alive after a record for it to count as delivered")
     return ap
@@ -589,7 +649,8 @@ def main(argv: list[str]) -> int:
             if not sep:
                 raise ValueError(f"--vehicle-param {text!r}: expected NAME=VALUE")
             vehicle_params[name.strip().upper()] = float(value)
-    except (KeyError, ValueError) as exc:
+        mission = read_mission_file(args.mission_file) if args.mission_file else None
+    except (KeyError, ValueError, OSError) as exc:
         log.error("%s", exc)
         return 2
     clock = MissionClock.from_env()
@@ -605,7 +666,7 @@ def main(argv: list[str]) -> int:
                      on_gcs_loss=args.on_gcs_loss, vehicle_sysid=args.vehicle_sysid,
                      command_timeout_s=args.command_timeout_s, fence_margin_m=args.fence_margin_m,
                      ack_grace_s=args.ack_grace_s, max_setpoint_wall_hz=args.max_setpoint_wall_hz,
-                     baud=args.baud, vehicle_params=vehicle_params)
+                     baud=args.baud, vehicle_params=vehicle_params, mission=mission)
     bus.subscribe(keys.uav_command(args.id), agent.on_command, expect=UavCommand, maxsize=100)
     bus.subscribe(keys.operator_action(f"uav-{args.id}"), agent.on_operator, expect=OperatorAction, maxsize=100)
     bus.subscribe(keys.clock, lambda _k, st: clock.update(st), expect=ClockState, maxsize=10)

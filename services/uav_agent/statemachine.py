@@ -48,6 +48,7 @@ class AgentConfig:
     descent_mps: float = 1.5           # mean descent rate of the final landing
     retry_s: float = 3.0
     vehicle_timeout_s: float = 5.0     # no heartbeat for this long: vehicle lost
+    flight_mode: str = "GUIDED"        # GUIDED: the agent streams setpoints; AUTO: the vehicle flies its mission
 
 
 @dataclass
@@ -184,17 +185,20 @@ class MissionStateMachine:
             self._go(t, S.LAND, "GCS land order")
             return self._retry(t, Action("set_mode", "LAND")) + self._retry(t, Action("camera_stop"))
         if self.state == S.PAUSED:
-            if o.mode == "GUIDED":
+            if o.mode == self.cfg.flight_mode:
                 self._go(t, S.MISSION)
             return []
-        if o.mode != "GUIDED" and self.state in FLYING_STATES:
+        if o.mode != self.cfg.flight_mode and self.state in FLYING_STATES:
             self._go(t, S.PAUSED, f"vehicle in {o.mode}")
             return []
         if self.state == S.CAMERA:
-            if o.camera_on:
-                self._go(t, S.MISSION)
-            else:
+            if not o.camera_on:
                 return self._retry(t, Action("camera_start", value=self.cfg.camera_interval_s))
+            if self.cfg.flight_mode == "AUTO" and o.mode != "AUTO":
+                return self._retry(t, Action("set_mode", "AUTO"))
+            self._go(t, S.MISSION)
+        if self.cfg.flight_mode == "AUTO":
+            return []                  # the vehicle flies its mission: a silent GCS changes nothing
         if self.state == S.MISSION and not fresh:
             self._go(t, S.GCS_LOST, f"GCS lost: {self.cfg.on_gcs_loss}")
         elif self.state == S.GCS_LOST and fresh:
@@ -225,4 +229,6 @@ class MissionStateMachine:
     @property
     def controls_vehicle(self) -> bool:
         """True when the agent streams guided targets."""
+        if self.cfg.flight_mode == "AUTO":
+            return self.state == State.CAMERA      # holding in GUIDED until AUTO takes over
         return self.state in (State.MISSION, State.GCS_LOST, State.CAMERA)
