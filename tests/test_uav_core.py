@@ -344,6 +344,59 @@ def test_state_machine_respects_vehicle_failsafe_and_gcs_orders():
     assert sm.state == State.PAUSED and not sm.controls_vehicle
 
 
+def test_state_machine_auto_mission_mode():
+    """flight_mode AUTO: the launch waits for the vehicle set-up (parameters, mission
+    upload); after take-off and camera the agent switches to AUTO and streams nothing;
+    a silent GCS changes nothing; the safety rules still apply."""
+    sm = MissionStateMachine(AgentConfig(flight_mode="AUTO"))
+    sm.update(obs(1, vehicle_ready=False))
+    assert sm.state == State.PREFLIGHT
+    assert sm.update(obs(2, vehicle_ready=False)) == [] and sm.state == State.PREFLIGHT
+    assert [a.mode for a in sm.update(obs(3))] == ["GUIDED"]
+    sm.state = State.CAMERA
+    acts = sm.update(obs(4, mode="GUIDED", armed=True, alt_m=75, camera_on=True))
+    assert [(a.kind, a.mode) for a in acts] == [("set_mode", "AUTO")] and sm.controls_vehicle
+    sm.update(obs(5, mode="AUTO", armed=True, alt_m=75, camera_on=True))
+    assert sm.state == State.MISSION and not sm.controls_vehicle
+    sm.update(obs(40, mode="AUTO", armed=True, alt_m=75, camera_on=True, gcs_alive=False, command_age_s=60))
+    assert sm.state == State.MISSION
+    sm.update(obs(41, mode="LOITER", armed=True, alt_m=75, camera_on=True))
+    assert sm.state == State.PAUSED
+    sm.update(obs(42, mode="AUTO", armed=True, alt_m=75, camera_on=True))
+    assert sm.state == State.MISSION
+    acts = sm.update(obs(43, mode="AUTO", armed=True, alt_m=75, camera_on=True, operator_home=True))
+    assert sm.state == State.RETURN and ("set_mode", "RTL") in [(a.kind, a.mode) for a in acts]
+
+
+def test_mission_upload_protocol_and_files():
+    from services.uav_agent import mission_files as mf
+    from services.uav_agent.mission_upload import MissionUploader, wire_items
+
+    items = [mf.takeoff(30.0), mf.camera_interval(2.0), mf.waypoint(44.91, 14.40, 30.0), mf.return_to_launch()]
+    wire = wire_items((44.92, 14.403, 0.0), items)
+    assert [w.seq for w in wire] == [0, 1, 2, 3, 4] and wire[3].x == 449100000 and wire[0].frame == mf.FRAME_GLOBAL
+    up = MissionUploader(wire, retry_s=1.0, max_tries=3)
+    assert up.poll(0.0) and not up.poll(0.5) and up.poll(1.0)       # MISSION_COUNT re-sent until asked
+    for seq in range(5):
+        assert up.on_request(seq, 2.0 + seq).seq == seq
+    assert up.on_request(9, 8.0) is None
+    up.on_ack(0)
+    assert up.state == "done"
+    lost = MissionUploader(wire, retry_s=1.0, max_tries=2)
+    assert lost.poll(0.0) and lost.poll(1.0) and not lost.poll(2.0) and lost.state == "failed"
+    bad = MissionUploader(wire)
+    bad.poll(0.0)
+    bad.on_request(0, 0.1)
+    bad.on_ack(15)                          # MAV_MISSION_INVALID_SEQUENCE
+    assert bad.state == "failed"
+    # the two file formats hold the same mission
+    text = mf.to_qgc_wpl(44.92, 14.403, 0.0, items)
+    assert mf.parse_qgc_wpl(text) == ((44.92, 14.403, 0.0), items)
+    assert mf.parse_qgc_plan(mf.to_qgc_plan(44.92, 14.403, 0.0, items, 8.0, 8.0)) == ((44.92, 14.403, 0.0), items)
+    with pytest.raises(ValueError):
+        mf.parse_qgc_wpl("QGC WPL 110\n0\t1\t0\t16\t0\n")
+
+
 # ------------------------------------------------------------------------ journal ------
 def tel(seq, t) -> UavTelemetry:
     return UavTelemetry(1, t, 44.9, 14.4, 75, 0, 8, 0.9, 1000, "GUIDED", True, seq=seq)
