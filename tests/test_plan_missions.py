@@ -217,3 +217,33 @@ def test_agent_uploads_the_plan_and_flies_it_in_auto(plans, services, router, tm
     assert f"mission of {len(items) + 1} items uploaded" in alog
     assert "vehicle parameter FS_GCS_ENABLE = 1" in alog and "param FS_GCS_ENABLE = 1" in slog
     assert "reposition" not in slog
+
+
+def test_plan_from_a_flows_file_uses_the_gcs_station(plans, tmp_path):
+    """``--flows``: m drifted by the GCS's station core through a flows.nc (written by the
+    writer the demo uses) with the scenario's leeway lands where ``valun simulate``'s
+    preparation puts it from the same currents plus the same leeway."""
+    from services.flow_fit.cf import write_flows_netcdf
+    from services.flow_fit.fit import grid_spec
+    from services.gcs.hedac import m_centroid
+    from shared.messages import FlowField
+    from simulators.mission.run import prepare
+
+    out, _, _ = plans
+    sc = load_scenario()
+    bare = prepare(sc, 1, flow="truth", leeway=False, need_potential=False, cache_dir=out / "cache")
+    flows = [FlowField(w.t_start_s, grid_spec(sc), w.u_mps.astype(np.float32), w.v_mps.astype(np.float32),
+                       D_m2s=w.D_m2s, window=k + 1) for k, w in enumerate(bare.windows)]
+    write_flows_netcdf(tmp_path / "flows.nc", sc, flows)
+    p = subprocess.run([sys.executable, "-m", "shared.cli", "plan", "--mission", "1", "--strategy", "lawnmower",
+                        "--uav", "1", "--out", str(tmp_path), "--flows", str(tmp_path / "flows.nc")], cwd=REPO,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    summary = json.loads(p.stdout.strip().splitlines()[-1])
+    assert summary["m_from"].startswith("GCS station on ") and summary["pattern_waypoints"] >= 4
+    from services.uav_agent.plan import m_at_search_start
+
+    m_gcs, _ = m_at_search_start(sc, 1, tmp_path / "flows.nc", "truth", None)
+    m_sim = prepare(sc, 1, flow="truth", leeway=True, need_potential=False, cache_dir=out / "cache").field_at_start.m
+    c_gcs, c_sim = np.array(m_centroid(m_gcs, sc.grid)), np.array(m_centroid(m_sim, sc.grid))
+    assert np.hypot(*(c_gcs - c_sim)) < 30.0, (c_gcs, c_sim)
