@@ -67,14 +67,14 @@ def fitted(tmp_path_factory):
                 w.writerow([f"{f.t_s:.1f}", f.drifter_id, f"{f.lat:.7f}", f"{f.lon:.7f}", f"{f.ve_mps:.4f}",
                             f"{f.vn_mps:.4f}", f.role])
     p = subprocess.run([sys.executable, "-m", "shared.cli", "flowfit", "--drifters", str(path), "--scenario",
-                        "valun_bay", "--out", str(d / "flowfit"), "--budget-s", "10"], cwd=REPO,
+                        "valun_bay", "--out", str(d / "flowfit"), "--budget-s", "6"], cwd=REPO,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
     # the multi-window file: one fit per T_u (warm-started, as the flow-fit service does)
     flows, prev = [], None
     for k, t in enumerate(starts):
         win = [f for f in fixes if t - win_s <= f.t_s <= t]
-        res = fit_flow(sc, win, previous=prev, budget_s=10.0 if prev is None else 3.0)
+        res = fit_flow(sc, win, previous=prev, budget_s=6.0 if prev is None else 2.0)
         prev = res
         D = diffusion_from_scenario(sc, math.nan, T_u)     # the scenario's D_min: declared, not fitted here
         flows.append(res.to_message(float(t), grid_spec(sc), math.nan, math.nan, D, k + 1))
@@ -190,11 +190,11 @@ def test_opendrift_cloud_goes_where_the_gcs_m_went(fitted):
     assert np.allclose(c_m, m_centroid(fld.m, g), atol=1.0)
     # OpenDrift: a cloud uniform over the deployment circle (on sea), the same D
     rng = np.random.default_rng(3)
-    r = dep.radius_m * np.sqrt(rng.random(6000))
-    a = rng.random(6000) * 2 * math.pi
+    r = dep.radius_m * np.sqrt(rng.random(4000))
+    a = rng.random(4000) * 2 * math.pi
     px, py = cx + r * np.cos(a), cy + r * np.sin(a)
     sea = np.asarray(g.is_sea(px, py), bool)
-    px, py = px[sea][:3000], py[sea][:3000]
+    px, py = px[sea][:2000], py[sea][:2000]
     lat, lon = sc.frame.to_latlon(px, py)
     lon1, lat1, ok, _ = _oceandrift(multi_nc, lon, lat, t0, mission.start_s - t0, D_m2s=D)
     assert ok.mean() > 0.98

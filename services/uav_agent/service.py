@@ -131,7 +131,9 @@ class UavAgent:
         last_tel = self.journal.last_by_key.get(self.keys.uav_telemetry(uav_id))
         self.telemetry_seq = int(getattr(last_tel, "seq", 0))   # numbering goes on after a restart
         self.setpoint_rate = Rate(8.0, max_setpoint_wall_hz)   # >= 5 Hz with loop jitter
-        self.heartbeat_rate = Rate(1.0, 20.0)
+        # 2 Hz (mission), up to 50 Hz wall: several heartbeats within the vehicle's
+        # FS_GCS_TIMEOUT even on a fast mission clock
+        self.heartbeat_rate = Rate(2.0, 50.0)
         self.telemetry_rate = Rate(2.0, 10.0)
         self._lq_counts = (0, 0)
         self.stop = threading.Event()
