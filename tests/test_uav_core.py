@@ -16,7 +16,8 @@ from shared.mavlink import Rate, TlogWriter  # noqa: E402
 from services.uav_agent.statemachine import AgentConfig, MissionStateMachine, Observation, State  # noqa: E402
 from shared.geo import LocalFrame  # noqa: E402
 from shared.messages import ImageCapture, UavCommand, UavTelemetry  # noqa: E402
-from simulators.uav.vehicle import CameraTimer, GpsNoise, OutageSchedule, Vehicle, VehicleParams  # noqa: E402
+from simulators.uav.vehicle import (PARAMS, CameraTimer, GpsNoise, MissionItem, OutageSchedule, Vehicle,  # noqa: E402
+                                    VehicleParams)
 
 T0 = 1_749_032_400.0
 
@@ -111,13 +112,95 @@ def test_battery_endurance_and_failsafes():
     v.s.battery_frac = 0.101
     fly(v, 20.0, every=1.0)
     assert v.s.mode == "RTL" and "failsafe_battery_rtl" in v.pop_events()
-    # command-link loss: RTL after failsafe_link_s without the link
+    # GCS failsafe, as ArduCopter: off by default (FS_GCS_ENABLE 0) ...
+    off = flying(failsafe_link_s=5.0)
+    off.set_velocity_target(0, 8, 0)
+    off.step_to(off.s.t_s + 30.0)
+    assert off.s.mode == "GUIDED" and not any(e.startswith("failsafe") for e in off.pop_events())
+    # ... and with FS_GCS_ENABLE = 1: RTL after FS_GCS_TIMEOUT without the GCS's heartbeat
     w = flying(failsafe_link_s=5.0)
+    assert w.set_param("FS_GCS_ENABLE", 1)[0] and w.get_param("FS_GCS_TIMEOUT") == 5.0
     w.set_velocity_target(0, 8, 0)
     w.step_to(w.s.t_s + 4.0)
     assert w.s.mode == "GUIDED"
     w.step_to(w.s.t_s + 2.0)
     assert w.s.mode == "RTL" and "failsafe_link_rtl" in w.pop_events()
+    # no GCS ever heard: no GCS failsafe, whatever FS_GCS_ENABLE says
+    n = Vehicle(VehicleParams(fs_gcs_enable=1), 0.0, 0.0, T0)
+    assert n.set_mode("GUIDED")[0] and n.arm()[0] and n.takeoff(20.0)[0]
+    n.step_to(T0 + 60.0)
+    assert n.s.mode == "GUIDED" and n.s.alt_m > 19.0
+    # FS_GCS_ENABLE 5: LAND instead
+    la = flying(fs_gcs_enable=5, failsafe_link_s=3.0)
+    la.step_to(la.s.t_s + 4.0)
+    assert la.s.mode == "LAND" and "failsafe_link_land" in la.pop_events()
+    # the low-battery failsafe by voltage (BATT_LOW_VOLT, resting pack voltage) and its action
+    bv = flying()
+    assert bv.set_param("BATT_LOW_MAH", 0)[0] and bv.set_param("BATT_CRT_MAH", 0)[0]
+    assert bv.set_param("BATT_LOW_VOLT", 21.6)[0] and bv.set_param("BATT_FS_LOW_ACT", 1)[0]
+    bv.s.battery_frac = 0.16          # 6 x (3.5 + 0.65 x 0.16) = 21.62 V
+    fly(bv, 5.0, every=1.0)
+    assert bv.s.mode == "GUIDED"
+    bv.s.battery_frac = 0.14          # 21.55 V
+    fly(bv, 2.0, every=1.0)
+    assert bv.s.mode == "LAND" and "failsafe_battery_land" in bv.pop_events()
+
+
+def test_parameters_units_and_ranges():
+    """The ArduCopter subset in its documented units: RTL_ALT and WPNAV_* in cm and cm/s,
+    FS_GCS_TIMEOUT in s, BATT_*_MAH in mAh; refused out of range or unknown."""
+    v = Vehicle(VehicleParams(), 0.0, 0.0, T0)
+    names = [d.name for d in PARAMS]
+    for n in ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "RTL_ALT", "WPNAV_SPEED", "BATT_LOW_VOLT", "BATT_FS_LOW_ACT"):
+        assert n in names
+    assert v.get_param("FS_GCS_ENABLE") == 0
+    assert v.get_param("RTL_ALT") == 3000.0 and v.get_param("WPNAV_SPEED") == 1000.0
+    assert v.set_param("RTL_ALT", 4500)[0] and v.p.rtl_alt_m == 45.0
+    assert v.set_param("WPNAV_SPEED", 650)[0] and v.p.guided_speed_mps == 6.5
+    assert v.set_param("BATT_LOW_MAH", 3060)[0] and abs(v.p.low_battery_frac - 0.2) < 1e-9
+    assert v.get_param("BATT_LOW_MAH") == 3060.0
+    assert not v.set_param("FS_GCS_TIMEOUT", 1.0)[0] and v.get_param("FS_GCS_TIMEOUT") == 5.0
+    assert not v.set_param("NO_SUCH_PARAM", 1)[0]
+    assert not v.set_param("SYSID_THISMAV", 3)[0]
+    # the vehicle obeys them: RTL climbs to RTL_ALT, guided targets at WPNAV_SPEED
+    w = flying(alt=20.0)
+    assert w.set_param("RTL_ALT", 4000)[0] and w.set_param("WPNAV_SPEED", 500)[0]
+    w.set_position_target(400.0, 0.0, 20.0)
+    fly(w, 40.0, every=1.0)
+    assert 4.5 < w.s.ground_speed_mps <= 5.01
+    w.set_mode("RTL")
+    top = max(st[3] for st in fly(w, 60.0, every=1.0))
+    assert 39.0 < top < 42.0
+
+
+def test_auto_mission_items():
+    """AUTO flies take-off, waypoints at WPNAV_SPEED / DO_CHANGE_SPEED, camera items and
+    RTL, reporting each item reached."""
+    v = Vehicle(VehicleParams(), 0.0, 0.0, T0)
+    items = [MissionItem(0, 16, has_position=False), MissionItem(1, 22, alt_m=30.0),
+             MissionItem(2, 2000, (0.0, 2.0, 0.0, 0.0), has_position=False),
+             MissionItem(3, 16, x_m=300.0, y_m=0.0, alt_m=30.0), MissionItem(4, 178, (0.0, 5.0, 0.0, 0.0)),
+             MissionItem(5, 16, x_m=300.0, y_m=300.0, alt_m=30.0), MissionItem(6, 2001, has_position=False),
+             MissionItem(7, 20, has_position=False)]
+    assert not v.set_mode("AUTO")[0]                   # no mission yet
+    v.set_mission(items)
+    assert v.set_mode("GUIDED")[0] and v.arm()[0] and v.set_mode("AUTO")[0]
+    events, speeds = [], {}
+    t = T0
+    while v.s.armed and t < T0 + 600:
+        t += 0.5
+        v.step_to(t)
+        events += v.pop_events()
+        speeds.setdefault(v.mission_seq, []).append(v.s.ground_speed_mps)
+    assert not v.s.armed and math.hypot(v.s.x_m, v.s.y_m) < 2.0 and v.s.mode == "AUTO"
+    reached = [int(e.split(":")[1]) for e in events if e.startswith("mission_item_reached:")]
+    assert reached[:3] == [1, 3, 5]
+    assert "camera_start:2:0" in events and "camera_stop" in events
+    assert 9.5 < max(speeds[3]) <= 10.01 and 4.5 < max(speeds[5]) <= 5.01   # WPNAV_SPEED, then 5 m/s
+    # AUTO from the ground without a take-off first: refused
+    w = Vehicle(VehicleParams(), 0.0, 0.0, T0)
+    w.set_mission([items[0], items[3]])
+    assert w.set_mode("GUIDED")[0] and w.arm()[0] and not w.set_mode("AUTO")[0]
 
 
 def test_camera_timer_gps_noise_and_outages():
@@ -259,6 +342,59 @@ def test_state_machine_respects_vehicle_failsafe_and_gcs_orders():
     sm = MissionStateMachine(AgentConfig(), state=State.MISSION)
     sm.update(obs(1, **dict(fly, mode="LOITER"), command=cmd(), command_age_s=0))
     assert sm.state == State.PAUSED and not sm.controls_vehicle
+
+
+def test_state_machine_auto_mission_mode():
+    """flight_mode AUTO: the launch waits for the vehicle set-up (parameters, mission
+    upload); after take-off and camera the agent switches to AUTO and streams nothing;
+    a silent GCS changes nothing; the safety rules still apply."""
+    sm = MissionStateMachine(AgentConfig(flight_mode="AUTO"))
+    sm.update(obs(1, vehicle_ready=False))
+    assert sm.state == State.PREFLIGHT
+    assert sm.update(obs(2, vehicle_ready=False)) == [] and sm.state == State.PREFLIGHT
+    assert [a.mode for a in sm.update(obs(3))] == ["GUIDED"]
+    sm.state = State.CAMERA
+    acts = sm.update(obs(4, mode="GUIDED", armed=True, alt_m=75, camera_on=True))
+    assert [(a.kind, a.mode) for a in acts] == [("set_mode", "AUTO")] and sm.controls_vehicle
+    sm.update(obs(5, mode="AUTO", armed=True, alt_m=75, camera_on=True))
+    assert sm.state == State.MISSION and not sm.controls_vehicle
+    sm.update(obs(40, mode="AUTO", armed=True, alt_m=75, camera_on=True, gcs_alive=False, command_age_s=60))
+    assert sm.state == State.MISSION
+    sm.update(obs(41, mode="LOITER", armed=True, alt_m=75, camera_on=True))
+    assert sm.state == State.PAUSED
+    sm.update(obs(42, mode="AUTO", armed=True, alt_m=75, camera_on=True))
+    assert sm.state == State.MISSION
+    acts = sm.update(obs(43, mode="AUTO", armed=True, alt_m=75, camera_on=True, operator_home=True))
+    assert sm.state == State.RETURN and ("set_mode", "RTL") in [(a.kind, a.mode) for a in acts]
+
+
+def test_mission_upload_protocol_and_files():
+    from services.uav_agent import mission_files as mf
+    from services.uav_agent.mission_upload import MissionUploader, wire_items
+
+    items = [mf.takeoff(30.0), mf.camera_interval(2.0), mf.waypoint(44.91, 14.40, 30.0), mf.return_to_launch()]
+    wire = wire_items((44.92, 14.403, 0.0), items)
+    assert [w.seq for w in wire] == [0, 1, 2, 3, 4] and wire[3].x == 449100000 and wire[0].frame == mf.FRAME_GLOBAL
+    up = MissionUploader(wire, retry_s=1.0, max_tries=3)
+    assert up.poll(0.0) and not up.poll(0.5) and up.poll(1.0)       # MISSION_COUNT re-sent until asked
+    for seq in range(5):
+        assert up.on_request(seq, 2.0 + seq).seq == seq
+    assert up.on_request(9, 8.0) is None
+    up.on_ack(0)
+    assert up.state == "done"
+    lost = MissionUploader(wire, retry_s=1.0, max_tries=2)
+    assert lost.poll(0.0) and lost.poll(1.0) and not lost.poll(2.0) and lost.state == "failed"
+    bad = MissionUploader(wire)
+    bad.poll(0.0)
+    bad.on_request(0, 0.1)
+    bad.on_ack(15)                          # MAV_MISSION_INVALID_SEQUENCE
+    assert bad.state == "failed"
+    # the two file formats hold the same mission
+    text = mf.to_qgc_wpl(44.92, 14.403, 0.0, items)
+    assert mf.parse_qgc_wpl(text) == ((44.92, 14.403, 0.0), items)
+    assert mf.parse_qgc_plan(mf.to_qgc_plan(44.92, 14.403, 0.0, items, 8.0, 8.0)) == ((44.92, 14.403, 0.0), items)
+    with pytest.raises(ValueError):
+        mf.parse_qgc_wpl("QGC WPL 110\n0\t1\t0\t16\t0\n")
 
 
 # ------------------------------------------------------------------------ journal ------
