@@ -8,6 +8,7 @@ BENCHES = {
     "flowfit": "services.flow_fit.bench:main",
     "solver": "services.flow_fit.bench:solver_main",
     "field": "services.gcs.bench:main",
+    "scale": "services.gcs.bench_scale:main",
     "strategies": "simulators.mission.bench:main",
     "detector": "services.detector.bench:main",
     "mission": "services.mission.bench:main",

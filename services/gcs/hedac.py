@@ -1,12 +1,8 @@
 """HEDAC potential and UAV guidance (core, no I/O).
 
-Potential: alpha lap(u) - beta u + rho = 0 on the sea cells, rho = m / cell area (1/m^2),
-zero normal derivative on every boundary (coast and open box edges), discretised with
-the 5-point finite-volume Laplacian whose coast/edge faces carry no flux. The matrix
-(beta I - alpha L) is symmetric positive definite and fixed for a mission: it is
-factorised once (scipy.sparse.linalg.splu with a symmetric ordering) and every control
-step is one back-substitution. Land cells get the value of the nearest sea cell, so the
-gradient is defined everywhere a UAV can fly and is ~0 across the coast (Neumann).
+Potential: services/gcs/potential.py (HedacPotential, re-exported here): alpha lap(u) -
+beta u + rho = 0 on the sea cells with zero normal derivative on every boundary, solved
+directly (the reference), on a coarser lattice, or by AMG-preconditioned CG.
 
 Guidance (Dubins vehicle, constant speed): each control step the heading turns toward
 grad(u)/|grad(u)| at the UAV's position by at most ``speed / min_turn_radius * dt``,
@@ -21,67 +17,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
-from scipy import ndimage
-from scipy.sparse.linalg import splu
 
+from services.gcs.potential import HedacPotential  # noqa: F401  (re-exported)
 from shared.domain import SeaGrid
-
-
-class HedacPotential:
-    """The factorised HEDAC operator on a sea grid."""
-
-    def __init__(self, grid: SeaGrid, alpha: float = 5000.0, beta: float = 0.1, dtype=np.float32) -> None:
-        if alpha <= 0 or beta <= 0:
-            raise ValueError("alpha and beta must be positive")
-        self.grid, self.alpha, self.beta = grid, float(alpha), float(beta)
-        sea = grid.sea
-        ny, nx = grid.shape
-        self.n = int(sea.sum())
-        idx = -np.ones(grid.shape, dtype=np.int64)
-        idx[sea] = np.arange(self.n)
-        self._flat = np.flatnonzero(sea.ravel())
-        w = self.alpha / grid.cell_m ** 2
-        diag = np.full(self.n, self.beta)
-        rows, cols = [], []
-        for dj, di in ((0, 1), (1, 0)):
-            both = sea[:ny - dj, :nx - di] & sea[dj:, di:]
-            a, b = idx[:ny - dj, :nx - di][both], idx[dj:, di:][both]
-            rows += [a, b]
-            cols += [b, a]
-            np.add.at(diag, a, w)
-            np.add.at(diag, b, w)
-        r = np.concatenate(rows + [np.arange(self.n)])
-        c = np.concatenate(cols + [np.arange(self.n)])
-        vals = np.concatenate([np.full(sum(len(x) for x in rows), -w), diag])
-        self.matrix = sp.csc_matrix((vals, (r, c)), shape=(self.n, self.n))
-        # symmetric matrix: a minimum-degree ordering of A^T + A halves the fill of COLAMD.
-        # Single precision (default) halves the back-substitution's memory traffic and
-        # time; its ~1e-5 relative error is far below what steering by grad u notices.
-        self.dtype = np.dtype(dtype)
-        self._lu = splu(self.matrix.astype(self.dtype), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
-        # nearest sea cell of every cell, to extend u over land
-        _, (jn, in_) = ndimage.distance_transform_edt(~sea, return_indices=True)
-        self._nearest = (jn, in_)
-
-    def solve(self, density: np.ndarray) -> np.ndarray:
-        """u [ny, nx] for a source density [ny, nx] (1/m^2); land filled from the nearest sea."""
-        rhs = np.asarray(density, float).ravel()[self._flat]
-        # scale to O(1) so single precision keeps its relative accuracy whatever m's units
-        scale = float(np.abs(rhs).max()) or 1.0
-        x = self._lu.solve((rhs / scale).astype(self.dtype)).astype(float) * scale
-        u = np.zeros(self.grid.shape)
-        u.ravel()[self._flat] = x
-        jn, in_ = self._nearest
-        return u[jn, in_]
-
-    def gradient(self, u: np.ndarray, x_m, y_m) -> tuple[np.ndarray, np.ndarray]:
-        """grad u at points (central differences of the bilinear interpolant, one cell)."""
-        h = self.grid.cell_m
-        x, y = np.asarray(x_m, float), np.asarray(y_m, float)
-        gx = (self.grid.bilinear(u, x + h, y) - self.grid.bilinear(u, x - h, y)) / (2 * h)
-        gy = (self.grid.bilinear(u, x, y + h) - self.grid.bilinear(u, x, y - h)) / (2 * h)
-        return gx, gy
 
 
 def wrap_deg(a: float) -> float:

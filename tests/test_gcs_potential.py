@@ -1,0 +1,80 @@
+"""The HEDAC potential's solvers against the factorised reference (services/gcs/potential.py)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.gcs.bench_scale import synthetic_grid
+from services.gcs.potential import HedacPotential
+
+
+@pytest.fixture(scope="module")
+def case():
+    g = synthetic_grid(40_000, 20.0, seed=3)
+    X, Y = g.meshgrid()
+    rho = np.exp(-((X - 300.0) ** 2 + (Y + 200.0) ** 2) / (2 * 500.0 ** 2)) * g.sea
+    rho /= rho.sum() * g.cell_area_m2
+    ref = HedacPotential(g, dtype=np.float64, solver="direct")
+    return g, X, Y, rho, ref, ref.solve(rho)
+
+
+def _headings_deg(pot, u, u_ref, X, Y, g):
+    steer = g.sea & (u_ref > 0.02 * u_ref.max())
+    x, y = X[steer], Y[steer]
+    gx0, gy0 = pot.gradient(u_ref, x, y)
+    gx, gy = pot.gradient(u, x, y)
+    g0 = np.hypot(gx0, gy0)
+    strong = g0 > 0.1 * np.percentile(g0, 99)
+    return np.degrees(np.abs(np.angle((gx + 1j * gy)[strong] / (gx0 + 1j * gy0)[strong])))
+
+
+def test_auto_is_direct_on_small_grids(case):
+    g = case[0]
+    assert HedacPotential(g).solver == "direct"
+
+
+def test_coarse_lattice_steers_like_the_exact_solve(case):
+    g, X, Y, rho, ref, u_ref = case
+    pot = HedacPotential(g, dtype=np.float64, solver="coarse", coarsen=4)
+    assert pot.lattice.cell_m == 80.0 and pot.n < ref.n / 10
+    u = pot.solve(rho)
+    assert u.shape == g.shape
+    # the same potential to a few per cent where HEDAC steers by it, and the same headings
+    steer = g.sea & (u_ref > 0.02 * u_ref.max())
+    rel = np.linalg.norm((u - u_ref)[steer]) / np.linalg.norm(u_ref[steer])
+    assert rel < 0.05, rel
+    # this box is a harsh case: 12 % land in islets of 40-200 m radius, which an 80 m
+    # lattice only partly resolves (measured: median 1.9 deg, 75th percentile 5.5 deg;
+    # on Valun Bay's real coast the median is 0.4 deg, `valun bench scale`)
+    d = _headings_deg(pot, u, u_ref, X, Y, g)
+    assert np.median(d) < 2.5 and np.percentile(d, 75) < 7.0, (np.median(d), np.percentile(d, 75))
+
+
+def test_coarse_lattice_keeps_all_the_mass(case):
+    g, X, Y, rho, ref, u_ref = case
+    pot = HedacPotential(g, dtype=np.float64, solver="coarse", coarsen=5)
+    mass = (rho.ravel()[pot._fine_flat] * g.cell_area_m2)
+    rhs = np.bincount(pot._fine_to_coarse, weights=mass, minlength=pot.n)
+    assert rhs.sum() == pytest.approx(1.0, rel=1e-12)
+    # the integral of beta u equals the source's (Neumann walls everywhere: nothing leaves)
+    u = pot.solve(rho)
+    assert (pot.beta * u[g.sea].sum() * g.cell_area_m2) == pytest.approx(1.0, rel=0.03)
+
+
+def test_amg_converges_to_the_exact_solve_warm_started(case):
+    pytest.importorskip("pyamg")
+    g, X, Y, rho, ref, u_ref = case
+    pot = HedacPotential(g, dtype=np.float64, solver="amg", rtol=1e-8)
+    u = pot.solve(rho)
+    assert np.abs(u - u_ref).max() < 1e-5 * np.abs(u_ref).max()
+    cold = pot.iterations[-1]
+    pot.solve(rho * 1.001)                      # the next control step's m differs a little
+    assert pot.iterations[-1] < cold
+
+
+def test_bad_solver_settings_are_refused(case):
+    g = case[0]
+    with pytest.raises(ValueError, match="unknown potential solver"):
+        HedacPotential(g, solver="magic")
+    with pytest.raises(ValueError, match="coarsen"):
+        HedacPotential(g, solver="coarse", coarsen=0)
