@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "detect": ("services.detector.offline:main", "offline detection over a folder of images"),
     "web": ("services.web.server:main", "live GCS map in the browser"),
     "demo": ("services.mission.demo:main", "run the Valun Bay search mission end to end"),
+    "scenario": ("services.scenario_tool:main", "scenario tools: new (a search area from a coastline) | check"),
     "bench": ("shared.bench:main", "benchmarks printing JSON: flowfit | solver | field | detector | mission"),
 }
 
