@@ -78,3 +78,38 @@ def test_bad_solver_settings_are_refused(case):
         HedacPotential(g, solver="magic")
     with pytest.raises(ValueError, match="coarsen"):
         HedacPotential(g, solver="coarse", coarsen=0)
+
+
+def test_sixteen_uavs_keep_their_clearance_over_a_search(case):
+    """16 UAVs start in two columns flying head-on at each other and search the same m (HEDAC + the clearance guard, flown as
+    Dubins vehicles): every pair stays min_clearance_m apart at every control step."""
+    import math
+
+    from services.gcs.field import ProbabilityField
+    from services.gcs.hedac import GuidanceConfig, HedacController, UavState, advance_dubins, m_centroid
+    from services.gcs.sensing import Sensor, nadir_footprint
+
+    g, X, Y, rho, ref, u_ref = case
+    fld = ProbabilityField(g, rho * g.cell_area_m2)
+    cfg = GuidanceConfig()
+    pot = HedacPotential(g)
+    ctl = HedacController(pot, cfg)
+    sensor = Sensor(g, 0.68)
+    uavs = []
+    for k in range(16):                                    # two facing columns, 60 m apart, 400 m between
+        side = k % 2
+        uavs.append(UavState(k + 1, 300 + (-200 if side == 0 else 200), -200 + 60.0 * (k // 2 - 3.5),
+                             90.0 if side == 0 else 270.0, 8.0, 75.0, 0.0, 0.0, 1e6, 120.0))
+    min_sep = math.inf
+    for _ in range(200):                                   # 10 minutes
+        for uv in uavs:
+            sensor.apply(fld, uv.uav_id, nadir_footprint(uv.x_m, uv.y_m, uv.heading_deg, 95.0, 53.4))
+        cmds = {c.uav_id: c for c in ctl.commands(uavs, pot.solve(fld.density()), m_centroid(fld.m, g))}
+        for uv in uavs:
+            uv.x_m, uv.y_m, uv.heading_deg = advance_dubins(uv.x_m, uv.y_m, uv.heading_deg, cmds[uv.uav_id].turn_deg,
+                                                            uv.speed_mps, cfg.control_dt_s)
+        xy = np.array([[uv.x_m, uv.y_m] for uv in uavs])
+        d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+        min_sep = min(min_sep, float(d[np.triu_indices(16, 1)].min()))
+    assert min_sep >= cfg.min_clearance_m, min_sep
+    assert fld.eta > 0.3                                   # and they searched

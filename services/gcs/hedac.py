@@ -237,7 +237,72 @@ class HedacController:
                 wx = uav.x_m + la * math.sin(math.radians(new_heading))
                 wy = uav.y_m + la * math.cos(math.radians(new_heading))
             out.append(Command(uav.uav_id, action, new_heading, uav.speed_mps, uav.altitude_m, wx, wy, turn))
-        return out
+        return clearance_guard(active, out, cfg, self.max_turn_deg)
+
+
+def _arc_path(x: float, y: float, heading_deg: float, turn_deg: float, speed_mps: float, dt_s: float,
+              steps: int) -> np.ndarray:
+    """[steps + 1, 2] positions flying ``steps`` control periods, turning ``turn_deg`` in each."""
+    out = np.empty((steps + 1, 2))
+    out[0] = (x, y)
+    h = heading_deg
+    for k in range(steps):
+        x, y, h = advance_dubins(x, y, h, turn_deg, speed_mps, dt_s)
+        out[k + 1] = (x, y)
+    return out
+
+
+CLEARANCE_HORIZON_STEPS = 5     # 15 s at 3 s: longer than a 180 degree turn at 40 m radius and 8 m/s
+CLEARANCE_MARGIN_M = 15.0       # planned separation beyond min_clearance_m
+
+
+def clearance_guard(uavs: list[UavState], cmds: list[Command], cfg: GuidanceConfig, max_turn_deg) -> list[Command]:
+    """Keep every pair of flying UAVs at least ``min_clearance_m`` apart, whatever steered them.
+
+    Prioritised: UAVs in order of id keep their commanded turn when, flown for
+    CLEARANCE_HORIZON_STEPS control periods at a constant turn, it stays
+    min_clearance_m + CLEARANCE_MARGIN_M from the planned paths of the UAVs before them;
+    otherwise they take, of the turns {hard and half starboard, straight, half and hard
+    port}, the one whose path keeps the largest separation (ties: the nearest to the
+    command), an escape manoeuvre in the manner of Ivic, Sikirica, Crnkovic, EAAI 116
+    (2022) 105441 (collision avoidance with a minimum clearance for Dubins vehicles).
+    Landing UAVs are left alone (they are leaving the air)."""
+    by_id = {c.uav_id: c for c in cmds}
+    planned: list[np.ndarray] = []
+    need = cfg.min_clearance_m + CLEARANCE_MARGIN_M
+    out: dict[int, Command] = {}
+    for uav in sorted(uavs, key=lambda u: u.uav_id):
+        c = by_id.get(uav.uav_id)
+        if c is None:
+            continue
+        if c.action == "land" or not planned:
+            out[c.uav_id] = c
+            if c.action != "land":
+                planned.append(_arc_path(uav.x_m, uav.y_m, uav.heading_deg, c.turn_deg, uav.speed_mps,
+                                         cfg.control_dt_s, CLEARANCE_HORIZON_STEPS))
+            continue
+        mt = max_turn_deg(uav.speed_mps)
+        best = None
+        for turn in (c.turn_deg, mt, 0.5 * mt, 0.0, -0.5 * mt, -mt):
+            path = _arc_path(uav.x_m, uav.y_m, uav.heading_deg, turn, uav.speed_mps, cfg.control_dt_s,
+                             CLEARANCE_HORIZON_STEPS)
+            dmin = min(float(np.min(np.hypot(*(path - p).T))) for p in planned)
+            if turn == c.turn_deg and dmin >= need:
+                best = (turn, path)
+                break
+            key = (min(dmin, need), -abs(wrap_deg(turn - c.turn_deg)))
+            if best is None or key > best[2]:
+                best = (turn, path, key)
+        turn, path = best[0], best[1]
+        if turn != c.turn_deg:
+            heading = (uav.heading_deg + turn) % 360.0
+            la = cfg.lookahead_s * uav.speed_mps
+            wx, wy = ((c.waypoint_x_m, c.waypoint_y_m) if c.action == "return" else
+                      (uav.x_m + la * math.sin(math.radians(heading)), uav.y_m + la * math.cos(math.radians(heading))))
+            c = Command(c.uav_id, c.action, heading, c.speed_mps, c.altitude_m, wx, wy, turn)
+        out[c.uav_id] = c
+        planned.append(path)
+    return [out.get(c.uav_id, c) for c in cmds]
 
 
 def m_centroid(m: np.ndarray, grid: SeaGrid) -> tuple[float, float] | None:
