@@ -1,12 +1,8 @@
 """HEDAC potential and UAV guidance (core, no I/O).
 
-Potential: alpha lap(u) - beta u + rho = 0 on the sea cells, rho = m / cell area (1/m^2),
-zero normal derivative on every boundary (coast and open box edges), discretised with
-the 5-point finite-volume Laplacian whose coast/edge faces carry no flux. The matrix
-(beta I - alpha L) is symmetric positive definite and fixed for a mission: it is
-factorised once (scipy.sparse.linalg.splu with a symmetric ordering) and every control
-step is one back-substitution. Land cells get the value of the nearest sea cell, so the
-gradient is defined everywhere a UAV can fly and is ~0 across the coast (Neumann).
+Potential: services/gcs/potential.py (HedacPotential, re-exported here): alpha lap(u) -
+beta u + rho = 0 on the sea cells with zero normal derivative on every boundary, solved
+directly (the reference), on a coarser lattice, or by AMG-preconditioned CG.
 
 Guidance (Dubins vehicle, constant speed): each control step the heading turns toward
 grad(u)/|grad(u)| at the UAV's position by at most ``speed / min_turn_radius * dt``,
@@ -21,68 +17,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
-from scipy import ndimage
-from scipy.sparse.linalg import splu
 
+from services.gcs.potential import HedacPotential  # noqa: F401  (re-exported)
 from shared.domain import SeaGrid
 from shared.messages import UavAction, UavMode
-
-
-class HedacPotential:
-    """The factorised HEDAC operator on a sea grid."""
-
-    def __init__(self, grid: SeaGrid, alpha: float = 5000.0, beta: float = 0.1, dtype=np.float32) -> None:
-        if alpha <= 0 or beta <= 0:
-            raise ValueError("alpha and beta must be positive")
-        self.grid, self.alpha, self.beta = grid, float(alpha), float(beta)
-        sea = grid.sea
-        ny, nx = grid.shape
-        self.n = int(sea.sum())
-        idx = -np.ones(grid.shape, dtype=np.int64)
-        idx[sea] = np.arange(self.n)
-        self._flat = np.flatnonzero(sea.ravel())
-        w = self.alpha / grid.cell_m ** 2
-        diag = np.full(self.n, self.beta)
-        rows, cols = [], []
-        for dj, di in ((0, 1), (1, 0)):
-            both = sea[:ny - dj, :nx - di] & sea[dj:, di:]
-            a, b = idx[:ny - dj, :nx - di][both], idx[dj:, di:][both]
-            rows += [a, b]
-            cols += [b, a]
-            np.add.at(diag, a, w)
-            np.add.at(diag, b, w)
-        r = np.concatenate(rows + [np.arange(self.n)])
-        c = np.concatenate(cols + [np.arange(self.n)])
-        vals = np.concatenate([np.full(sum(len(x) for x in rows), -w), diag])
-        self.matrix = sp.csc_matrix((vals, (r, c)), shape=(self.n, self.n))
-        # symmetric matrix: a minimum-degree ordering of A^T + A halves the fill of COLAMD.
-        # Single precision (default) halves the back-substitution's memory traffic and
-        # time; its ~1e-5 relative error is far below what steering by grad u notices.
-        self.dtype = np.dtype(dtype)
-        self._lu = splu(self.matrix.astype(self.dtype), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
-        # nearest sea cell of every cell, to extend u over land
-        _, (jn, in_) = ndimage.distance_transform_edt(~sea, return_indices=True)
-        self._nearest = (jn, in_)
-
-    def solve(self, density: np.ndarray) -> np.ndarray:
-        """u [ny, nx] for a source density [ny, nx] (1/m^2); land filled from the nearest sea."""
-        rhs = np.asarray(density, float).ravel()[self._flat]
-        # scale to O(1) so single precision keeps its relative accuracy whatever m's units
-        scale = float(np.abs(rhs).max()) or 1.0
-        x = self._lu.solve((rhs / scale).astype(self.dtype)).astype(float) * scale
-        u = np.zeros(self.grid.shape)
-        u.ravel()[self._flat] = x
-        jn, in_ = self._nearest
-        return u[jn, in_]
-
-    def gradient(self, u: np.ndarray, x_m, y_m) -> tuple[np.ndarray, np.ndarray]:
-        """grad u at points (central differences of the bilinear interpolant, one cell)."""
-        h = self.grid.cell_m
-        x, y = np.asarray(x_m, float), np.asarray(y_m, float)
-        gx = (self.grid.bilinear(u, x + h, y) - self.grid.bilinear(u, x - h, y)) / (2 * h)
-        gy = (self.grid.bilinear(u, x, y + h) - self.grid.bilinear(u, x, y - h)) / (2 * h)
-        return gx, gy
 
 
 def wrap_deg(a: float) -> float:
@@ -300,7 +238,72 @@ class HedacController:
                 wx = uav.x_m + la * math.sin(math.radians(new_heading))
                 wy = uav.y_m + la * math.cos(math.radians(new_heading))
             out.append(Command(uav.uav_id, action, new_heading, uav.speed_mps, uav.altitude_m, wx, wy, turn))
-        return out
+        return clearance_guard(active, out, cfg, self.max_turn_deg)
+
+
+def _arc_path(x: float, y: float, heading_deg: float, turn_deg: float, speed_mps: float, dt_s: float,
+              steps: int) -> np.ndarray:
+    """[steps + 1, 2] positions flying ``steps`` control periods, turning ``turn_deg`` in each."""
+    out = np.empty((steps + 1, 2))
+    out[0] = (x, y)
+    h = heading_deg
+    for k in range(steps):
+        x, y, h = advance_dubins(x, y, h, turn_deg, speed_mps, dt_s)
+        out[k + 1] = (x, y)
+    return out
+
+
+CLEARANCE_HORIZON_STEPS = 5     # 15 s at 3 s: longer than a 180 degree turn at 40 m radius and 8 m/s
+CLEARANCE_MARGIN_M = 15.0       # planned separation beyond min_clearance_m
+
+
+def clearance_guard(uavs: list[UavState], cmds: list[Command], cfg: GuidanceConfig, max_turn_deg) -> list[Command]:
+    """Keep every pair of flying UAVs at least ``min_clearance_m`` apart, whatever steered them.
+
+    Prioritised: UAVs in order of id keep their commanded turn when, flown for
+    CLEARANCE_HORIZON_STEPS control periods at a constant turn, it stays
+    min_clearance_m + CLEARANCE_MARGIN_M from the planned paths of the UAVs before them;
+    otherwise they take, of the turns {hard and half starboard, straight, half and hard
+    port}, the one whose path keeps the largest separation (ties: the nearest to the
+    command), an escape manoeuvre in the manner of Ivic, Sikirica, Crnkovic, EAAI 116
+    (2022) 105441 (collision avoidance with a minimum clearance for Dubins vehicles).
+    Landing UAVs are left alone (they are leaving the air)."""
+    by_id = {c.uav_id: c for c in cmds}
+    planned: list[np.ndarray] = []
+    need = cfg.min_clearance_m + CLEARANCE_MARGIN_M
+    out: dict[int, Command] = {}
+    for uav in sorted(uavs, key=lambda u: u.uav_id):
+        c = by_id.get(uav.uav_id)
+        if c is None:
+            continue
+        if c.action == "land" or not planned:
+            out[c.uav_id] = c
+            if c.action != "land":
+                planned.append(_arc_path(uav.x_m, uav.y_m, uav.heading_deg, c.turn_deg, uav.speed_mps,
+                                         cfg.control_dt_s, CLEARANCE_HORIZON_STEPS))
+            continue
+        mt = max_turn_deg(uav.speed_mps)
+        best = None
+        for turn in (c.turn_deg, mt, 0.5 * mt, 0.0, -0.5 * mt, -mt):
+            path = _arc_path(uav.x_m, uav.y_m, uav.heading_deg, turn, uav.speed_mps, cfg.control_dt_s,
+                             CLEARANCE_HORIZON_STEPS)
+            dmin = min(float(np.min(np.hypot(*(path - p).T))) for p in planned)
+            if turn == c.turn_deg and dmin >= need:
+                best = (turn, path)
+                break
+            key = (min(dmin, need), -abs(wrap_deg(turn - c.turn_deg)))
+            if best is None or key > best[2]:
+                best = (turn, path, key)
+        turn, path = best[0], best[1]
+        if turn != c.turn_deg:
+            heading = (uav.heading_deg + turn) % 360.0
+            la = cfg.lookahead_s * uav.speed_mps
+            wx, wy = ((c.waypoint_x_m, c.waypoint_y_m) if c.action == "return" else
+                      (uav.x_m + la * math.sin(math.radians(heading)), uav.y_m + la * math.cos(math.radians(heading))))
+            c = Command(c.uav_id, c.action, heading, c.speed_mps, c.altitude_m, wx, wy, turn)
+        out[c.uav_id] = c
+        planned.append(path)
+    return [out.get(c.uav_id, c) for c in cmds]
 
 
 def m_centroid(m: np.ndarray, grid: SeaGrid) -> tuple[float, float] | None:
