@@ -247,3 +247,26 @@ def test_crop_window_and_image_path():
     assert str(image_path("file:///tmp/a%20b.jpg")) == "/tmp/a b.jpg"
     assert str(image_path("/x/y.png")) == "/x/y.png"
     assert image_path("http://host/y.png") is None and image_path("") is None
+
+
+def test_detections_fuse_into_objects_decided_once(scenario, pic):
+    """Two overlapping images of a pass see the same board: one object, one decision for both."""
+    from web_support import capture, detection
+    caps = [capture(scenario, 1, k, 100.0 + 3 * k, -60.0 + 24.0 * k, -300.0, True, None) for k in range(6)]
+    for c in caps:
+        pic.on_capture(c, 1.0)
+    d1 = pic.on_detection(detection(scenario, caps[2], 1.0, -300.5, [10, 20, 30, 44]), 2.0)
+    d2 = pic.on_detection(detection(scenario, caps[3], -1.0, -299.0, [12, 22, 32, 46]), 2.0)
+    glint = pic.on_detection(detection(scenario, caps[5], 95.0, -290.0, [50, 20, 60, 30], score=0.4), 2.0)
+    objs = {o["id"]: o for o in pic.section("objects")}
+    assert len(objs) == 2
+    board = next(o for o in objs.values() if o["n_views"] == 2)
+    assert set(board["views"]) == {d1, d2} and board["seen"] == board["covering"] == 2
+    assert board["state"] != "suspicious" and board["p_real"] > 0.8 and abs(board["x"]) < 2   # r = 0.68: LR 5.1
+    other = next(o for o in objs.values() if o["n_views"] == 1)
+    assert other["views"] == [glint] and other["covering"] >= 1
+    # the operator confirms the object: every view carries the decision
+    assert pic.set_decision(board["id"], "confirmed", {"action_id": "a", "views": board["views"]})
+    dets = {d["id"]: d for d in pic.section("detections")}
+    assert dets[d1]["decision"] == dets[d2]["decision"] == "confirmed" and dets[glint]["decision"] == ""
+    assert next(o for o in pic.section("objects") if o["id"] == board["id"])["decision"] == "confirmed"

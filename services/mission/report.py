@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from services.detector.objects import FusionConfig, ObjectFuser, detection_id, flow_drift
 from services.flow_fit.drift import gridded_velocity, rk4_step
 from services.mission.record import MissionRecord
 from shared.domain import SeaGrid
@@ -428,8 +429,91 @@ the estimate is what the system computed from the drifters, captures and detecti
 # GIS exports
 # ---------------------------------------------------------------------------------------
 
-def detections_geojson(record: MissionRecord) -> dict:
+def fuse_objects(scenario: Scenario, record: MissionRecord, recall: float | None = None):
+    """The mission's detections fused into objects (services/detector/objects.py), every
+    successful image's footprint counted as a chance to see them, carried by the flow in
+    force at each time (the fits the GCS had)."""
+    cfg = FusionConfig(recall=float(recall)) if recall else FusionConfig()
+    fuser = ObjectFuser(cfg, drift=flow_drift(record.flows))
+    fr = scenario.frame
+    for c in record.captures.values():
+        fp = np.asarray(c.footprint_latlon, float)
+        if c.success and fp.shape == (4, 2):
+            xs, ys = fr.to_enu(fp[:, 0], fp[:, 1])
+            fuser.add_capture(c.capture_id, c.t_s, np.stack([xs, ys], axis=1))
+    for d in sorted(record.detections, key=lambda d: (d.t_s, d.capture_id)):
+        if math.isfinite(d.lat) and math.isfinite(d.lon):
+            x, y = fr.to_enu(d.lat, d.lon)
+            fuser.add_detection(detection_id(d.capture_id, d.cls, d.box_px), d.capture_id, d.uav_id, d.t_s, d.cls,
+                                float(d.score), float(x), float(y), np.asarray(d.box_px, float).ravel()[:4])
+    return fuser
+
+
+def score_objects(scenario: Scenario, mission: MissionSpec, record: MissionRecord, fuser,
+                  match_radius_m: float = MATCH_RADIUS_M) -> dict[str, Any]:
+    """Per-image and per-object figures side by side (simulation: scored against the truth).
+
+    A target-class detection or object is true when a true target was within
+    ``match_radius_m`` of it at its time; every other target-class one is a false alarm."""
+    n_images = sum(1 for c in record.captures.values() if c.success)
+    per_image_true = per_image_false = 0
+    for d in record.detections:
+        if d.cls != "target" or not math.isfinite(d.lat):
+            continue
+        tr = _truth_at(record, d.t_s)
+        x, y = scenario.frame.to_enu(d.lat, d.lon)
+        hit = tr is not None and len(tr.target_ids) and np.hypot(*(tr.target_xy_m - [x, y]).T).min() <= match_radius_m
+        per_image_true += bool(hit)
+        per_image_false += not hit
+    found: set[int] = set()
+    true_obj = false_obj = false_suspicious = 0
+    for o in fuser.scored():
+        if o.cls != "target":
+            continue
+        tr = _truth_at(record, o.t_s)
+        hit = None
+        if tr is not None and len(tr.target_ids):
+            d = np.hypot(tr.target_xy_m[:, 0] - o.x_m, tr.target_xy_m[:, 1] - o.y_m)
+            if d.min() <= match_radius_m:
+                hit = int(tr.target_ids[int(np.argmin(d))])
+        if hit is None:
+            false_obj += 1
+            false_suspicious += o.state == "suspicious"
+        else:
+            true_obj += 1
+            found.add(hit)
+    n_targets = scenario.deployment(mission.deployment).n_targets
+    per100 = (lambda n: round(100.0 * n / n_images, 2)) if n_images else (lambda n: None)
+    return {
+        "images": n_images,
+        "per_image": {"target_detections": per_image_true + per_image_false, "true": per_image_true,
+                      "false": per_image_false, "false_per_100_images": per100(per_image_false),
+                      "precision": round(per_image_true / max(per_image_true + per_image_false, 1), 3)},
+        "per_object": {"target_objects": true_obj + false_obj, "true": true_obj, "false": false_obj,
+                       "false_not_suspicious": false_obj - false_suspicious,
+                       "false_per_100_images": per100(false_obj),
+                       "false_not_suspicious_per_100_images": per100(false_obj - false_suspicious),
+                       "precision": round(true_obj / max(true_obj + false_obj, 1), 3),
+                       "targets_found": len(found), "targets_total": n_targets},
+    }
+
+
+def detections_geojson(record: MissionRecord, scenario: Scenario | None = None, fuser=None) -> dict:
+    """One feature per fused object (its fused position) with its views; without a fuser,
+    one per raw detection."""
     feats = []
+    if fuser is not None and scenario is not None:
+        dets = {detection_id(d.capture_id, d.cls, d.box_px): d for d in record.detections}
+        for o in fuser.scored():
+            lat, lon = scenario.frame.to_latlon(o.x_m, o.y_m)
+            views = [{"capture_id": v.capture_id, "uav": v.uav_id, "t_s": v.t_s, "score": round(v.score, 4),
+                      "image": dets[v.det_id].image if v.det_id in dets else ""} for v in o.views]
+            feats.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [float(lon), float(lat)]},
+                          "properties": {"object_id": o.object_id, "class": o.cls, "state": o.state,
+                                         "p_real": round(o.p_real, 4), "seen": o.seen, "covering": o.covering,
+                                         "score": round(o.best.score, 4), "best_capture_id": o.best.capture_id,
+                                         "t_s": o.t_s, "views": views}})
+        return {"type": "FeatureCollection", "features": feats}
     for d in record.detections:
         if not (math.isfinite(d.lat) and math.isfinite(d.lon)):
             continue
@@ -477,7 +561,8 @@ def kml(detections: dict, tracks: dict, name: str) -> str:
     for f in detections["features"]:
         p = f["properties"]
         lon, lat = f["geometry"]["coordinates"]
-        pm.append(f"<Placemark><name>{html.escape(p['class'])} {p['score']:.2f}</name>"
+        label = f"{p['class']} {p['state']}" if "state" in p else p["class"]
+        pm.append(f"<Placemark><name>{html.escape(label)} {p['score']:.2f}</name>"
                   f"<Point><coordinates>{lon:.7f},{lat:.7f},0</coordinates></Point></Placemark>")
     styles = ("<Style id='uav'><LineStyle><color>ff0000ff</color><width>2</width></LineStyle></Style>"
               "<Style id='drifter'><LineStyle><color>ffff0000</color><width>2</width></LineStyle></Style>"
@@ -493,8 +578,10 @@ def write_outputs(out_dir: Path, scenario: Scenario, mission: MissionSpec, recor
 
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics = mission_metrics(scenario, mission, record, extra_metrics)
+    fuser = fuse_objects(scenario, record, scenario.detector_recall)
+    metrics["detections"] = score_objects(scenario, mission, record, fuser)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    dets = detections_geojson(record)
+    dets = detections_geojson(record, scenario, fuser)
     tracks = tracks_geojson(scenario, record)
     (out_dir / "detections.geojson").write_text(json.dumps(dets))
     (out_dir / "tracks.geojson").write_text(json.dumps(tracks))

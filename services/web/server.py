@@ -151,7 +151,7 @@ class WebService:
             log.error("scenario %s has no mission %d; showing the scenario without mission times",
                       scenario.name, mission_id)
         self.clock = MissionClock.from_env(default_mission_s=mission.start_s if mission else None)
-        self.picture = OperatorPicture(scenario, mission_id, config)
+        self.picture = OperatorPicture(scenario, mission_id, config, recall=scenario.detector_recall)
         self.picture.on_clock(self.clock.state, time.time())
         self.lock = threading.Lock()
         self.record = OperatorRecord(state_dir / "operator_record.jsonl")
@@ -209,13 +209,16 @@ class WebService:
         else:
             decision = "confirmed" if msg.action == "confirm_detection" else "rejected"
             with self.lock:
-                det = self.picture.detections.get(msg.target)
+                obj = self.picture.fuser.objects.get(msg.target)
+                views = [v.det_id for v in obj.views] if obj is not None else []
+                det = self.picture.detections.get(obj.best.det_id if obj is not None else msg.target)
                 det = dict(det) if det else None
             if det is None:
                 ack = ActionAck(msg.action_id, False, f"{SERVICE}/{self.instance}",
-                                f"unknown detection {msg.target!r}", self.clock.now())
+                                f"unknown object or detection {msg.target!r}", self.clock.now())
             else:
-                entry = {"kind": "decision", "detection_id": msg.target, "decision": decision,
+                # an object's decision covers all its views (one decision per object)
+                entry = {"kind": "decision", "detection_id": msg.target, "views": views, "decision": decision,
                          "action_id": msg.action_id, "operator": msg.operator, "t_s": msg.t_s,
                          "wall_s": time.time(), "capture_id": det["capture_id"], "uav": det["uav"], "cls": det["cls"],
                          "score": det["score"], "lat": det["lat"], "lon": det["lon"], "box_px": det["box_px"]}
@@ -230,7 +233,8 @@ class WebService:
                         self.picture.set_decision(msg.target, decision, entry)
                     self.count("decisions_recorded")
                     ack = ActionAck(msg.action_id, True, f"{SERVICE}/{self.instance}",
-                                    f"detection {decision}, kept in the mission record", self.clock.now())
+                                    f"{'object' if views else 'detection'} {decision}, kept in the mission record",
+                                    self.clock.now())
         bus = self.bus
         if bus is not None:
             bus.publish(self.keys.action_ack, ack)
@@ -350,8 +354,8 @@ class WebService:
                 raise ValueError(f"send_home needs a UAV id of this scenario, got {target!r}") from None
         if action in ("confirm_detection", "reject_detection"):
             with self.lock:
-                if target not in self.picture.detections:
-                    raise ValueError(f"unknown detection {target!r}")
+                if target not in self.picture.detections and target not in self.picture.fuser.objects:
+                    raise ValueError(f"unknown object or detection {target!r}")
         bus = self.bus
         if bus is None or not self.picture.bus_connected:
             raise ConnectionError("the message bus is unreachable; action not sent")

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from services.detector.objects import FusionConfig, ObjectFuser, detection_id, flow_drift
 from shared.camera import footprint_enu, nadir_quaternion
 from shared.messages import (ActionAck, ClockState, Detection, DrifterFix, FieldSnapshot, FlowField, ImageCapture,
                              OperatorAction, ServiceStatus, UavCommand, UavTelemetry)
@@ -136,10 +137,11 @@ class _Track:
 class OperatorPicture:
     """Everything the operator's page shows, kept from bus messages."""
 
-    SECTIONS = ("uavs", "drifters", "flow", "field", "captures", "detections", "services", "actions",
+    SECTIONS = ("uavs", "drifters", "flow", "field", "captures", "detections", "objects", "services", "actions",
                 "clock", "mission")
 
-    def __init__(self, scenario: Scenario, mission_id: int = 1, config: PictureConfig | None = None) -> None:
+    def __init__(self, scenario: Scenario, mission_id: int = 1, config: PictureConfig | None = None,
+                 fusion: FusionConfig | None = None, recall: float | None = None) -> None:
         self.scenario = scenario
         self.frame = scenario.frame
         self.config = config or PictureConfig()
@@ -162,7 +164,10 @@ class OperatorPicture:
         self.capture_seq = 0
         self.detections: dict[str, dict[str, Any]] = {}
         self.capture_index: dict[str, dict[str, Any]] = {}   # capture_id -> image info (for crops)
-        self.decisions: dict[str, dict[str, Any]] = {}       # detection id -> confirm/reject record
+        self.decisions: dict[str, dict[str, Any]] = {}       # detection or object id -> confirm/reject record
+        # detections fused into objects (services/detector/objects.py), carried by the latest flow
+        self._flows: list[FlowField] = []
+        self.fuser = ObjectFuser(fusion or FusionConfig(recall=float(recall) if recall else FusionConfig.recall))
         self.services: dict[str, dict[str, Any]] = {}        # "service/instance" -> liveliness + status
         self.actions: dict[str, dict[str, Any]] = {}
         self.clock: ClockState | None = None
@@ -270,6 +275,9 @@ class OperatorPicture:
                         continue   # land
                     arrows.append([round(g.x0_m + (i + 0.5) * g.cell_m, 1), round(g.y0_m + (j + 0.5) * g.cell_m, 1),
                                    round(float(uu), 4), round(float(vv), 4)])
+            if msg.status == "ok":
+                self._flows = [f for f in self._flows if f.t_valid_s != msg.t_valid_s][-5:] + [msg]
+                self.fuser.drift = flow_drift(self._flows)
         elif msg.status == "ok":
             self.count("bad_flow_grid")
         speeds = [math.hypot(a[2], a[3]) for a in arrows]
@@ -325,6 +333,9 @@ class OperatorPicture:
         if msg.capture_id in self._capture_ids:
             return   # re-delivered (journal replay)
         fp = self._footprint_of(msg)
+        if fp is not None:
+            self.fuser.add_capture(msg.capture_id, msg.t_s, fp, bool(msg.success))
+            self._bump("objects")
         self.capture_seq += 1
         item = {"seq": self.capture_seq, "id": msg.capture_id, "uav": msg.uav_id, "t_s": msg.t_s,
                 "ok": bool(msg.success), "fp": fp}
@@ -346,9 +357,7 @@ class OperatorPicture:
     @staticmethod
     def detection_id(msg: Detection) -> str:
         """Stable id of a detection: its capture and box (so a re-delivery is the same)."""
-        b = np.asarray(msg.box_px, float).ravel()
-        box = "-".join(str(int(round(v))) for v in b[:4]) if b.size >= 4 else "nobox"
-        return f"{msg.capture_id}_{msg.cls}_{box}"
+        return detection_id(msg.capture_id, msg.cls, msg.box_px)
 
     def on_detection(self, msg: Detection, wall_s: float) -> str | None:
         b = np.asarray(msg.box_px, float).ravel()
@@ -363,7 +372,16 @@ class OperatorPicture:
                                    "cls": msg.cls, "score": _r(msg.score, 3), "box_px": [float(v) for v in b[:4]],
                                    "x": _r(x, 1) if x is not None else None, "y": _r(y, 1) if y is not None else None,
                                    "lat": _r(msg.lat, 6), "lon": _r(msg.lon, 6), "image": msg.image,
-                                   "decision": self.decisions.get(det_id, {}).get("decision", "")}
+                                   "decision": self.decisions.get(det_id, {}).get("decision", ""),
+                                   "object": None}
+        if x is not None:
+            oid = self.fuser.add_detection(det_id, msg.capture_id, msg.uav_id, msg.t_s, msg.cls, float(msg.score),
+                                           float(x), float(y), b[:4])
+            self.detections[det_id]["object"] = oid
+            dec = self.decisions.get(oid or "", {}).get("decision")
+            if dec:
+                self.detections[det_id]["decision"] = dec
+            self._bump("objects")
         while len(self.detections) > self.config.max_detections:
             self.detections.pop(next(iter(self.detections)))
         self._bump("detections")
@@ -378,13 +396,38 @@ class OperatorPicture:
         return (src, d["box_px"]) if src else None
 
     def set_decision(self, det_id: str, decision: str, record: dict[str, Any]) -> bool:
-        """Record an operator's confirm/reject; False when the detection is unknown."""
+        """Record an operator's confirm/reject of an object (all its views) or of one
+        detection; False when neither is known."""
         self.decisions[det_id] = dict(record, decision=decision)
-        d = self.detections.get(det_id)
-        if d is not None:
-            d["decision"] = decision
+        obj = self.fuser.objects.get(det_id)
+        ids = [v.det_id for v in obj.views] if obj is not None else [det_id]
+        for i in record.get("views", []):            # a recorded object decision, replayed before its views
+            self.decisions.setdefault(i, dict(record, decision=decision))
+        found = obj is not None
+        for i in ids:
+            d = self.detections.get(i)
+            if d is not None:
+                d["decision"] = decision
+                found = True
+        if found:
             self._bump("detections")
-        return d is not None
+            self._bump("objects")
+        return found
+
+    def objects_view(self) -> list[dict[str, Any]]:
+        """The fused objects, scored by their covering images, most recent first."""
+        out = []
+        for o in self.fuser.scored():
+            lat, lon = self.frame.to_latlon(o.x_m, o.y_m)
+            best = o.best
+            out.append({"id": o.object_id, "cls": o.cls, "state": o.state, "p_real": _r(o.p_real, 3),
+                        "seen": o.seen, "covering": o.covering, "n_views": len(o.views),
+                        "x": _r(o.x_m, 1), "y": _r(o.y_m, 1), "lat": _r(float(lat), 6), "lon": _r(float(lon), 6),
+                        "t_s": o.t_s, "t_first_s": o.views[0].t_s, "best": best.det_id,
+                        "best_score": _r(best.score, 3), "uavs": sorted({v.uav_id for v in o.views}),
+                        "views": [v.det_id for v in o.views],
+                        "decision": self.decisions.get(o.object_id, {}).get("decision", "")})
+        return out
 
     def on_status(self, msg: ServiceStatus, wall_s: float) -> None:
         key = f"{msg.service}/{msg.instance}"
@@ -544,6 +587,8 @@ class OperatorPicture:
             return self.captures
         if name == "detections":
             return sorted(self.detections.values(), key=lambda d: d["t_s"], reverse=True)
+        if name == "objects":
+            return self.objects_view()
         if name == "services":
             return {"bus_connected": self.bus_connected,
                     "list": [dict(s, key=k) for k, s in sorted(self.services.items())]}

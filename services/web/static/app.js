@@ -202,17 +202,18 @@ function renderUavs() {
   }
 }
 function renderDetectionsMap() {
+  // one mark per fused object (services/detector/objects.py), at its fused position
   const g = $("layer-detections"), m = mpp();
   g.innerHTML = "";
-  for (const d of S.sections.detections || []) {
+  for (const d of S.sections.objects || []) {
     if (d.x === null || d.y === null) continue;
-    const cls = d.decision || "pending";
-    const r = 6 * m;
+    const cls = (d.decision || "pending") + " " + d.state;
+    const r = (d.state === "suspicious" ? 4 : 6) * m;
     const e = el("path", {d: `M${d.x},${-d.y - r} L${d.x + r},${-d.y} L${d.x},${-d.y + r} L${d.x - r},${-d.y} Z`,
                           class: `detection-mark ${cls}` + (S.selectedDet === d.id ? " selected" : ""), id: `det-mark-${d.id}`}, g);
     e.addEventListener("click", () => selectDetection(d.id, false));
     const tt = el("title", {}, e);
-    tt.textContent = `${d.cls} ${fmt(100 * d.score, 0)}% (UAV ${d.uav})`;
+    tt.textContent = `${d.cls} ${d.state}: seen in ${d.seen} of ${d.covering} images, P(real) ${fmt(100 * d.p_real, 0)}%`;
   }
 }
 function renderCapturesAppend(items) {
@@ -308,7 +309,8 @@ function renderFlowInfo() {
     (f.detail ? `<br><i>${esc(f.detail)}</i>` : "");
 }
 function renderDetectionList() {
-  const ul = $("detections"), dets = S.sections.detections || [];
+  // the operator decides once per object: its best view's crop, how many covering images saw it
+  const ul = $("detections"), dets = S.sections.objects || [];
   $("det-count").textContent = dets.length ? `(${dets.length})` : "";
   if (!dets.length) { ul.innerHTML = '<li class="none">none yet</li>'; return; }
   const none = ul.querySelector(".none");
@@ -321,8 +323,8 @@ function renderDetectionList() {
       li = document.createElement("li");
       li.className = "detection";
       li.dataset.id = d.id;
-      li.innerHTML = `<img alt="crop" loading="lazy" src="/api/thumb/${encodeURIComponent(d.id)}.jpg">
-        <div class="meta"><div class="what"></div><div class="small where"></div><div class="decision"></div>
+      li.innerHTML = `<img alt="crop" loading="lazy">
+        <div class="meta"><div class="what"></div><div class="small evidence"></div><div class="small where"></div><div class="decision"></div>
         <div class="buttons"><button class="confirm" type="button">Confirm</button><button class="reject" type="button">Reject</button></div></div>`;
       li.querySelector("img").addEventListener("error", (ev) => { ev.target.alt = "no image"; });
       li.querySelector(".confirm").addEventListener("click", (ev) => { ev.stopPropagation(); sendAction("confirm_detection", d.id); });
@@ -330,9 +332,13 @@ function renderDetectionList() {
       li.addEventListener("click", () => selectDetection(d.id, true));
     }
     if (ul.children[i] !== li) ul.insertBefore(li, ul.children[i] || null);
+    const img = li.querySelector("img"), src = `/api/thumb/${encodeURIComponent(d.best)}.jpg`;
+    if (img.getAttribute("src") !== src) img.setAttribute("src", src);
     li.classList.toggle("selected", S.selectedDet === d.id);
-    li.querySelector(".what").innerHTML = `<b>${esc(d.cls)}</b> ${fmt(100 * d.score, 0)}% · UAV ${d.uav} · ${clockText(d.t_s)}`;
-    li.querySelector(".where").textContent = d.lat !== null ? `${fmt(d.lat, 5)}° N ${fmt(d.lon, 5)}° E · ${d.capture_id}` : d.capture_id;
+    li.classList.toggle("suspicious", d.state === "suspicious");
+    li.querySelector(".what").innerHTML = `<b>${esc(d.cls)}</b> ${esc(d.state)} · ${d.n_views} view${d.n_views === 1 ? "" : "s"} · UAV ${d.uavs.join(", ")} · ${clockText(d.t_s)}`;
+    li.querySelector(".evidence").textContent = `seen in ${d.seen} of ${d.covering} covering images · P(real) ${fmt(100 * d.p_real, 0)}% · best ${fmt(100 * d.best_score, 0)}%`;
+    li.querySelector(".where").textContent = d.lat !== null ? `${fmt(d.lat, 5)}° N ${fmt(d.lon, 5)}° E` : "";
     const dec = li.querySelector(".decision");
     dec.className = "decision " + (d.decision || "");
     dec.textContent = d.decision ? d.decision.toUpperCase() : "awaiting operator";
@@ -340,7 +346,7 @@ function renderDetectionList() {
 }
 function selectDetection(id, center) {
   S.selectedDet = id;
-  const d = (S.sections.detections || []).find((x) => x.id === id);
+  const d = (S.sections.objects || []).find((x) => x.id === id);
   if (center && d && d.x !== null) { S.view.cx = d.x; S.view.cy = d.y; S.view.w = Math.min(S.view.w, 1500); applyView(); }
   renderDetectionsMap(); renderDetectionList();
 }
@@ -401,7 +407,7 @@ function applyMessage(msg) {
   if ("drifters" in sec) renderDrifters();
   if ("flow" in sec) { renderFlow(); renderFlowInfo(); }
   if ("field" in sec || "mission" in sec) { renderField(); renderSearch(); }
-  if ("detections" in sec) { renderDetectionsMap(); renderDetectionList(); }
+  if ("objects" in sec) { renderDetectionsMap(); renderDetectionList(); }
   if ("actions" in sec) renderActions();
   if ("services" in sec) renderServices();
   if ("clock" in sec) renderClock();

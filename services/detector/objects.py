@@ -1,0 +1,285 @@
+"""Georeferenced detections fused across images into objects (core, no I/O).
+
+A board seen from a UAV appears in two or three overlapping images of a pass, and again
+on later passes; the operator should decide once per object, not per box. Positions are
+ENU metres in the mission frame, times mission seconds.
+
+Association (greedy, in time order). A detection joins the nearest object of the same
+class that has no view from the same image, when its distance to the object's predicted
+position is within ``gate_sigmas`` standard deviations of
+
+    sigma^2 = geo_sigma_m^2 (1 + 1/n) + (drift_sigma_mps * dt)^2,
+
+where n is the object's number of views, dt the time since its last view and
+``geo_sigma_m`` the georeferencing error of one view (telemetry position and heading
+errors: about 1 m per degree of heading at the image corners from 75 m, plus GPS).
+The predicted position is the views' mean carried by the water: each view is moved from
+its time to the asked time by ``drift(x, y, t0, t1)`` (the flow estimate; identity when
+none), and ``drift_sigma_mps`` is how fast that prediction loses accuracy.
+
+Evidence from the overlap. Every successful image whose footprint contained the object's
+predicted position (at least ``edge_margin_m`` inside) had a chance to see it. With the
+detector's per-image recall r and the probability q that a false alarm recurs at the
+same place in another image (glint and foam move; a persistent clutter object does
+not), the likelihood ratio of "real" against "false alarm" after k detections in N
+covering images is
+
+    LR = (r / q)^k * ((1 - r) / (1 - q))^(N - k),
+
+and the posterior P(real) = pi LR / (pi LR + 1 - pi), with pi the prior that a first
+detection is real (the detector's per-image precision; the demo measured about 0.5).
+A pass covers a point about 2.2 times (53.4 m along track, 24 m between images): seen
+once when the other image of the pass saw nothing gives LR = 0.43 for r = 0.9, q = 0.3,
+once in two passes 0.009; seen in both images of a pass gives LR = 9, P(real) = 0.9 ("strong").
+``state`` is "strong" when P(real) >= ``strong``, "suspicious" when LR < ``suspicious_lr``
+(the misses outweigh the views), else "candidate". The per-image recall and precision are the detector's
+measured figures (services/detector/weights/metrics.json) or the paper's.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from services.flow_fit.drift import gridded_velocity, rk4_step
+from shared.domain import SeaGrid
+from shared.messages import FlowField
+
+Drift = Callable[[float, float, float, float], tuple[float, float]]
+
+
+def flow_drift(flows: list[FlowField], max_step_s: float = 60.0) -> Drift:
+    """The drift of a point by the fitted flows, each steady from its t_valid_s (RK4 steps
+    of at most ``max_step_s``, forward or backward in time); identity before the first."""
+    ok = sorted((f for f in flows if f.status == "ok"), key=lambda f: f.t_valid_s)
+    t_valid = np.array([f.t_valid_s for f in ok])
+    vel = [gridded_velocity(SeaGrid(f.grid.x0_m, f.grid.y0_m, f.grid.cell_m, f.grid.nx, f.grid.ny,
+                                    np.ones((f.grid.ny, f.grid.nx), bool)),
+                            np.nan_to_num(np.asarray(f.u_mps, float)), np.nan_to_num(np.asarray(f.v_mps, float)))
+           for f in ok]
+
+    def drift(x: float, y: float, t0: float, t1: float) -> tuple[float, float]:
+        k = int(np.searchsorted(t_valid, min(t0, t1), side="right")) - 1
+        if k < 0 or t0 == t1:
+            return x, y
+        fn = vel[k]
+        n = max(1, int(math.ceil(abs(t1 - t0) / max_step_s)))
+        xy = np.array([[x, y]], float)
+        for _ in range(n):
+            xy = rk4_step(fn, xy, (t1 - t0) / n)
+        return float(xy[0, 0]), float(xy[0, 1])
+    return drift
+
+
+def detection_id(capture_id: str, cls: str, box_px) -> str:
+    """Stable id of a detection: its image, class and box (so a re-delivery is the same)."""
+    b = np.asarray(box_px, float).ravel()
+    box = "-".join(str(int(round(v))) for v in b[:4]) if b.size >= 4 else "nobox"
+    return f"{capture_id}_{cls}_{box}"
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    geo_sigma_m: float = 4.0          # one view's georeferencing error (1 sigma, metres)
+    drift_sigma_mps: float = 0.05     # growth of the position error between views (m/s)
+    gate_sigmas: float = 3.0
+    recall: float = 0.68              # per image: P(detected | the object is in the footprint)
+    recur_false: float = 0.3          # q: P(a false alarm recurs at the same place in a covering image)
+    prior_real: float = 0.5           # pi: P(a new detection is a real object) ~ per-image precision
+    strong: float = 0.85              # P(real) at or above: "strong"
+    suspicious_lr: float = 0.5        # likelihood ratio below (the misses outweigh the views): "suspicious"
+    edge_margin_m: float = 3.0        # a position this close to a footprint edge does not count as covered
+
+    def __post_init__(self) -> None:
+        for k in ("recall", "recur_false", "prior_real"):
+            v = getattr(self, k)
+            if not (0.0 < v < 1.0):
+                raise ValueError(f"FusionConfig.{k} must be in (0, 1), got {v!r}")
+        if self.geo_sigma_m <= 0 or self.drift_sigma_mps < 0 or self.gate_sigmas <= 0:
+            raise ValueError("FusionConfig: geo_sigma_m and gate_sigmas must be > 0, drift_sigma_mps >= 0")
+
+
+@dataclass(frozen=True)
+class View:
+    det_id: str
+    capture_id: str
+    uav_id: int
+    t_s: float
+    x_m: float
+    y_m: float
+    score: float
+    box_px: tuple[float, float, float, float]
+
+
+@dataclass
+class FusedObject:
+    object_id: str
+    cls: str
+    views: list[View] = field(default_factory=list)
+    x_m: float = math.nan              # fused position at t_s (the last view's time)
+    y_m: float = math.nan
+    t_s: float = math.nan
+    covering: int = 0                  # successful images that covered it
+    seen: int = 0                      # of those, images with a view of it
+    likelihood_ratio: float = 1.0
+    p_real: float = math.nan
+    state: str = "candidate"           # strong | candidate | suspicious
+
+    @property
+    def best(self) -> View:
+        return max(self.views, key=lambda v: v.score)
+
+    @property
+    def confidence(self) -> float:
+        """The combined confidence shown to the operator: P(real) from the overlap evidence."""
+        return self.p_real
+
+
+@dataclass(frozen=True)
+class _Capture:
+    capture_id: str
+    t_s: float
+    poly: np.ndarray                   # [4, 2] ENU metres
+    bbox: tuple[float, float, float, float]
+
+
+def _inside_convex(poly: np.ndarray, x: float, y: float, margin: float) -> bool:
+    """Point at least ``margin`` inside a convex polygon (any orientation)."""
+    n = len(poly)
+    area2 = 0.0
+    for k in range(n):
+        x0, y0 = poly[k]
+        x1, y1 = poly[(k + 1) % n]
+        area2 += x0 * y1 - x1 * y0
+    sgn = 1.0 if area2 >= 0 else -1.0
+    for k in range(n):
+        x0, y0 = poly[k]
+        x1, y1 = poly[(k + 1) % n]
+        ex, ey = x1 - x0, y1 - y0
+        L = math.hypot(ex, ey)
+        if L == 0:
+            continue
+        if sgn * (ex * (y - y0) - ey * (x - x0)) / L < margin:
+            return False
+    return True
+
+
+class ObjectFuser:
+    """Fuses detections into objects and scores them with the images that covered them."""
+
+    def __init__(self, cfg: FusionConfig | None = None, drift: Drift | None = None) -> None:
+        self.cfg = cfg or FusionConfig()
+        self.drift = drift
+        self.objects: dict[str, FusedObject] = {}
+        self._captures: dict[str, _Capture] = {}
+        self._det_object: dict[str, str] = {}
+        self._arrays = None
+
+    # -- inputs -------------------------------------------------------------------------
+    def add_capture(self, capture_id: str, t_s: float, footprint_xy_m, success: bool = True) -> None:
+        """A captured image and its footprint corners [4, 2] (ENU m); failed captures saw nothing."""
+        fp = np.asarray(footprint_xy_m, float)
+        if not success or fp.shape != (4, 2) or not np.all(np.isfinite(fp)):
+            return
+        self._captures[capture_id] = _Capture(capture_id, float(t_s), fp,
+                                              (fp[:, 0].min(), fp[:, 1].min(), fp[:, 0].max(), fp[:, 1].max()))
+
+    def add_detection(self, det_id: str, capture_id: str, uav_id: int, t_s: float, cls: str, score: float,
+                      x_m: float, y_m: float, box_px=(math.nan,) * 4) -> str | None:
+        """Add one georeferenced detection; returns its object's id (None without a position).
+        A detection already added (same id) is not added twice."""
+        if det_id in self._det_object:
+            return self._det_object[det_id]
+        if not (math.isfinite(x_m) and math.isfinite(y_m) and math.isfinite(t_s)):
+            return None
+        v = View(det_id, capture_id, int(uav_id), float(t_s), float(x_m), float(y_m), float(score),
+                 tuple(float(b) for b in list(box_px)[:4]))
+        best, best_d = None, math.inf
+        c = self.cfg
+        for o in self.objects.values():
+            if o.cls != cls or any(w.capture_id == capture_id for w in o.views):
+                continue
+            px, py = self.position_at(o, v.t_s)
+            dt = abs(v.t_s - o.t_s)
+            sigma = math.sqrt(c.geo_sigma_m ** 2 * (1 + 1 / len(o.views)) + (c.drift_sigma_mps * dt) ** 2)
+            d = math.hypot(v.x_m - px, v.y_m - py)
+            if d <= c.gate_sigmas * sigma and d < best_d:
+                best, best_d = o, d
+        if best is None:                                  # a new object, named after its first view
+            best = FusedObject(f"obj_{det_id}", cls)
+            self.objects[best.object_id] = best
+        best.views.append(v)
+        best.views.sort(key=lambda w: (w.t_s, w.det_id))
+        self._refit(best)
+        self._det_object[det_id] = best.object_id
+        return best.object_id
+
+    # -- geometry -----------------------------------------------------------------------
+    def _move(self, x: float, y: float, t0: float, t1: float) -> tuple[float, float]:
+        if self.drift is None or t0 == t1:
+            return x, y
+        return self.drift(x, y, t0, t1)
+
+    def _refit(self, o: FusedObject) -> None:
+        t = o.views[-1].t_s
+        pts = np.array([self._move(w.x_m, w.y_m, w.t_s, t) for w in o.views])
+        o.x_m, o.y_m, o.t_s = float(pts[:, 0].mean()), float(pts[:, 1].mean()), t
+
+    def position_at(self, o: FusedObject, t_s: float) -> tuple[float, float]:
+        """The object's predicted position at t_s (ENU m)."""
+        return self._move(o.x_m, o.y_m, o.t_s, t_s)
+
+    # -- evidence -----------------------------------------------------------------------
+    def score(self, o: FusedObject) -> FusedObject:
+        """Count the covering images and set the likelihood ratio, P(real) and state."""
+        c = self.cfg
+        seen_caps = {w.capture_id for w in o.views}
+        covering = seen = 0
+        caps = self._capture_arrays()
+        if caps is not None:
+            ids, t, bb, polys = caps
+            # prefilter on the footprints' boxes around the object's position, grown by how
+            # far the water could have carried it (0.5 m/s) between the object's time and each image
+            grow = 0.5 * np.abs(t - o.t_s) + c.edge_margin_m
+            near = ((bb[:, 0] - grow <= o.x_m) & (o.x_m <= bb[:, 2] + grow)
+                    & (bb[:, 1] - grow <= o.y_m) & (o.y_m <= bb[:, 3] + grow))
+            for k in np.flatnonzero(near):
+                if ids[k] in seen_caps:
+                    continue
+                x, y = self.position_at(o, float(t[k]))
+                if _inside_convex(polys[k], x, y, c.edge_margin_m):
+                    covering += 1
+            have = seen_caps & self._captures.keys()
+            covering += len(have)
+            seen += len(have)
+        # views whose image footprint was never reported still count as seen
+        missing = len(seen_caps - self._captures.keys())
+        covering += missing
+        seen += missing
+        o.covering, o.seen = covering, seen
+        log_lr = seen * math.log(c.recall / c.recur_false) + (covering - seen) * math.log((1 - c.recall) / (1 - c.recur_false))
+        o.likelihood_ratio = math.exp(max(min(log_lr, 700.0), -700.0))
+        prior_odds = c.prior_real / (1 - c.prior_real)
+        odds = prior_odds * o.likelihood_ratio
+        o.p_real = odds / (1.0 + odds)
+        o.state = ("strong" if o.p_real >= c.strong else "suspicious" if o.likelihood_ratio < c.suspicious_lr
+                   else "candidate")
+        return o
+
+    def _capture_arrays(self):
+        if not self._captures:
+            return None
+        if self._arrays is None or self._arrays[0] != len(self._captures):
+            caps = list(self._captures.values())
+            self._arrays = (len(caps), [x.capture_id for x in caps], np.array([x.t_s for x in caps]),
+                            np.array([x.bbox for x in caps]), np.stack([x.poly for x in caps]))
+        return self._arrays[1:]
+
+    def scored(self) -> list[FusedObject]:
+        """Every object, scored, most recent first."""
+        return sorted((self.score(o) for o in self.objects.values()), key=lambda o: o.t_s, reverse=True)
+
+    def object_of(self, det_id: str) -> str | None:
+        return self._det_object.get(det_id)

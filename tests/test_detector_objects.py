@@ -1,0 +1,95 @@
+"""Detections fused into objects and scored by the images that covered them (services/detector/objects.py)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.detector.objects import FusionConfig, ObjectFuser
+from services.gcs.sensing import nadir_footprint
+
+
+def _pass(fuser: ObjectFuser, uav: int, t0: float, x0: float, y: float, n: int, heading: float = 90.0,
+          speed: float = 8.0, dt: float = 3.0) -> list[tuple[str, float, float]]:
+    """n images along an eastward track: (capture_id, t, x_centre)."""
+    out = []
+    for k in range(n):
+        t = t0 + k * dt
+        x = x0 + speed * (t - t0)
+        cid = f"{uav}-{int(t)}"
+        fuser.add_capture(cid, t, nadir_footprint(x, y, heading, 95.0, 53.4), True)
+        out.append((cid, t, x))
+    return out
+
+
+def test_a_board_seen_in_every_covering_image_is_one_strong_object():
+    f = ObjectFuser(FusionConfig(recall=0.9))
+    caps = _pass(f, 1, 0.0, -60.0, 0.0, 16)
+    covering = [c for c in caps if abs(c[2] - 0.0) < 53.4 / 2 - 3.0]        # along-track half length
+    assert len(covering) >= 2
+    rng = np.random.default_rng(0)
+    ids = {f.add_detection(f"d{k}", cid, 1, t, "target", 0.8, rng.normal(0, 2), rng.normal(0, 2))
+           for k, (cid, t, _) in enumerate(covering)}
+    assert len(ids) == 1
+    (o,) = f.scored()
+    assert len(o.views) == len(covering) and o.seen == o.covering == len(covering)
+    assert o.state == "strong" and o.p_real >= 0.85
+    assert abs(o.x_m) < 3 and abs(o.y_m) < 3
+
+
+def test_seen_once_when_the_overlapping_images_saw_nothing_is_suspicious():
+    f = ObjectFuser(FusionConfig(recall=0.9, recur_false=0.3, prior_real=0.5))
+    caps = _pass(f, 1, 0.0, -60.0, 0.0, 16)
+    covering = [c for c in caps if abs(c[2]) < 53.4 / 2 - 3.0]
+    cid, t, _ = covering[0]
+    f.add_detection("glint", cid, 1, t, "target", 0.6, 1.0, 0.0)
+    (o,) = f.scored()
+    assert o.seen == 1 and o.covering == len(covering) == 2        # a pass covers a point about twice
+    assert o.state == "suspicious" and o.likelihood_ratio == pytest.approx(0.9 / 0.3 * 0.1 / 0.7)
+    _pass(f, 2, 100.0, -60.0, 0.0, 16)                              # a second pass sees nothing there either
+    (o,) = f.scored()
+    assert o.covering == 4 and o.p_real < 0.01
+
+
+def test_nearby_objects_and_boxes_in_one_image_stay_apart():
+    f = ObjectFuser()
+    f.add_capture("1-0", 0.0, nadir_footprint(0, 0, 90.0, 95.0, 53.4))
+    f.add_capture("1-3", 3.0, nadir_footprint(24, 0, 90.0, 95.0, 53.4))
+    a = f.add_detection("a", "1-0", 1, 0.0, "target", 0.9, 0.0, 0.0)
+    b = f.add_detection("b", "1-0", 1, 0.0, "target", 0.9, 6.0, 0.0)      # same image: two boards
+    c = f.add_detection("c", "1-3", 1, 3.0, "target", 0.9, 40.0, 10.0)     # 40 m away: another one
+    d = f.add_detection("d", "1-3", 1, 3.0, "target", 0.9, 0.5, 0.3)       # the first board again
+    e = f.add_detection("e", "1-3", 1, 3.0, "drifter", 0.9, 6.2, 0.1)      # another class
+    assert len({a, b, c, e}) == 4 and d == a
+    assert f.add_detection("d", "1-3", 1, 3.0, "target", 0.9, 0.5, 0.3) == a   # a re-delivery is not a new view
+    assert len(f.objects[a].views) == 2
+
+
+def test_a_later_pass_finds_the_object_where_the_water_carried_it():
+    u = 0.2                                                              # m/s east
+
+    def drift(x, y, t0, t1):
+        return x + u * (t1 - t0), y
+
+    for fn, same in ((drift, True), (None, False)):
+        f = ObjectFuser(FusionConfig(drift_sigma_mps=0.02), drift=fn)
+        f.add_capture("1-0", 0.0, nadir_footprint(0, 0, 90.0, 95.0, 53.4))
+        f.add_capture("2-600", 600.0, nadir_footprint(120, 0, 0.0, 95.0, 53.4))
+        a = f.add_detection("a", "1-0", 1, 0.0, "target", 0.9, 0.0, 0.0)
+        b = f.add_detection("b", "2-600", 2, 600.0, "target", 0.9, 121.0, 1.0)
+        assert (a == b) is same
+        if same:
+            o = f.objects[a]
+            assert o.x_m == pytest.approx(120.5, abs=1.0) and o.t_s == 600.0
+            assert {v.uav_id for v in o.views} == {1, 2}
+
+
+def test_failed_captures_and_bad_input():
+    f = ObjectFuser()
+    f.add_capture("1-0", 0.0, nadir_footprint(0, 0, 90.0, 95.0, 53.4), success=False)   # saw nothing
+    f.add_capture("1-3", 3.0, np.full((4, 2), np.nan))                                   # no footprint
+    assert f.add_detection("x", "1-9", 1, 9.0, "target", 0.5, float("nan"), 0.0) is None
+    oid = f.add_detection("y", "1-9", 1, 9.0, "target", 0.5, 0.0, 0.0)
+    (o,) = f.scored()
+    assert o.object_id == oid and o.covering == 1 and o.seen == 1          # its own (unreported) image
+    with pytest.raises(ValueError, match="recall"):
+        FusionConfig(recall=1.0)
