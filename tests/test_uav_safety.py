@@ -63,19 +63,20 @@ def test_battery_return_and_geofence(services, router, tmp_path):
 def test_command_link_outage_vehicle_failsafe_signed(services, router, tmp_path):
     """A 40 s radio outage: the vehicle returns on its own after --failsafe-link-s, the
     agent does not fight it when the link is back, and the UAV lands at home. The link
-    is MAVLink 2 signed on both sides."""
+    is MAVLink 2 signed on both sides. FS_GCS_TIMEOUT is real (wall) time: at the
+    clock's 5x the 5 s timeout is 25 mission s, inside the 40 mission s outage."""
     key = "a5" * 32
     scenario = load_scenario()
     spec = scenario.uav(1)
     gcs = Gcs(router)
-    sim, agent, clock = start_pair(services, tmp_path, 20.0,
+    sim, agent, clock = start_pair(services, tmp_path, 5.0,
                                    sim_args=["--signing-key", key, "--link-outage", "50:40", "--failsafe-link-s", "5"],
                                    agent_args=["--signing-key", key])
     t_start = float(re.search(r"ready 1 t0=([0-9.]+)", sim.output()).group(1))
     stream = CommandStream(gcs, clock)
     stream.course = 0.0
     try:
-        gcs.wait(lambda t: t.state == "LANDED", 40, "failsafe return and landing")
+        gcs.wait(lambda t: t.state == "LANDED", 120, "failsafe return and landing")
     finally:
         stream.stop()
         agent.stop()

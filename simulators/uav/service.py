@@ -171,6 +171,7 @@ class SimUav:
         fd = self.conn.fd
         while not self.stop.is_set():
             now = self.clock.now()
+            self.vehicle.link_time_scale = max(1.0, float(self.clock.scale))   # FS_GCS_TIMEOUT is real time
             self._receive(now)
             # step exactly to each due capture so that its pose is the pose at that time
             while self.camera.capturing and self.camera.next_s is not None and self.camera.next_s <= now:

@@ -209,6 +209,10 @@ class Vehicle:
         self._events: list[str] = []
         self._link_last_s: float | None = None
         self._link_failsafe_done = False
+        # FS_GCS_TIMEOUT is a radio-link timeout in real seconds: with the mission clock
+        # running k times faster than the wall clock (a simulated mission), the link has
+        # k x FS_GCS_TIMEOUT mission seconds (the adapter sets k from its clock)
+        self.link_time_scale = 1.0
         self._battery_failsafe = ""   # "" | "low" | "critical"
         self._rtl_xy = (0.0, 0.0)
         self._rtl_cruise_alt = params.rtl_alt_m
@@ -470,7 +474,8 @@ class Vehicle:
             self._battery_failsafe = "low"
             self._failsafe_to(_BATT_ACT_MODE.get(p.batt_fs_low_act), "failsafe_battery")
         if (p.fs_gcs_enable and p.failsafe_link_s > 0 and self._link_last_s is not None
-                and not self._link_failsafe_done and self.s.t_s - self._link_last_s > p.failsafe_link_s):
+                and not self._link_failsafe_done
+                and self.s.t_s - self._link_last_s > p.failsafe_link_s * self.link_time_scale):
             self._link_failsafe_done = True
             if not (p.fs_gcs_enable == 2 and self.s.mode == "AUTO"):
                 self._failsafe_to(_FS_GCS_MODE.get(int(p.fs_gcs_enable)), "failsafe_link")
