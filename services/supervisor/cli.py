@@ -10,6 +10,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from deploy import manifest
 from services.supervisor import __doc__ as PACKAGE_DOC
 from services.supervisor.backend_docker import BackendUnavailable, DockerSupervisor
 from services.supervisor.backend_process import ProcessSupervisor
@@ -99,7 +100,8 @@ def main(argv: list[str]) -> int:
             env = f"VALUN_ZENOH_CONFIG={shlex.quote(s.zenoh_config)} " if s.zenoh_config and s.command != "router" else ""
             print(f"{s.name:<18} {s.where:<19} {env}valun {shlex.join(s.argv)}")
         if sup_config:
-            print(f"{'supervisor':<18} {'land unit':<19} VALUN_ZENOH_CONFIG={shlex.quote(sup_config)} (valun up itself)")
+            where = manifest.service(SUPERVISOR_BUNDLE).where
+            print(f"{'supervisor':<18} {where:<19} VALUN_ZENOH_CONFIG={shlex.quote(sup_config)} (valun up itself)")
         return 0
     if args.print_env:
         clients = [s for s in plan if s.zenoh_config and s.command != "router"]
