@@ -2,7 +2,8 @@
 commands (typed on its stdin, as an operator would): parameters (``param fetch``,
 ``param show``, ``param set``), mode changes, arm, take-off, ``guided LAT LON ALT`` (as
 MAV_CMD_DO_REPOSITION in COMMAND_INT, and as MISSION_ITEM_INT current = 2), ``wp load``
-of a QGC WPL 110 mission and AUTO with the camera, and RTL. The vehicle is watched
+of a QGC WPL 110 mission, ``wp list`` (download) and AUTO with the camera, RTL, then
+``wp set`` (both ways) and ``wp clear``. The vehicle is watched
 through MAVProxy's own output port (a passive pymavlink listener that sends nothing)."""
 from __future__ import annotations
 
@@ -200,6 +201,18 @@ def test_mavproxy_flies_the_simulator(tmp_path):
         watch.wait(lambda w: w.pos()[2] > 39.0, 60, "the climb to RTL_ALT")
         watch.wait(lambda w: not w.armed(), 120, "landed and disarmed")
         assert dist_m(*watch.pos()[:2], home.lat, home.lon) < 5.0
+        # the current item, by DO_SET_MISSION_CURRENT and by MISSION_SET_CURRENT; clear
+        mp.send("wp set 2")
+        watch.wait(lambda w: w.last["MISSION_CURRENT"].seq == 2, 20, "MISSION_CURRENT 2")
+        mp.send("set wp_use_waypoint_set_current 1")
+        mp.send("wp set 4")
+        watch.wait(lambda w: w.last["MISSION_CURRENT"].seq == 4, 20, "MISSION_CURRENT 4")
+        n0 = len(mp.lines)
+        mp.send("wp clear")
+        mp.wait_line("MISSION_ACK: TYPE_MISSION: ACCEPTED", 20, n0)
+        n0 = len(mp.lines)
+        mp.send("wp list")
+        mp.wait_line("Requesting 1 waypoints", 20, n0)      # home only
     finally:
         mp.close()
         watch.close()
