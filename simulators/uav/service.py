@@ -1,5 +1,8 @@
-"""``valun sim-uav``: a simulated multirotor speaking MAVLink 2 like ArduCopter's guided
-interface, with a camera that renders images of the simulated sea.
+"""``valun sim-uav``: a simulated multirotor speaking MAVLink 2 like ArduCopter (guided
+control by COMMAND_LONG / COMMAND_INT / SET_POSITION_TARGET_*, DO_REPOSITION and the
+guided MISSION_ITEM; the mission protocol and AUTO; the parameter protocol over the
+vehicle core's ArduCopter parameter subset), with a camera that renders images of the
+simulated sea.
 
 It integrates simulators.uav.vehicle in mission time (MissionClock.from_env), so an
 accelerated clock flies the same flight faster. The commands it understands are listed
