@@ -467,3 +467,22 @@ def test_rate_and_tlog(tmp_path):
     while (m := log.recv_match(type="HEARTBEAT")) is not None:
         got.append((m._timestamp, m.custom_mode))
     assert got == [(T0 + i, 4) for i in range(5)]
+
+
+def test_camera_trigger_distance():
+    """DO_SET_CAM_TRIGG_DIST: one trigger per distance flown, stepping stops at each so
+    that the image is taken at the pose where it fired; p3 = 1 takes one at once."""
+    v = flying(alt=30.0)
+    assert v.set_camera_trigger_distance(20.0, trigger_now=True)[0]
+    assert v.pop_trigger() and not v.pop_trigger()
+    d0, where = v.distance_flown_m, []
+    v.set_position_target(500.0, 0.0, 30.0)
+    t_end = v.s.t_s + 200.0
+    while v.s.t_s < t_end and v.s.x_m < 490.0:
+        v.step_to(v.s.t_s + 1.0)
+        while v.pop_trigger():
+            where.append(v.distance_flown_m - d0)
+            v.step_to(v.s.t_s + 1.0)
+    assert len(where) >= 20
+    assert np.allclose(np.diff(where), 20.0, atol=0.6)       # one image per 20 m, to a sub-step
+    assert v.set_camera_trigger_distance(0.0)[0] and v.cam_trigg_dist_m == 0.0
