@@ -12,6 +12,10 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[test]'
+	# MAVProxy (tests/test_mavproxy_sim.py, test_plan_missions.py) without its declared
+	# opencv-python and vtk: the console needs neither, and opencv-python would replace
+	# the headless cv2 with one that needs libGL
+	$(PY) -m pip install -q --no-deps 'MAVProxy>=1.8.70' && $(PY) -m pip install -q defusedxml pynmeagps
 	touch $(STAMP)
 
 install: $(STAMP)
