@@ -89,7 +89,7 @@ def roles(mission: str, uav_ids: list[int] | tuple[int, ...] = (1, 2), simulatio
     k = Keys(mission)
     out = [
         Role("gateway", "gateway", LAND,
-             writes=(k.drifter_fix("*"),) + _status(k, "gateway"),
+             writes=(k.drifter_fix("*"), k.wind("station")) + _status(k, "gateway"),
              tokens=_alive(k, "gateway"),
              command=f"valun gateway --scenario {mission} --udp 0.0.0.0:10110 --log-dir DIR"),
         Role("flow-fit", "flow-fit", WORKSTATION,
@@ -100,7 +100,7 @@ def roles(mission: str, uav_ids: list[int] | tuple[int, ...] = (1, 2), simulatio
         Role("gcs", "gcs", LAND,
              writes=(k.uav_command("*"), k.field_snapshot, k.action_ack) + _status(k, "gcs"),
              reads=(k.flow_field, k.uav_telemetry("*"), k.uav_capture("*"), k.detection("*"),
-                    k.drifter_fix("*"), k.operator_action("gcs")),
+                    k.drifter_fix("*"), k.operator_action("gcs"), k.wind("*")),
              tokens=_alive(k, "gcs"),
              command=f"valun gcs --scenario {mission} --mission-id 1 --strategy hedac --state-dir DIR"),
         Role("detector", "detector", LAND,
@@ -115,7 +115,7 @@ def roles(mission: str, uav_ids: list[int] | tuple[int, ...] = (1, 2), simulatio
              command=f"valun up --scenario {mission}"),
         # the operator console: sees everything, may only ask for actions
         Role("web", "web", LAND,
-             writes=(k.operator_action("*"), k.action_ack) + _status(k, "web"),
+             writes=(k.operator_action("*"), k.action_ack, k.wind("operator"), k.wind("forecast")) + _status(k, "web"),
              reads=(k.everything,),
              tokens=_alive(k, "web"),
              command=f"valun web --scenario {mission} --port 8080"),

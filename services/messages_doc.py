@@ -42,6 +42,7 @@ KEY_TABLE: dict[str, tuple[str, str, str, str]] = {
                     "query: truth current on the asked grid"),
     "operator_action": ("OperatorAction", "web (operator)", "the owner named in the key (gcs, uav-agent)", "stream"),
     "action_ack": ("ActionAck", "the owner of an action", "web", "stream"),
+    "wind": ("WindEstimate", "gateway (weather station MWV/MWD: `station`), valun wind set/forecast", "gcs", "state"),
     "everything": ("(wildcard)", "-", "valun listen, recorders", "key expression for the whole mission"),
 }
 

@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "detect": ("services.detector.offline:main", "offline detection over a folder of images"),
     "web": ("services.web.server:main", "live GCS map in the browser"),
     "demo": ("services.mission.demo:main", "run the Valun Bay search mission end to end"),
+    "scenario": ("shared.scenario:main", "show a scenario's resolved configuration with units: scenario show S"),
+    "wind": ("services.wind:main", "wind estimates for the GCS: wind set --from-deg D --speed-mps S | forecast FILE"),
     "bench": ("shared.bench:main", "benchmarks printing JSON: flowfit | solver | field | detector | mission"),
 }
 

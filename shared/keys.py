@@ -56,6 +56,10 @@ class Keys:
     def alive(self, service: str = "*", instance: str = "*") -> str:
         return f"{self.base}/alive/{service}/{instance}"
 
+    # gateway (weather station MWV/MWD), operator (valun wind set), forecast -> WindEstimate
+    def wind(self, source: str = "*") -> str:
+        return f"{self.base}/weather/wind/{source}"
+
     # supervisor -> ClockState
     @property
     def clock(self) -> str:

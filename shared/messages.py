@@ -221,10 +221,24 @@ class ActionAck:
     t_s: float = 0.0
 
 
+@dataclass
+class WindEstimate:
+    """A 10 m wind estimate for the GCS's leeway, from a source a field team has: the
+    land unit's weather station (NMEA 0183 MWV/MWD through the gateway, ``station``),
+    the operator (``operator``), or a CF NetCDF forecast (``forecast``)."""
+
+    t_s: float                 # time the estimate is for (UTC Unix s)
+    source: str                # station | operator | forecast
+    speed_mps: float           # wind speed
+    from_deg: float            # direction the wind blows FROM, clockwise from true north
+    sigma_mps: float = math.nan  # error per ENU component (NaN: the GCS assumes [search] wind_sigma_mps)
+    detail: str = ""
+
+
 MESSAGE_TYPES: dict[str, type] = {
     cls.__name__: cls
     for cls in (GridSpec, DrifterFix, FlowField, FieldSnapshot, UavTelemetry, UavCommand, ImageCapture,
-                Detection, ServiceStatus, SeaTruth, ClockState, OperatorAction, ActionAck)
+                Detection, ServiceStatus, SeaTruth, ClockState, OperatorAction, ActionAck, WindEstimate)
 }
 
 

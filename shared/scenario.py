@@ -1,4 +1,5 @@
-"""Scenario configuration: one TOML file describes a mission (see scenarios/valun_bay.toml).
+"""Scenario configuration: one TOML file describes a mission (see scenarios/valun_bay.toml);
+every key is declared once in shared.config (type, default, unit, range, meaning).
 
 Mission time everywhere in Valun is UTC Unix seconds (float). The scenario's clock times
 ("10:15") are local times on ``mission.date`` at ``mission.utc_offset_h``.
@@ -6,7 +7,6 @@ Mission time everywhere in Valun is UTC Unix seconds (float). The scenario's clo
 from __future__ import annotations
 
 import datetime as dt
-import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -16,8 +16,12 @@ from typing import Any
 
 import numpy as np
 
+from shared.config import (AisConfig, CameraConfig, ConfigError, DetectorConfig, DomainConfig, FlowConfig,
+                           GatewayConfig, HedacConfig, LandUnitConfig, LatLonConfig, MissionConfig, SearchConfig,
+                           SimWindConfig, TruthConfig, format_config, parse_sections)
 from shared.domain import SeaDomain, SeaGrid
 from shared.geo import LocalFrame
+from shared.leeway import CATEGORIES
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SCENARIO_DIR = REPO_ROOT / "scenarios"
@@ -104,10 +108,13 @@ class CameraSpec:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A parsed scenario. ``raw`` keeps every table for the sections a service owns."""
+    """A parsed scenario: every section typed by its declaration in shared.config.
+
+    ``flow``, ``hedac``, ``ais``, ``detector``, ``search``, ``gateway`` are read by the
+    services; ``truth`` and ``sim_wind`` describe the simulated world and are read by
+    simulators/ only (tests/test_truth_boundary.py)."""
 
     path: Path
-    raw: dict[str, Any]
     name: str
     date: dt.date
     utc_offset_h: float
@@ -119,16 +126,20 @@ class Scenario:
     land_unit: LatLon
     land_unit_alt_m: float
     ais_udp_port: int
-    flow: dict[str, Any]
-    truth: dict[str, Any]
-    ais: dict[str, Any]
-    hedac: dict[str, Any]
-    detector: dict[str, Any]
+    flow: FlowConfig
+    truth: TruthConfig
+    sim_wind: SimWindConfig
+    search: SearchConfig
+    ais: AisConfig
+    gateway: GatewayConfig
+    hedac: HedacConfig
+    detector: DetectorConfig
     camera: CameraSpec
     uavs: tuple[UavSpec, ...]
     deployments: tuple[TargetDeployment, ...]
     missions: tuple[MissionSpec, ...]
     drifter_deployments: tuple[DrifterDeployment, ...]
+    config: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)  # section -> declaration
 
     # --- time -----------------------------------------------------------------------
     def clock_to_unix(self, hhmm: str) -> float:
@@ -195,32 +206,6 @@ class Scenario:
         angles = np.arange(d.n_targets) * 2 * np.pi / d.n_targets
         return np.stack([cx + r * np.cos(angles), cy + r * np.sin(angles)], axis=1)
 
-    @property
-    def detector_recall(self) -> float:
-        """The detector's recall r used by the sensing model.
-
-        With the shipped model's metrics file: the lower end of the 95 % Wilson interval
-        of its measured board recall (tp of n_gt), so a small held-out set that found
-        every board does not make the sensing model treat one image as certain (r = 1
-        would zero m under every footprint); the measured recall itself when the counts
-        are missing. Without the file: the configured value (the paper's 0.68)."""
-        src = self.detector.get("recall_source")
-        if src:
-            p = REPO_ROOT / src
-            if p.exists():
-                try:
-                    metrics = json.loads(p.read_text())
-                    boards = metrics["boards"]
-                    per_class = metrics.get("per_class", {}).get("target", {})
-                    tp = boards.get("tp", per_class.get("tp"))
-                    n = boards.get("n_gt", per_class.get("n_gt"))
-                    if tp is not None and n:
-                        return wilson_lower(int(tp), int(n))
-                    return float(boards["recall"])
-                except (KeyError, ValueError, TypeError):
-                    pass
-        return float(self.detector["recall"])
-
 
 def wilson_lower(successes: int, n: int, z: float = 1.96) -> float:
     """Lower bound of the Wilson score interval of a binomial proportion."""
@@ -233,8 +218,8 @@ def wilson_lower(successes: int, n: int, z: float = 1.96) -> float:
     return (centre - half) / den
 
 
-def _latlon(d: dict[str, Any]) -> LatLon:
-    return LatLon(float(d["lat"]), float(d["lon"]))
+def _latlon(d: LatLonConfig) -> LatLon:
+    return LatLon(d.lat, d.lon)
 
 
 def resolve_scenario_path(name_or_path: str | Path) -> Path:
@@ -247,63 +232,106 @@ def resolve_scenario_path(name_or_path: str | Path) -> Path:
     raise FileNotFoundError(f"no scenario {name_or_path!r} (looked for {p} and {cand})")
 
 
+def _display(path: Path) -> str:
+    try:
+        return str(path.relative_to(REPO_ROOT))
+    except ValueError:
+        return str(path)
+
+
 def load_scenario(name_or_path: str | Path = "valun_bay") -> Scenario:
-    """Load a scenario by name (scenarios/<name>.toml) or by path."""
+    """Load a scenario by name (scenarios/<name>.toml) or by path. Raises ConfigError
+    (naming the file, section and key) for a value that does not match its declaration."""
     path = resolve_scenario_path(name_or_path)
-    raw = tomllib.loads(path.read_text())
-    m = raw["mission"]
-    date = dt.date.fromisoformat(m["date"])
-    off = float(m.get("utc_offset_h", 0))
-    tz = dt.timezone(dt.timedelta(hours=off))
+    where = _display(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML: {exc}") from exc
+    c = parse_sections(raw, where)
+    if c["search"].category not in CATEGORIES:
+        raise ConfigError(f"{where} [search] category: unknown leeway category {c['search'].category!r} "
+                          f"(one of shared.leeway.CATEGORIES, e.g. FV-DEBRIS, PIW-1)")
+    m: MissionConfig = c["mission"]
+    try:
+        date = dt.date.fromisoformat(m.date)
+    except ValueError as exc:
+        raise ConfigError(f"{where} [mission] date: {exc}") from exc
+    tz = dt.timezone(dt.timedelta(hours=m.utc_offset_h))
 
-    def t(hhmm: str) -> float:
-        parts = [int(p) for p in hhmm.split(":")] + [0, 0]
-        return dt.datetime(date.year, date.month, date.day, parts[0], parts[1], parts[2], tzinfo=tz).timestamp()
+    def t(hhmm: str, key: str) -> float:
+        try:
+            parts = [int(p) for p in hhmm.split(":")] + [0, 0]
+            return dt.datetime(date.year, date.month, date.day, parts[0], parts[1], parts[2], tzinfo=tz).timestamp()
+        except ValueError as exc:
+            raise ConfigError(f"{where} {key}: bad clock time {hhmm!r} (HH:MM[:SS]): {exc}") from exc
 
-    dom = raw["domain"]
-    cam = raw["camera"]
-    uavs = tuple(
-        UavSpec(int(u["id"]), float(u["speed_mps"]), float(u["altitude_m"]), float(u["endurance_s"]),
-                float(u.get("reserve_s", 120.0)), _latlon(u["launch"]))
-        for u in raw.get("uavs", [])
-    )
+    dom: DomainConfig = c["domain"]
+    cam: CameraConfig = c["camera"]
+    lu: LandUnitConfig = c["land_unit"]
+    uavs = tuple(UavSpec(u.id, u.speed_mps, u.altitude_m, u.endurance_s, u.reserve_s, _latlon(u.launch))
+                 for u in c["uavs"])
     nominal_alt = uavs[0].altitude_m if uavs else 75.0
     return Scenario(
         path=path,
-        raw=raw,
-        name=m["name"],
+        name=m.name,
         date=date,
-        utc_offset_h=off,
-        origin=_latlon(m["origin"]),
-        bbox_lonlat=tuple(float(v) for v in dom["bbox"]),
-        coastline_path=(path.parent / dom["coastline"]).resolve(),
-        cell_m=float(dom.get("cell_m", 20.0)),
-        flow_cell_m=float(dom.get("flow_cell_m", 100.0)),
-        land_unit=_latlon(raw["land_unit"]),
-        land_unit_alt_m=float(raw["land_unit"].get("alt_m", 0.0)),
-        ais_udp_port=int(raw["land_unit"].get("ais_udp_port", 10110)),
-        flow=dict(raw.get("flow", {})),
-        truth=dict(raw.get("truth", {})),
-        ais=dict(raw.get("ais", {})),
-        hedac=dict(raw.get("hedac", {})),
-        detector=dict(raw.get("detector", {})),
-        camera=CameraSpec(int(cam["image_w_px"]), int(cam["image_h_px"]), float(cam["footprint_w_m"]),
-                          float(cam["footprint_h_m"]), float(cam["interval_s"]),
-                          int(cam.get("render_w_px", cam["image_w_px"])), nominal_alt),
+        utc_offset_h=m.utc_offset_h,
+        origin=_latlon(m.origin),
+        bbox_lonlat=dom.bbox,
+        coastline_path=(path.parent / dom.coastline).resolve(),
+        cell_m=dom.cell_m,
+        flow_cell_m=dom.flow_cell_m,
+        land_unit=LatLon(lu.lat, lu.lon),
+        land_unit_alt_m=lu.alt_m,
+        ais_udp_port=lu.ais_udp_port,
+        flow=c["flow"],
+        truth=c["truth"],
+        sim_wind=c["sim_wind"],
+        search=c["search"],
+        ais=c["ais"],
+        gateway=c["gateway"],
+        hedac=c["hedac"],
+        detector=c["detector"],
+        camera=CameraSpec(cam.image_w_px, cam.image_h_px, cam.footprint_w_m, cam.footprint_h_m, cam.interval_s,
+                          cam.render_w_px or cam.image_w_px, nominal_alt),
         uavs=uavs,
         deployments=tuple(
-            TargetDeployment(d["name"], t(d["time"]), _latlon(d["center"]), float(d["radius_m"]),
-                             d.get("pattern", "plus"), int(d.get("n_targets", 4)))
-            for d in raw.get("deployments", [])
+            TargetDeployment(d.name, t(d.time, f"[[deployments]][{i}] time"), _latlon(d.center), d.radius_m,
+                             d.pattern, d.n_targets)
+            for i, d in enumerate(c["deployments"])
         ),
         missions=tuple(
-            MissionSpec(int(x["id"]), t(x["start"]), t(x["end"]), x["deployment"], tuple(int(u) for u in x["uavs"]))
-            for x in raw.get("missions", [])
+            MissionSpec(x.id, t(x.start, f"[[missions]][{i}] start"), t(x.end, f"[[missions]][{i}] end"),
+                        x.deployment, x.uavs)
+            for i, x in enumerate(c["missions"])
         ),
         drifter_deployments=tuple(
-            DrifterDeployment(g["name"], t(g["time"]), tuple(
-                DrifterSpec(int(d["id"]), int(d["mmsi"]), d.get("role", "fit"), float(d["lat"]), float(d["lon"]))
-                for d in g["drifters"]))
-            for g in raw.get("drifter_deployments", [])
+            DrifterDeployment(g.name, t(g.time, f"[[drifter_deployments]][{i}] time"), tuple(
+                DrifterSpec(d.id, d.mmsi, d.role, d.lat, d.lon) for d in g.drifters))
+            for i, g in enumerate(c["drifter_deployments"])
         ),
+        config=c,
     )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``valun scenario show S``: the resolved configuration with units and ranges."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="valun scenario", description="show a scenario's resolved configuration")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    sh = sub.add_parser("show", help="print every section with its values, units, meaning and valid range")
+    sh.add_argument("scenario", nargs="?", default="valun_bay", help="name (scenarios/<name>.toml) or path")
+    sh.add_argument("--section", action="append", default=[], help="only these sections")
+    a = ap.parse_args(argv)
+    try:
+        sc = load_scenario(a.scenario)
+    except (ConfigError, FileNotFoundError) as exc:
+        print(f"valun scenario: {exc}", file=sys.stderr)
+        return 2
+    secs = {k: v for k, v in sc.config.items() if not a.section or k in a.section}
+    print(f"# {_display(sc.path)}: resolved configuration (defaults filled in; shared/config.py declares each key)")
+    print(format_config(secs))
+    return 0

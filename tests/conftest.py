@@ -154,4 +154,4 @@ def potential(scenario):
     from services.gcs.hedac import HedacPotential
 
     h = scenario.hedac
-    return HedacPotential(scenario.grid, h["alpha"], h["beta"])
+    return HedacPotential(scenario.grid, h.alpha, h.beta)

@@ -10,6 +10,7 @@ from services.detector.data import altitude_for_gsd
 from services.detector.evaluate import (TEST_SEED0, FrameResult, fp_per_empty_frame, match, pr_at,
                                         render_empty, render_heldout)
 from services.detector.tiling import METRICS_PATH, WEIGHTS_PATH, Detector
+from services.detector.recall import sensing_recall
 from shared.scenario import load_scenario, wilson_lower
 
 pytestmark = pytest.mark.skipif(not WEIGHTS_PATH.exists(), reason="no shipped weights")
@@ -51,8 +52,12 @@ def test_metrics_file_is_what_the_scenario_reads():
     b = m["boards"]
     assert b["recall"] >= 0.90 and b["precision"] >= 0.90
     assert b["tp"] == round(b["recall"] * b["n_gt"])
-    # the sensing model takes the lower end of the Wilson interval of tp of n_gt
-    assert load_scenario("valun_bay").detector_recall == pytest.approx(wilson_lower(b["tp"], b["n_gt"]))
+    # the sensing model takes the lower end of the Wilson interval of tp of n_gt, for the
+    # images the detector gets (full resolution here)
+    got = sensing_recall(load_scenario("valun_bay"), image_w_px=m["full_res"]["width_px"], metrics=m)
+    row = next(r for r in m["recall_conditions"]["rows"] if r["width_px"] == got.width_px
+               and r["altitude_m"] == 75.0 and r["sea_state"] == "mixed") if "recall_conditions" in m else b
+    assert got.r == pytest.approx(wilson_lower(row["tp"], row["n_gt"]))
     # both resolutions report every class, with false positives per empty-sea frame
     for per_class in (m["per_class"], m["sim_res"]["per_class"]):
         assert set(per_class) == {"target", "drifter", "boat"}

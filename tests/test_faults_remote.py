@@ -33,7 +33,7 @@ def test_flow_fit_unreachable_for_two_windows_gcs_grows_D_then_fits_resume(tmp_p
 
     def on_tick(ctx):
         sc, now, r = ctx.scenario, ctx.clock.now(), ctx.rec.record
-        T_u = float(sc.flow["T_u_s"])
+        T_u = sc.flow.T_u_s
         snap = r.last_snapshot
         if snap is not None and (not s["snaps"] or s["snaps"][-1][0] != snap.t_s):
             s["snaps"].append((snap.t_s, snap.D_m2s))

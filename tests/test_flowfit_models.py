@@ -67,7 +67,7 @@ def test_open_model_is_a_wall_less_circle(fm):
     x, y = m.dom.open_cell_centres_m()
     c = m.cp_xy_m.mean(axis=0)
     r = np.hypot(x - c[0], y - c[1])
-    R = fm.scenario.flow["open_radius_m"]
+    R = fm.scenario.flow.open_radius_m
     assert r.min() > R - 1e-6 and r.max() < R + 2 * m.dom.h_m
     # the open model's lattice is the flow grid's: faces coincide
     g = fm.scenario.flow_grid

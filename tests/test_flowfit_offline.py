@@ -49,9 +49,9 @@ def test_fit_json(outputs):
     for k in ("E_d_mps", "validation_error_mps", "S_m", "S_validation_m", "D_m2s", "evaluations", "wall_s", "b"):
         assert k in fit
     assert fit["n_fit"] == 9 and fit["n_validation"] == 3
-    assert len(fit["b"]) == 2 * (sc.flow["n_cp_bounded"] + sc.flow["n_cp_open"])
+    assert len(fit["b"]) == 2 * (sc.flow.n_cp_bounded + sc.flow.n_cp_open)
     assert 0 < fit["E_d_mps"] < 0.2 and fit["S_m"] > 0
-    assert sc.flow["D_min_m2s"] <= fit["D_m2s"] <= sc.flow["D_max_m2s"]
+    assert sc.flow.D_min_m2s <= fit["D_m2s"] <= sc.flow.D_max_m2s
     assert printed["E_d_mps"] == pytest.approx(fit["E_d_mps"])
     assert (out / "flow.png").stat().st_size > 10_000
 

@@ -77,7 +77,7 @@ def test_sea_sim_gateway_flow_fit_fields_scored_against_truth(services, bus, tmp
     second = fields.wait(lambda m: m.status == "ok" and m.window > first.window and math.isfinite(m.S_m), 150)
     assert second is not None, ff.output()[-3000:]
     # S: the first field's drift error over T_u; D from it within the configured limits
-    assert 0 < second.S_m < 500 and SCENARIO.flow["D_min_m2s"] <= second.D_m2s <= SCENARIO.flow["D_max_m2s"]
+    assert 0 < second.S_m < 500 and SCENARIO.flow.D_min_m2s <= second.D_m2s <= SCENARIO.flow.D_max_m2s
     assert math.isfinite(second.validation_error_mps) and second.n_validation == 3
     truth = truth_current(bus)
     assert truth is not None

@@ -96,7 +96,7 @@ def test_stale_flow_grows_D(scenario, potential):
     st.on_flow(flow_msg(scenario, t0, D=1.0))
     assert st.effective_D(t0 + 300) == pytest.approx(1.0)
     assert st.effective_D(t0 + 1800) == pytest.approx(3.0)
-    assert st.effective_D(t0 + 1e6) == pytest.approx(scenario.flow["D_max_m2s"])
+    assert st.effective_D(t0 + 1e6) == pytest.approx(scenario.flow.D_max_m2s)
 
 
 def test_checkpoint_restore_and_journal_replay(tmp_path, scenario, potential):

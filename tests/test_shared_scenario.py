@@ -90,9 +90,9 @@ def test_uavs_missions_camera():
     assert 2 * 75.0 * np.tan(cam.hfov_rad / 2) == pytest.approx(95.0)
     assert 2 * 75.0 * np.tan(cam.vfov_rad / 2) == pytest.approx(53.4)
     assert cam.focal_px == pytest.approx(cam.image_w_px / 2 / (47.5 / 75.0))
-    assert SC.hedac["alpha"] == 5000.0 and SC.hedac["beta"] == 0.1
-    assert 0 < SC.detector_recall <= 1
-    assert SC.flow["T_u_s"] == 600.0
+    assert SC.hedac.alpha == 5000.0 and SC.hedac.beta == 0.1
+    assert SC.flow.T_u_s == 600.0
+    assert SC.search.category == "FV-DEBRIS"
 
 
 def test_lookups_fail_clearly():

@@ -32,9 +32,9 @@ def test_presearch_is_evolved_and_cached(prep, cache):
     assert prep.field_at_start.eta == pytest.approx(0.0, abs=1e-9)
     assert prep.flow_label == "truth_sampled"
     assert list(cache.glob("presearch-*.npz"))
-    T_u = prep.scenario.flow["T_u_s"]
+    T_u = prep.scenario.flow.T_u_s
     assert all(b.t_start_s - a.t_start_s == pytest.approx(T_u) for a, b in zip(prep.windows, prep.windows[1:]))
-    assert all(prep.scenario.flow["D_min_m2s"] <= w.D_m2s <= prep.scenario.flow["D_max_m2s"] for w in prep.windows)
+    assert all(prep.scenario.flow.D_min_m2s <= w.D_m2s <= prep.scenario.flow.D_max_m2s for w in prep.windows)
     # the mass moved with the flow + leeway from the deployment circle
     g = prep.scenario.grid
     X, Y = g.meshgrid()
@@ -55,7 +55,7 @@ def test_hedac_run_is_deterministic_and_detects(prep):
     for u in a["uavs"]:
         assert u["search_s"] + u["transit_s"] == pytest.approx(240.0)
         assert u["images"] == 80
-    assert a["min_uav_separation_m"] >= prep.scenario.hedac["min_clearance_m"]
+    assert a["min_uav_separation_m"] >= prep.scenario.hedac.min_clearance_m
     c = sim.run_seed(prep, "hedac", 4, duration_s=240.0)
     assert c["eta_final"] == pytest.approx(a["eta_final"])   # m does not depend on the targets
     assert a["compute_ms_per_step"]["step"]["median"] > 0

@@ -64,7 +64,7 @@ def test_out_of_order_and_bad_telemetry_counted(scenario, pic):
 
 def test_alerts_link_battery_flow_service(scenario, pic):
     t0 = scenario.mission(1).start_s
-    T_u = scenario.flow["T_u_s"]
+    T_u = scenario.flow.T_u_s
     pic.set_bus(True, 0.0)
     pic.on_telemetry(telem(scenario, 1, t0, 0, 0), 100.0)
     assert [a["kind"] for a in pic.alerts(t0 + 1, 101.0)] == ["flow_stale"]   # mission running, no flow yet

@@ -85,11 +85,36 @@ def _eval(argv: list[str]) -> int:
     ap.add_argument("--threshold", type=float, default=None, help="score threshold (default: the weights')")
     ap.add_argument("--write-metrics", action="store_true", help=f"write {METRICS_PATH.name} beside the weights")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--conditions", default="",
+                    help="only the recall table per flight condition: WIDTH:ALT:SEA,... (e.g. 1320:75:mixed,"
+                         "5280:75:mixed; SEA mixed|calm|rough); with --write-metrics merged into metrics.json "
+                         "as recall_conditions (the GCS chooses r from it: services.detector.recall)")
+    ap.add_argument("--condition-frames", type=int, default=16, help="populated frames per condition")
     a = ap.parse_args(argv)
     import torch
     torch.set_num_threads(a.threads)
     sc = load_scenario(a.scenario)
     model, ck = load_model(a.weights)
+    if a.conditions:
+        from services.detector.tiling import thresholds_from
+        conds = []
+        for item in a.conditions.split(","):
+            w, alt, sea = item.split(":")
+            conds.append((int(w), float(alt), sea))
+        thr = thresholds_from(ck)
+        rows = evaluate.measure_conditions(sc.camera, model, thr, conds, a.condition_frames, progress=print)
+        table = {"rows": rows, "threshold": round(thr["target"], 4),
+                 "set": f"{a.condition_frames} populated held-out frames per condition, seeds "
+                        f"{evaluate.CONDITIONS_SEED0}..{evaluate.CONDITIONS_SEED0 + a.condition_frames - 1} "
+                        "(the same scenes in every condition)",
+                 "command": "valun detector eval " + " ".join(argv)}
+        print(json.dumps(table, indent=2))
+        if a.write_metrics:
+            mp = Path(a.weights).with_name(METRICS_PATH.name)
+            metrics = json.loads(mp.read_text()) if mp.exists() else {}
+            metrics["recall_conditions"] = table
+            mp.write_text(json.dumps(metrics, indent=2) + "\n")
+        return 0
     if a.yolo:
         from services.detector.model import CLASSES
         from services.detector.tiling import thresholds_from

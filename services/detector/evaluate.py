@@ -326,3 +326,55 @@ def evaluate_yolo(model, root: str, thresholds: dict[str, float]) -> dict:
         labels = [Label(CLASSES[int(c)], *map(float, b)) for b, c in zip(s.boxes, s.classes)]
         frames.append(FrameResult(labels, det.detect(s.image, score_min=0.05)))
     return {"images": len(frames), "per_class": summarize(match(frames), thresholds)}
+
+
+# --- recall per flight condition (the sensing model's r; services.detector.recall) --------
+CONDITIONS_SEED0 = 30_000_000   # a third held-out range: neither training, validation nor test
+SEA_STATES = ("mixed", "calm", "rough")
+
+
+def sea_conditions(state: str, rng: np.random.Generator) -> SeaConditions | None:
+    """The renderer's look for a named sea state: ``mixed`` is the renderer's own draw
+    (what the UAV simulator renders), ``calm`` few waves and whitecaps, ``rough`` many
+    whitecaps, high waves and boards often washed over."""
+    if state == "mixed":
+        return None
+    c = SeaConditions.draw(rng)
+    if state == "calm":
+        return dataclasses.replace(c, wave_amp=0.05, whitecaps=0.02, washed_prob=0.1)
+    if state == "rough":
+        return dataclasses.replace(c, wave_amp=0.22, whitecaps=0.8, washed_prob=0.5)
+    raise ValueError(f"unknown sea state {state!r} (one of {SEA_STATES})")
+
+
+def measure_conditions(camera: CameraSpec, model, thresholds: dict[str, float],
+                       conditions: list[tuple[int, float, str]], n_frames: int, progress=None) -> list[dict]:
+    """Board recall for each (render width px, altitude m, sea state) on ``n_frames``
+    populated held-out frames each (seeds CONDITIONS_SEED0 + i, the same scenes for every
+    condition: a paired comparison), at the shipped operating threshold. Each row carries
+    tp, n_gt, the recall and the lower end of its 95 % Wilson interval."""
+    from shared.scenario import wilson_lower
+
+    det = Detector.from_model(model)
+    say = progress or (lambda *_: None)
+    rows = []
+    for width, alt, sea in conditions:
+        t0 = time.perf_counter()
+        frames = []
+        for i in range(n_frames):
+            seed = CONDITIONS_SEED0 + i
+            objs, q, _ = heldout_scene(camera, seed, alt, width)
+            cond = sea_conditions(sea, np.random.default_rng(np.random.SeedSequence([seed, 0x5EA])))
+            img, labels = render_capture(camera, 0.0, 0.0, alt, q, objs, seed=seed, width_px=width, conditions=cond)
+            gsd = ground_sampling_distance_m(camera, alt, width)
+            frames.append(FrameResult(labels, det.detect(img, gsd_m=gsd, score_min=0.05)))
+        st = match(frames)["target"]
+        _, r, tp, fp = pr_at(st, thresholds["target"])
+        row = {"width_px": int(width), "altitude_m": float(alt), "sea_state": sea, "n_frames": n_frames,
+               "n_gt": st.n_gt, "tp": tp, "fp": fp, "recall": round(r, 4) if math.isfinite(r) else None,
+               "recall_wilson_lower": round(wilson_lower(tp, st.n_gt), 4) if st.n_gt else None,
+               "wall_s": round(time.perf_counter() - t0, 1)}
+        say(f"  {width} px, {alt:.0f} m, {sea}: recall {row['recall']} ({tp}/{st.n_gt}), "
+            f"Wilson lower {row['recall_wilson_lower']} ({row['wall_s']} s)")
+        rows.append(row)
+    return rows

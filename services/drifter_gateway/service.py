@@ -6,7 +6,8 @@
 Reads NMEA from its sources, appends every raw line to the daily raw log (before
 anything else is done with it), decodes and validates it (services.drifter_gateway.core)
 and publishes one DrifterFix per accepted report on ``keys.drifter_fix(id)`` (a state
-stream: late joiners get each drifter's latest fix). Its ServiceStatus (counts by
+stream: late joiners get each drifter's latest fix), and one WindEstimate per valid MWV/MWD
+wind sentence of the land unit's weather station on ``keys.wind("station")``. Its ServiceStatus (counts by
 reason, last fix per drifter) goes on ``keys.status("gateway")`` every
 ``--status-interval`` wall seconds. Each rejection reason is logged once per interval
 with the number of lines it hit since. Mission time comes from VALUN_CLOCK (the real
@@ -86,8 +87,7 @@ class Gateway:
         self.scenario = load_scenario(args.scenario)
         self.keys = Keys(self.scenario.name)
         self.clock = MissionClock.from_env()
-        cfg = ValidationConfig.from_dict(self.scenario.raw.get("gateway"), stale_s=args.stale_s,
-                                         margin_m=args.margin_m)
+        cfg = ValidationConfig.from_scenario(self.scenario, stale_s=args.stale_s, margin_m=args.margin_m)
         self.core = GatewayCore(self.scenario, cfg)
         self.rawlog = RawLog(args.log_dir, fsync=not args.no_fsync, fsync_interval_s=args.fsync_interval)
         self.stop = threading.Event()
@@ -148,6 +148,12 @@ class Gateway:
             except Exception as exc:  # the bus going away must not lose the log or the counts
                 self.counters["publish_errors"] += 1
                 log.error("cannot publish fix: %s", exc)
+        for w in res.winds:  # the weather station's wind (MWV/MWD on the same inputs)
+            try:
+                self.bus.publish_state(self.keys.wind("station"), w)
+            except Exception as exc:
+                self.counters["publish_errors"] += 1
+                log.error("cannot publish wind: %s", exc)
 
     def status(self, state: str) -> ServiceStatus:
         now = self.clock.now()

@@ -30,27 +30,29 @@ from collections import deque
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from shared.config import GatewayConfig, parse_section
 from shared.geo import KNOT_MPS, course_speed_to_enu
 from shared.messages import DrifterFix
 
 from services.drifter_gateway.nmea import AisReport
 
 
-@dataclass(frozen=True)
-class ValidationConfig:
-    margin_m: float = 500.0
-    max_speed_mps: float = 2.0
-    max_jump_m: float = 1000.0
-    jump_tolerance_m: float = 30.0
-    stale_s: float = 30.0
-    future_s: float = 5.0
-    duplicate_window_s: float = 120.0
-    track_baseline_s: float = 60.0
-    fragment_timeout_s: float = 10.0
+@dataclass(frozen=True, kw_only=True)
+class ValidationConfig(GatewayConfig):
+    """The gateway's checks: the scenario's [gateway] section (declared, with units and
+    ranges, in shared.config.GatewayConfig) with command-line overrides."""
+
+    @classmethod
+    def from_scenario(cls, scenario, **overrides: Any) -> "ValidationConfig":
+        kw = {f.name: getattr(scenario.gateway, f.name) for f in fields(GatewayConfig)}
+        kw.update({k: float(v) for k, v in overrides.items() if v is not None})
+        return cls(**kw)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None, **overrides: Any) -> "ValidationConfig":
-        kw = {f.name: float(v) for f in fields(cls) for k, v in (d or {}).items() if k == f.name}
+        """From a plain table (tests, benches), checked against the declaration."""
+        base = parse_section(GatewayConfig, d, "[gateway]")
+        kw = {f.name: getattr(base, f.name) for f in fields(GatewayConfig)}
         kw.update({k: float(v) for k, v in overrides.items() if v is not None})
         return cls(**kw)
 

@@ -18,6 +18,7 @@ the field's RMS error against the truth over the sea within the open model's cir
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -147,13 +148,14 @@ def main(argv: list[str]) -> int:
     fl = scenario.flow
     if args.open_centre == "search":
         dep = next((d for d in scenario.deployments if d.name == args.deployment), scenario.deployments[0])
-        fl["open_centre_m"] = list(scenario.frame.to_enu(dep.center.lat, dep.center.lon))
+        fl = dataclasses.replace(fl, open_centre_m=tuple(scenario.frame.to_enu(dep.center.lat, dep.center.lon)))
     if args.open_radius_m is not None:
-        fl["open_radius_m"] = args.open_radius_m
+        fl = dataclasses.replace(fl, open_radius_m=float(args.open_radius_m))
     if args.regularization_mps is not None:
-        fl["fit_regularization_mps"] = args.regularization_mps
-    T_u = float(fl.get("T_u_s", 600.0))
-    window_s = float(fl.get("averaging_window_s", 120.0))
+        fl = dataclasses.replace(fl, fit_regularization_mps=float(args.regularization_mps))
+    scenario = dataclasses.replace(scenario, flow=fl)
+    T_u = fl.T_u_s
+    window_s = fl.averaging_window_s
     t = scenario.clock_to_unix(args.t) if args.t else scenario.missions[0].start_s
     truth = SeaTruthModel(scenario)
     t_gen = time.perf_counter()
@@ -173,7 +175,7 @@ def main(argv: list[str]) -> int:
     z1 = np.array([at(i, t + T_u) for i in val_ids]).reshape(-1, 2)
     fm = flow_model(scenario)
     circle = np.hypot(*(np.stack(grid.meshgrid()) - np.array(fm.open.cp_xy_m.mean(0))[:, None, None])) \
-        <= float(fl.get("open_radius_m", 3000.0))
+        <= fl.open_radius_m
     region = grid.sea & circle
     tu, tv = truth.velocity_on_grid(t)
 
@@ -188,8 +190,8 @@ def main(argv: list[str]) -> int:
         }
 
     out: dict = {"bench": "flowfit", "load_average_1min_at_start": _load(), "scenario": scenario.name,
-                 "open_centre": args.open_centre, "open_radius_m": fl.get("open_radius_m"),
-                 "regularization_mps": fl.get("fit_regularization_mps", 0.0), "deployment": args.deployment,
+                 "open_centre": args.open_centre, "open_radius_m": fl.open_radius_m,
+                 "regularization_mps": fl.fit_regularization_mps, "deployment": args.deployment,
                  "t_valid": scenario.unix_to_clock(t), "n_fit": int(fit_sel.sum()), "n_validation": int(val_sel.sum()),
                  "fixes": len(fit_fixes), "fix_generation_s": gen_s}
     # zero-current reference: what "no model" scores

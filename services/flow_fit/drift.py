@@ -107,9 +107,8 @@ def diffusion_coefficient(S_m: float, T_u_s: float, estimator: str = "paper", D_
 
 def diffusion_from_scenario(scenario, S_m: float, T_u_s: float | None = None) -> float:
     fl = scenario.flow
-    return diffusion_coefficient(S_m, float(fl.get("T_u_s", 600.0) if T_u_s is None else T_u_s),
-                                 str(fl.get("D_estimator", "paper")), float(fl.get("D_min_m2s", 0.0)),
-                                 float(fl.get("D_max_m2s", math.inf)))
+    return diffusion_coefficient(S_m, float(fl.T_u_s if T_u_s is None else T_u_s),
+                                 fl.D_estimator, fl.D_min_m2s, fl.D_max_m2s)
 
 
 def endpoints(history: dict[int, list[tuple[float, float, float]]], t_s: float, T_u_s: float,

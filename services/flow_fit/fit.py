@@ -21,6 +21,7 @@ The reported field is always the true Navier-Stokes solution at the returned b.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -76,7 +77,7 @@ def sample_drifters(scenario, fixes: list[DrifterFix], t_end_s: float | None = N
     time, flow.averaging_window_s). Fixes with non-finite or absurd velocities are
     dropped; a drifter whose mean position is on land or outside the domain is
     rejected (reason in ``rejected``)."""
-    window_s = float(scenario.flow.get("averaging_window_s", 120.0) if window_s is None else window_s)
+    window_s = float(scenario.flow.averaging_window_s if window_s is None else window_s)
     good = [f for f in fixes if math.isfinite(f.t_s)]
     if t_end_s is None:
         t_end_s = max((f.t_s for f in good), default=0.0)
@@ -124,21 +125,21 @@ class FlowModel:
     def __init__(self, scenario) -> None:
         fl = scenario.flow
         self.scenario = scenario
-        nu = float(fl.get("eddy_viscosity_m2s", 5.0))
+        nu = fl.eddy_viscosity_m2s
         g = scenario.flow_grid
-        self.bounded = bounded_model(g, int(fl.get("n_cp_bounded", 8)), nu)
+        self.bounded = bounded_model(g, fl.n_cp_bounded, nu)
         x_min, x_max, y_min, y_max = g.extent_m
-        centre = fl.get("open_centre_m") or (0.5 * (x_min + x_max), 0.5 * (y_min + y_max))
-        self.open = open_model(g, (float(centre[0]), float(centre[1])), float(fl.get("open_radius_m", 3000.0)),
-                               int(fl.get("n_cp_open", 8)), nu)
+        centre = fl.open_centre_m or (0.5 * (x_min + x_max), 0.5 * (y_min + y_max))
+        self.open = open_model(g, (float(centre[0]), float(centre[1])), fl.open_radius_m,
+                               fl.n_cp_open, nu)
         self.models = (self.bounded, self.open)
         nb = self.bounded.n_b + self.open.n_b
         bound = np.empty(nb)
-        bound[0::2] = float(fl.get("wt_bound_mps", 0.3))
-        bound[1::2] = float(fl.get("p_bound_m2s2", 0.02))
+        bound[0::2] = fl.wt_bound_mps
+        bound[1::2] = fl.p_bound_m2s2
         self.lo, self.hi = -bound, bound
         # velocity scale for the solver's pseudo time step
-        self.u_ref = max(float(fl.get("wt_bound_mps", 0.3)), math.sqrt(2 * 2 * float(fl.get("p_bound_m2s2", 0.02))))
+        self.u_ref = max(fl.wt_bound_mps, math.sqrt(2 * 2 * fl.p_bound_m2s2))
         self._grid_ops: tuple | None = None
         self.tol = 1e-6   # Newton: relative velocity update (1e-7 m/s at 0.1 m/s)
 
@@ -209,7 +210,7 @@ _MODELS: dict[tuple[str, str], FlowModel] = {}
 def flow_model(scenario) -> FlowModel:
     """The scenario's FlowModel, built once per scenario file and [flow] settings (a few
     hundred ms)."""
-    key = (str(scenario.path), json.dumps(scenario.flow, sort_keys=True, default=str))
+    key = (str(scenario.path), json.dumps(dataclasses.asdict(scenario.flow), sort_keys=True, default=str))
     fm = _MODELS.get(key)
     if fm is None:
         if len(_MODELS) >= 4:
@@ -286,7 +287,7 @@ class _Objective:
 
 def _prepare(scenario, fixes, min_fit: int | None):
     s = sample_drifters(scenario, fixes)
-    min_fit = int(scenario.flow.get("min_fit_drifters", 3) if min_fit is None else min_fit)
+    min_fit = int(scenario.flow.min_fit_drifters if min_fit is None else min_fit)
     fit_s = s.select(s.roles == "fit")
     val_s = s.select(s.roles == "validation")
     if len(fit_s) < min_fit:
@@ -353,7 +354,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     plain one.
     """
     t0 = time.perf_counter()
-    budget_s = float(scenario.flow.get("fit_budget_s", 30.0) if budget_s is None else budget_s)
+    budget_s = float(scenario.flow.fit_budget_s if budget_s is None else budget_s)
     deadline = t0 + budget_s
     model = flow_model(scenario)
     s, fit_s, val_s = _prepare(scenario, fixes, min_fit)
@@ -361,7 +362,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     val_obj = _Objective(model, val_s) if len(val_s) else None
     rng = np.random.default_rng(seed)
     scale = model.hi.copy()                  # work in z = b / bound, z in [-1, 1]
-    lam = float(scenario.flow.get("fit_regularization_mps", 0.0) if regularization_mps is None else regularization_mps)
+    lam = float(scenario.flow.fit_regularization_mps if regularization_mps is None else regularization_mps)
     n_d, n_b = len(fit_s), model.n_b
 
     def objective(sols_, z_) -> float:

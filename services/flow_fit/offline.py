@@ -147,8 +147,8 @@ def _nan_to_none(v):
 
 def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_end_s: float | None) -> dict:
     fl = scenario.flow
-    T_u = float(fl.get("T_u_s", 600.0))
-    window_s = float(fl.get("averaging_window_s", 120.0))
+    T_u = fl.T_u_s
+    window_s = fl.averaging_window_s
     t_end = max(f.t_s for f in fixes) if t_end_s is None else t_end_s
     win = [f for f in fixes if t_end - window_s <= f.t_s <= t_end]
     res = fit_flow(scenario, win, budget_s=budget_s)
@@ -169,7 +169,7 @@ def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_
     summary = {
         "scenario": scenario.name, "t_valid_s": t_end, "E_d_mps": res.E_d_mps,
         "validation_error_mps": res.validation_error_mps, "S_m": S, "S_validation_m": S_val, "D_m2s": D,
-        "D_estimator": fl.get("D_estimator", "paper"), "evaluations": res.evaluations,
+        "D_estimator": fl.D_estimator, "evaluations": res.evaluations,
         "surrogate_evaluations": res.surrogate_evaluations, "wall_s": res.wall_s, "n_fit": res.n_fit,
         "n_validation": res.n_validation, "b": res.b.tolist(),
         "b_layout": "bounded (w_t1, p1, ..., w_tn, pn) then open (same); w_t m/s counter-clockwise, p m^2/s^2",

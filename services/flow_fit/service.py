@@ -67,8 +67,8 @@ class FlowFitService:
         self.args, self.scenario, self.bus, self.clock = args, scenario, bus, clock
         self.keys = Keys(scenario.name)
         fl = scenario.flow
-        self.T_u = float(args.t_u_s or fl.get("T_u_s", 600.0))
-        self.window_s = float(args.averaging_window_s or fl.get("averaging_window_s", 120.0))
+        self.T_u = float(args.t_u_s or fl.T_u_s)
+        self.window_s = float(args.averaging_window_s or fl.averaging_window_s)
         self.grid_spec = grid_spec(scenario)
         self.counters: Counter[str] = Counter()
         self.lock = threading.Lock()

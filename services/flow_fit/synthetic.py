@@ -19,7 +19,7 @@ def truth_fixes(scenario, truth, deployment: str, t_start_s: float, t_end_s: flo
     """Fixes of every drifter of ``deployment`` every ``interval_s`` in [t_start, t_end];
     also returns the true track {drifter id: [n_times, 3] (t, x, y)}."""
     rng = np.random.default_rng(seed)
-    gps = float(scenario.truth.get("gps_noise_m", 3.0) if gps_noise_m is None else gps_noise_m)
+    gps = float(scenario.truth.gps_noise_m if gps_noise_m is None else gps_noise_m)
     dep = next(d for d in scenario.drifter_deployments if d.name == deployment)
     times = t_start_s + np.arange(0.0, (t_end_s - t_start_s) + 1e-6, interval_s)
     ids, tracks = truth.drifter_tracks(deployment, times)

@@ -2,7 +2,8 @@
 
 Subscribes: FlowField (keys.flow_field, plus its latest value at start), UavTelemetry
 (keys.uav_telemetry('*')), ImageCapture (keys.uav_capture('*')), OperatorAction
-(keys.operator_action('gcs')), and the liveliness of the UAV agents
+(keys.operator_action('gcs')), WindEstimate (keys.wind('*'), plus their latest values at
+start: the leeway, see LeewayFromWind) and the liveliness of the UAV agents
 (keys.alive('uav-agent', id)). Publishes every control step (scenario.hedac.control_dt_s
 of mission time) one UavCommand per active UAV on keys.uav_command(id), FieldSnapshot on
 keys.field_snapshot (publish_state, at most ``--snapshot-hz`` per wall second),
@@ -34,24 +35,89 @@ from services.gcs.station import Station, StationConfig
 from shared.bus import Bus
 from shared.clock import MissionClock
 from shared.keys import Keys
-from shared.messages import (ClockState, FlowField, ImageCapture, OperatorAction, ServiceStatus,
-                             UavTelemetry)
+from services.detector.recall import sensing_recall
+from shared.messages import (ActionAck, ClockState, FlowField, ImageCapture, OperatorAction, ServiceStatus,
+                             UavTelemetry, WindEstimate)
 from shared.scenario import load_scenario
 
 log = logging.getLogger("valun.gcs")
 
 
-def parse_leeway(text: str, scenario) -> tuple[float, float]:
-    """'auto': the scenario's target windage x wind report; 'none'; or 'E,N' m/s."""
+def parse_leeway(text: str) -> tuple[float, float] | None:
+    """'wind' (the declared category's leeway in the wind estimates on the bus): None;
+    'none': no leeway; 'E,N': a fixed leeway the operator knows, m/s (no added spread)."""
+    if text == "wind":
+        return None
     if text == "none":
         return (0.0, 0.0)
-    if text == "auto":
-        t = scenario.truth
-        w = float(t.get("windage", 0.0))
-        we, wn = (float(v) for v in t.get("wind_mps", [0.0, 0.0]))
-        return (w * we, w * wn)
     e, n = (float(v) for v in text.split(","))
     return (e, n)
+
+
+# wind sources by precedence: what the operator entered, the land unit's station, a forecast
+WIND_SOURCES = ("operator", "station", "forecast")
+
+
+class LeewayFromWind:
+    """The GCS's leeway input from the WindEstimate messages (see docs/gcs.md, "What the
+    GCS knows"): the estimates of each source averaged over ``[search] wind_window_s``;
+    every ``[search] leeway_update_s`` of mission time (and at once when the category or
+    the source in use changes) the leeway of the category in the wind of the first source
+    that has one (operator, station, forecast) goes to the station as a timed input. The
+    first one is put in force from the target deployment (the best estimate of the wind
+    before the first report is the first report; the station replays m from there)."""
+
+    def __init__(self, scenario, mission, category: str) -> None:
+        from shared.leeway import category as check_category
+        from shared.wind import WindAverager
+
+        check_category(category)
+        self.scenario, self.mission, self.category = scenario, mission, category
+        sc = scenario.search
+        self.avg = {s: WindAverager(sc.wind_window_s, sc.wind_sigma_mps) for s in WIND_SOURCES}
+        self.next_s = -math.inf
+        self.source_in_use = ""
+        self.last = None    # the last LeewayEstimate applied
+
+    def add(self, msg) -> bool:
+        if msg.source not in self.avg or not (math.isfinite(msg.speed_mps) and math.isfinite(msg.from_deg)) \
+                or msg.speed_mps < 0:
+            return False
+        self.avg[msg.source].add(msg)
+        if WIND_SOURCES.index(msg.source) < WIND_SOURCES.index(self.source_in_use or "forecast") or \
+                not self.source_in_use:
+            self.next_s = -math.inf   # a better source than the one in use: update now
+        return True
+
+    def set_category(self, name: str) -> None:
+        from shared.leeway import category as check_category
+
+        check_category(name)
+        self.category = name
+        self.next_s = -math.inf
+
+    def step(self, station, t_s: float) -> bool:
+        """Give the station a new leeway when due; True when one was given."""
+        from shared.leeway import leeway_for_wind
+
+        if t_s < self.next_s:
+            return False
+        for src in WIND_SOURCES:
+            w = self.avg[src].mean(t_s, src)
+            if w is not None:
+                break
+        else:
+            return False
+        est = leeway_for_wind(self.scenario, self.mission, w, self.category)
+        first = not any(e.t_valid_s is not None for e in station.timeline.leeways)
+        dep_t = self.scenario.deployment(self.mission.deployment).time_s
+        t_valid = dep_t if first else max(dep_t, t_s)
+        ok = station.on_leeway(t_valid, est.east_mps, est.north_mps, est.D_add_m2s, f"{src}: {est.detail}")
+        if ok:
+            self.source_in_use, self.last = src, est
+            log.info("leeway from %s wind %.1f m/s from %.0f deg: %s", src, w.speed_mps, w.from_deg, est.detail)
+        self.next_s = t_s + self.scenario.search.leeway_update_s
+        return ok
 
 
 class GcsService:
@@ -59,10 +125,15 @@ class GcsService:
         self.args = args
         self.scenario = load_scenario(args.scenario)
         self.keys = Keys(self.scenario.name)
-        self.station = Station(self.scenario, StationConfig(args.mission_id, args.strategy,
-                                                            parse_leeway(args.leeway, self.scenario),
-                                                            sensing_model=args.sensing))
+        fixed = parse_leeway(args.leeway)
+        self.recall = sensing_recall(self.scenario, args.mission_id, args.image_width_px, args.recall)
+        log.info("sensing recall r = %.3f (%s)", self.recall.r, self.recall.source)
+        self.station = Station(self.scenario, StationConfig(args.mission_id, args.strategy, fixed or (0.0, 0.0),
+                                                            sensing_model=args.sensing, recall=self.recall.r))
         self.mission = self.station.mission
+        # the leeway from the wind estimates on the bus (unless the operator fixed it)
+        self.leeway = None if fixed is not None else LeewayFromWind(self.scenario, self.mission,
+                                                                     args.category or self.scenario.search.category)
         self.clock = MissionClock.from_env(default_mission_s=self.mission.start_s)
         self.step_ms: deque[float] = deque(maxlen=5000)
         self.capture_latency_s: deque[float] = deque(maxlen=5000)
@@ -123,6 +194,13 @@ class GcsService:
                         self.capture_latency_s.append(self.clock.now() - msg.t_s)
                 elif kind == "alive":
                     st.on_alive(*msg)
+                elif kind == "wind":
+                    if self.leeway is None or not self.leeway.add(msg):
+                        st.counters["wind_ignored"] += 1
+                    else:
+                        st.counters["wind_estimates"] += 1
+                elif kind == "action" and msg.action == "set_leeway_category":
+                    bus.publish(self.keys.action_ack, self.set_category(msg))
                 elif kind == "action":
                     ack = st.on_action(msg, self.clock.now())
                     bus.publish(self.keys.action_ack, ack)
@@ -132,6 +210,17 @@ class GcsService:
                 st.counters["handler_errors"] += 1
                 log.exception("failed to apply %s from %s", kind, key)
 
+    def set_category(self, msg: OperatorAction) -> ActionAck:
+        """Operator action ``set_leeway_category`` (target: a shared.leeway category name)."""
+        if self.leeway is None:
+            return ActionAck(msg.action_id, False, "gcs", "the leeway is fixed (--leeway)", self.clock.now())
+        try:
+            self.leeway.set_category(msg.target)
+        except ValueError as exc:
+            return ActionAck(msg.action_id, False, "gcs", str(exc)[:200], self.clock.now())
+        log.info("operator %s: search object category %s", msg.operator or "?", msg.target)
+        return ActionAck(msg.action_id, True, "gcs", f"category {msg.target}", self.clock.now())
+
     def status(self, state: str) -> ServiceStatus:
         st = self.station
         counters = dict(st.counters)
@@ -140,7 +229,15 @@ class GcsService:
                              {"eta": st.field.eta, "mass_out": st.field.mass_out, "D_m2s": st.field.D_m2s,
                               "flow": st.flow_detail, "paused": st.paused, "lost": sorted(st.lost),
                               "uavs": {str(k): u.mode for k, u in st.uavs.items()},
-                              "step_ms": round(self.last_step_ms, 2), **self.timing()})
+                              "step_ms": round(self.last_step_ms, 2), "recall": self.recall.r,
+                              "recall_source": self.recall.source, **self.leeway_detail(), **self.timing()})
+
+    def leeway_detail(self) -> dict:
+        if self.leeway is None:
+            return {"leeway": "fixed by --leeway"}
+        est = self.leeway.last
+        return {"leeway_category": self.leeway.category, "wind_source": self.leeway.source_in_use,
+                "leeway": est.detail if est is not None else "no wind estimate yet"}
 
     def timing(self) -> dict:
         """Control-step time (wall ms) and capture-to-m latency (mission s) over the
@@ -166,10 +263,13 @@ class GcsService:
         bus.subscribe(k.uav_capture("*"), self._queue("capture"), expect=ImageCapture)
         bus.subscribe(k.operator_action("gcs"), self._queue("action"), expect=OperatorAction)
         bus.subscribe(k.clock, self._queue("clock"), expect=ClockState, maxsize=16)
+        bus.subscribe(k.wind("*"), self._queue("wind"), expect=WindEstimate, maxsize=64)
         bus.watch_alive(k.alive("uav-agent", "*"), self._on_alive)
         bus.alive(k.alive("gcs", self.instance))
         for msg in bus.get_latest(k.flow_field, FlowField, timeout_s=1.0):
             self.inbox.put(("flow", k.flow_field, msg))
+        for msg in bus.get_latest(k.wind("*"), WindEstimate, timeout_s=1.0):
+            self.inbox.put(("wind", k.wind(msg.source), msg))
         self.last_step_ms = 0.0
         bus.publish_state(k.status("gcs"), self.status("starting"))
         print("valun gcs ready", flush=True)
@@ -183,6 +283,12 @@ class GcsService:
                 now = self.clock.now()
                 t0 = time.perf_counter()
                 new_flow = self.drain(bus, journal, flow_journal)
+                if self.leeway is not None:
+                    try:
+                        self.leeway.step(self.station, now)
+                    except Exception:  # a bad estimate must not stop the station
+                        self.station.counters["leeway_errors"] += 1
+                        log.exception("leeway update failed")
                 try:
                     cmds = self.station.control_step(now)
                 except Exception:  # keep the station up; the next step tries again
@@ -228,14 +334,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint-every", type=int, default=20, help="control steps between checkpoints")
     ap.add_argument("--snapshot-hz", type=float, default=1.0)
     ap.add_argument("--status-interval", type=float, default=2.0, help="wall seconds between statuses")
-    ap.add_argument("--leeway", default="auto", help="auto (scenario wind x windage) | none | E,N m/s")
+    ap.add_argument("--leeway", default="wind",
+                    help="wind: the search object's leeway in the wind estimates on the bus (default) | none | "
+                         "E,N: a fixed leeway in m/s")
+    ap.add_argument("--category", default=None,
+                    help="leeway category of the search object (default [search] category; shared.leeway)")
+    ap.add_argument("--recall", type=float, default=None,
+                    help="the sensing model's recall r, overriding the measured one (real imagery)")
+    ap.add_argument("--image-width-px", type=int, default=None,
+                    help="width of the images the detector gets, to choose r (default [detector] image_w_px)")
     ap.add_argument("--sensing", choices=("per_image", "per_pass"), default=None)
     args = ap.parse_args(argv)
     args.snapshot_hz = min(max(args.snapshot_hz, 0.01), 1.0)
     args.checkpoint_every = max(1, args.checkpoint_every)
     try:
         svc = GcsService(args)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
+    except (ValueError, KeyError, FileNotFoundError) as exc:  # ConfigError is a ValueError
         print(f"valun gcs: {exc}", file=sys.stderr)
         return 2
 

@@ -104,7 +104,7 @@ class FixRecorder:
         run.results["fixes"] = fixes
         per = Counter(f.drifter_id for f in fixes)
         dep = run.scenario.drifters_at(run.t_start_s)
-        interval_s = float(run.scenario.ais.get("interval_s", 10.0))
+        interval_s = run.scenario.ais.interval_s
         expected = len(dep.drifters) * int((run.t_end_s - run.t_start_s) // interval_s) if dep else 0
         return {"fixes": n, "fixes_expected": expected, "drifters_heard": len(per),
                 "fixes_per_drifter": dict(sorted(per.items())),
@@ -148,7 +148,7 @@ class TruthRecorder:
         if errors.size:
             out["fix_error_m"] = {"median": float(np.median(errors)), "p95": float(np.percentile(errors, 95)),
                                   "max": float(errors.max()), "n": int(errors.size),
-                                  "gps_noise_m": float(run.scenario.truth.get("gps_noise_m", math.nan))}
+                                  "gps_noise_m": run.scenario.truth.gps_noise_m}
         return out
 
 

@@ -147,7 +147,7 @@ class OperatorPicture:
             self.mission = scenario.mission(mission_id)
         except KeyError:
             self.mission = None
-        self.T_u_s = float(scenario.flow.get("T_u_s", 600.0))
+        self.T_u_s = scenario.flow.T_u_s
         self.versions: dict[str, int] = {s: 0 for s in self.SECTIONS}
         self.counters: dict[str, int] = {}
         self.uavs: dict[int, dict[str, Any]] = {}
@@ -624,7 +624,7 @@ def scenario_view(scenario: Scenario, mission_id: int = 1, simplify_m: float = 4
                   "endurance_s": u.endurance_s} for u in scenario.uavs],
         "land_unit": enu(scenario.land_unit.lat, scenario.land_unit.lon),
         "mission": mission,
-        "T_u_s": float(scenario.flow.get("T_u_s", 600.0)),
+        "T_u_s": scenario.flow.T_u_s,
         "camera": {"footprint_w_m": scenario.camera.footprint_w_m, "footprint_h_m": scenario.camera.footprint_h_m},
         "colormap": ["#%02x%02x%02x" % tuple(int(c) for c in lut[i]) for i in range(0, 256, 32)] +
                     ["#%02x%02x%02x" % tuple(int(c) for c in lut[255])],

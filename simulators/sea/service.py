@@ -18,6 +18,10 @@
 - The link's faults (simulators.sea.ais.AisFaults) come from ``scenario.ais.faults``
   overridden by ``--faults`` (JSON). ``--ledger`` writes one JSON line per line sent or
   withheld with its fate, so a test can account for every sentence.
+- The land unit's weather station (simulators.sea.wind) sends the truth wind with the
+  ``[sim_wind]`` error as NMEA 0183 MWV and MWD sentences every ``sim_wind.interval_s`` to
+  the same address (the gateway takes them like a real station's); the targets' true
+  windage is never sent.
 - SeaTruth (true drifter and target positions) is published on ``keys.sim_truth`` every
   ``interval_s`` of mission time and when a deployment changes; ``keys.sim_current``
   answers a query with the truth current as a FlowField on ``scenario.grid`` (or on the
@@ -50,6 +54,7 @@ from shared.scenario import load_scenario
 
 from simulators.sea.ais import AisFaults, FaultInjector, Outgoing, encode_position, encode_static
 from simulators.sea.truth import Drift, SeaTruthModel
+from simulators.sea.wind import WindReporter
 
 log = logging.getLogger("valun.sea-sim")
 SERVICE = "sea-sim"
@@ -80,10 +85,10 @@ class SeaSim:
         self.model = SeaTruthModel(sc, args.seed)
         first = min(d.time_s for d in sc.drifter_deployments) if sc.drifter_deployments else time.time()
         self.clock = MissionClock.from_env(first, args.scale)
-        self.interval_s = float(sc.ais.get("interval_s", 10.0))
-        self.static_interval_s = float(sc.ais.get("static_interval_s", 360.0))
-        self.msg_type = int(sc.ais.get("msg_type", 18))
-        faults = dict(sc.ais.get("faults", {}))
+        self.interval_s = sc.ais.interval_s
+        self.static_interval_s = sc.ais.static_interval_s
+        self.msg_type = sc.ais.msg_type
+        faults = dict(sc.ais.faults or {})
         if args.faults:
             faults.update(json.loads(args.faults))
         self.faults = AisFaults.from_dict(faults)
@@ -110,7 +115,9 @@ class SeaSim:
         self.next_static: dict[int, float] = {}
         self.next_truth = 0.0
         self._clock_changed = threading.Event()
-        self.max_late_s = float(sc.ais.get("max_late_s", 30.0))
+        self.max_late_s = sc.ais.max_late_s
+        self.wind = WindReporter(sc)   # the land unit's weather station: MWV/MWD to the gateway
+        self.next_wind = math.inf
 
     # --- state of the sea ---------------------------------------------------------------
     def _sync_deployments(self, t: float) -> bool:
@@ -259,6 +266,7 @@ class SeaSim:
         yield from ((t, 1, i) for i, t in self.next_report.items())
         yield from ((t, 2, i) for i, t in self.next_static.items())
         yield (self.next_truth, 3, 0)
+        yield (self.next_wind, 4, 0)
 
     def _process_due(self, now: float) -> None:
         """Handle every event due by mission time ``now`` in time order (catching up
@@ -284,11 +292,17 @@ class SeaSim:
                 if not late:
                     self._static(i, t)
                 self.next_static[i] = t + self.static_interval_s
-            else:
+            elif kind == 3:
                 if not late:
                     self.bus.publish_state(self.keys.sim_truth, self.truth(t))
                     self.counters["truth_published"] += 1
                 self.next_truth = t + self.interval_s
+            else:
+                if not late:
+                    for line in self.wind.sentences(t):
+                        heapq.heappush(self._outbox, (t, next(self._seq), Outgoing(t, line, "wind", 0, t)))
+                    self.counters["wind_reports"] += 1
+                self.next_wind = t + self.wind.cfg.interval_s
         self._send_due(now)
 
     def _on_clock(self, key: str, st: ClockState) -> None:
@@ -306,6 +320,7 @@ class SeaSim:
         self._pending_deploys = sorted(d.time_s for d in (*self.scenario.drifter_deployments, *self.scenario.deployments)
                                        if d.time_s > now)
         self._reset_schedule(now)
+        self.next_wind = float(self.wind.report_times(now, now + self.wind.cfg.interval_s + 1)[0])
 
     def run(self) -> int:
         self.bus = Bus()

@@ -32,6 +32,7 @@ tidal_dir_deg, tidal_phase_deg, noise_length_m, noise_period_s.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -95,7 +96,7 @@ class SeaTruthModel:
     def __init__(self, scenario, seed: int | None = None) -> None:
         self.scenario = scenario
         self.grid: SeaGrid = scenario.grid
-        self.params = p = TruthParams.from_dict(scenario.truth, seed)
+        self.params = p = TruthParams.from_dict(dataclasses.asdict(scenario.truth), seed)
         g = self.grid
         sea = g.sea
         self._land = ~sea
@@ -137,8 +138,8 @@ class SeaTruthModel:
 
         # Eddy path: around the deepest-water point of the southern two thirds of the box
         # (the bay proper), unless the scenario fixes it.
-        if "eddy_center" in scenario.truth:
-            c = scenario.truth["eddy_center"]
+        if scenario.truth.eddy_center is not None:
+            c = dataclasses.asdict(scenario.truth.eddy_center)
             self.eddy_center0_m = scenario.frame.to_enu(float(c["lat"]), float(c["lon"]))
         else:
             dd = np.where(sea, d, 0.0).copy()
