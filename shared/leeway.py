@@ -26,10 +26,13 @@ spread and not a mixture, and why that tau: docs/gcs.md, "What the GCS knows".
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
 import numpy as np
+
+log = logging.getLogger("valun.leeway")
 
 
 @dataclass(frozen=True)
@@ -325,3 +328,64 @@ def leeway_for_wind(scenario, mission, wind, category_name: str | None = None) -
     e, n = wind_enu(wind.speed_mps, wind.from_deg)
     sigma = wind.sigma_mps if math.isfinite(wind.sigma_mps) else scenario.search.wind_sigma_mps
     return leeway_estimate(category_name or scenario.search.category, e, n, sigma, leeway_tau_s(scenario, mission))
+
+
+# wind sources by precedence: what the operator entered, the land unit's station, a forecast
+WIND_SOURCES = ("operator", "station", "forecast")
+
+
+class LeewayFromWind:
+    """The GCS's leeway input from the WindEstimate messages (see docs/gcs.md, "What the
+    GCS knows"): the estimates of each source averaged over ``[search] wind_window_s``;
+    every ``[search] leeway_update_s`` of mission time (and at once when the category or
+    the source in use changes) the leeway of the category in the wind of the first source
+    that has one (operator, station, forecast) goes to the station as a timed input. The
+    first one is put in force from the target deployment (the best estimate of the wind
+    before the first report is the first report; the station replays m from there)."""
+
+    def __init__(self, scenario, mission, category_name: str) -> None:
+        from shared.wind import WindAverager
+
+        category(category_name)   # fails early on an unknown name
+        self.scenario, self.mission, self.category = scenario, mission, category_name
+        sc = scenario.search
+        self.avg = {s: WindAverager(sc.wind_window_s, sc.wind_sigma_mps) for s in WIND_SOURCES}
+        self.next_s = -math.inf
+        self.source_in_use = ""
+        self.last = None    # the last LeewayEstimate applied
+
+    def add(self, msg) -> bool:
+        if msg.source not in self.avg or not (math.isfinite(msg.speed_mps) and math.isfinite(msg.from_deg)) \
+                or msg.speed_mps < 0:
+            return False
+        self.avg[msg.source].add(msg)
+        if WIND_SOURCES.index(msg.source) < WIND_SOURCES.index(self.source_in_use or "forecast") or \
+                not self.source_in_use:
+            self.next_s = -math.inf   # a better source than the one in use: update now
+        return True
+
+    def set_category(self, name: str) -> None:
+        category(name)
+        self.category = name
+        self.next_s = -math.inf
+
+    def step(self, station, t_s: float) -> bool:
+        """Give the station a new leeway when due; True when one was given."""
+        if t_s < self.next_s:
+            return False
+        for src in WIND_SOURCES:
+            w = self.avg[src].mean(t_s, src)
+            if w is not None:
+                break
+        else:
+            return False
+        est = leeway_for_wind(self.scenario, self.mission, w, self.category)
+        first = not any(e.t_valid_s is not None for e in station.timeline.leeways)
+        dep_t = self.scenario.deployment(self.mission.deployment).time_s
+        t_valid = dep_t if first else max(dep_t, t_s)
+        ok = station.on_leeway(t_valid, est.east_mps, est.north_mps, est.D_add_m2s, f"{src}: {est.detail}")
+        if ok:
+            self.source_in_use, self.last = src, est
+            log.info("leeway from %s wind %.1f m/s from %.0f deg: %s", src, w.speed_mps, w.from_deg, est.detail)
+        self.next_s = t_s + self.scenario.search.leeway_update_s
+        return ok

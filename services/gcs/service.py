@@ -31,11 +31,12 @@ from pathlib import Path
 import numpy as np
 
 from services.gcs.checkpoint import CaptureJournal, FlowJournal, resume, save_checkpoint
-from services.gcs.station import Station, StationConfig
+from services.gcs.station import InputRecorder, Station, StationConfig
 from shared.bus import Bus
 from shared.clock import MissionClock
 from shared.keys import Keys
 from services.detector.recall import sensing_recall
+from shared.leeway import LeewayFromWind
 from shared.messages import (ActionAck, ClockState, FlowField, ImageCapture, OperatorAction, ServiceStatus,
                              UavTelemetry, WindEstimate)
 from shared.scenario import load_scenario
@@ -52,72 +53,6 @@ def parse_leeway(text: str) -> tuple[float, float] | None:
         return (0.0, 0.0)
     e, n = (float(v) for v in text.split(","))
     return (e, n)
-
-
-# wind sources by precedence: what the operator entered, the land unit's station, a forecast
-WIND_SOURCES = ("operator", "station", "forecast")
-
-
-class LeewayFromWind:
-    """The GCS's leeway input from the WindEstimate messages (see docs/gcs.md, "What the
-    GCS knows"): the estimates of each source averaged over ``[search] wind_window_s``;
-    every ``[search] leeway_update_s`` of mission time (and at once when the category or
-    the source in use changes) the leeway of the category in the wind of the first source
-    that has one (operator, station, forecast) goes to the station as a timed input. The
-    first one is put in force from the target deployment (the best estimate of the wind
-    before the first report is the first report; the station replays m from there)."""
-
-    def __init__(self, scenario, mission, category: str) -> None:
-        from shared.leeway import category as check_category
-        from shared.wind import WindAverager
-
-        check_category(category)
-        self.scenario, self.mission, self.category = scenario, mission, category
-        sc = scenario.search
-        self.avg = {s: WindAverager(sc.wind_window_s, sc.wind_sigma_mps) for s in WIND_SOURCES}
-        self.next_s = -math.inf
-        self.source_in_use = ""
-        self.last = None    # the last LeewayEstimate applied
-
-    def add(self, msg) -> bool:
-        if msg.source not in self.avg or not (math.isfinite(msg.speed_mps) and math.isfinite(msg.from_deg)) \
-                or msg.speed_mps < 0:
-            return False
-        self.avg[msg.source].add(msg)
-        if WIND_SOURCES.index(msg.source) < WIND_SOURCES.index(self.source_in_use or "forecast") or \
-                not self.source_in_use:
-            self.next_s = -math.inf   # a better source than the one in use: update now
-        return True
-
-    def set_category(self, name: str) -> None:
-        from shared.leeway import category as check_category
-
-        check_category(name)
-        self.category = name
-        self.next_s = -math.inf
-
-    def step(self, station, t_s: float) -> bool:
-        """Give the station a new leeway when due; True when one was given."""
-        from shared.leeway import leeway_for_wind
-
-        if t_s < self.next_s:
-            return False
-        for src in WIND_SOURCES:
-            w = self.avg[src].mean(t_s, src)
-            if w is not None:
-                break
-        else:
-            return False
-        est = leeway_for_wind(self.scenario, self.mission, w, self.category)
-        first = not any(e.t_valid_s is not None for e in station.timeline.leeways)
-        dep_t = self.scenario.deployment(self.mission.deployment).time_s
-        t_valid = dep_t if first else max(dep_t, t_s)
-        ok = station.on_leeway(t_valid, est.east_mps, est.north_mps, est.D_add_m2s, f"{src}: {est.detail}")
-        if ok:
-            self.source_in_use, self.last = src, est
-            log.info("leeway from %s wind %.1f m/s from %.0f deg: %s", src, w.speed_mps, w.from_deg, est.detail)
-        self.next_s = t_s + self.scenario.search.leeway_update_s
-        return ok
 
 
 class GcsService:
@@ -142,6 +77,8 @@ class GcsService:
         self.stop = threading.Event()
         self.instance = str(args.mission_id)
         self.dt = self.station.guidance.control_dt_s
+        # every input in the order applied, and each control step (services.gcs.station.InputRecorder)
+        self.recorder = InputRecorder(Path(args.record_inputs)) if getattr(args, "record_inputs", None) else None
 
     # --- handlers (worker threads): queue only -------------------------------------------
     def _queue(self, kind: str):
@@ -177,6 +114,8 @@ class GcsService:
                 kind, key, msg = self.inbox.get_nowait()
             except queue.Empty:
                 return new_flow
+            if self.recorder is not None and kind != "clock":
+                self.recorder.append(kind, self.clock.now(), msg)
             try:
                 if kind == "flow":
                     if st.flow_identity(msg) not in st.flows_seen:
@@ -236,8 +175,11 @@ class GcsService:
         if self.leeway is None:
             return {"leeway": "fixed by --leeway"}
         est = self.leeway.last
-        return {"leeway_category": self.leeway.category, "wind_source": self.leeway.source_in_use,
-                "leeway": est.detail if est is not None else "no wind estimate yet"}
+        out = {"leeway_category": self.leeway.category, "wind_source": self.leeway.source_in_use,
+               "leeway": est.detail if est is not None else "no wind estimate yet"}
+        if est is not None:
+            out.update(leeway_east_mps=est.east_mps, leeway_north_mps=est.north_mps, leeway_D_add_m2s=est.D_add_m2s)
+        return out
 
     def timing(self) -> dict:
         """Control-step time (wall ms) and capture-to-m latency (mission s) over the
@@ -283,6 +225,8 @@ class GcsService:
                 now = self.clock.now()
                 t0 = time.perf_counter()
                 new_flow = self.drain(bus, journal, flow_journal)
+                if self.recorder is not None:
+                    self.recorder.append("step", now, None)
                 if self.leeway is not None:
                     try:
                         self.leeway.step(self.station, now)
@@ -334,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint-every", type=int, default=20, help="control steps between checkpoints")
     ap.add_argument("--snapshot-hz", type=float, default=1.0)
     ap.add_argument("--status-interval", type=float, default=2.0, help="wall seconds between statuses")
+    ap.add_argument("--record-inputs", default=None,
+                    help="write every input the station is given, in order, with each control step (JSON lines; "
+                         "valun simulate's replay gives the same commands)")
     ap.add_argument("--leeway", default="wind",
                     help="wind: the search object's leeway in the wind estimates on the bus (default) | none | "
                          "E,N: a fixed leeway in m/s")

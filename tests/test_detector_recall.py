@@ -1,0 +1,53 @@
+"""services.detector.recall: r for the camera in use, from the figures shipped with the
+weights (Wilson lower bound of the row), with the operator's override for real imagery."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from services.detector.recall import choose_recall, sensing_recall
+from services.detector.tiling import METRICS_PATH
+from shared.scenario import load_scenario, wilson_lower
+
+SC = load_scenario()
+
+TABLE = {"recall_conditions": {"rows": [
+    {"width_px": 1320, "altitude_m": 75.0, "sea_state": "mixed", "tp": 80, "n_gt": 100, "recall": 0.8},
+    {"width_px": 1320, "altitude_m": 75.0, "sea_state": "rough", "tp": 60, "n_gt": 100, "recall": 0.6},
+    {"width_px": 1320, "altitude_m": 100.0, "sea_state": "mixed", "tp": 70, "n_gt": 100, "recall": 0.7},
+    {"width_px": 5280, "altitude_m": 75.0, "sea_state": "mixed", "tp": 99, "n_gt": 100, "recall": 0.99},
+]}}
+
+
+def test_row_by_width_altitude_and_sea():
+    assert choose_recall(TABLE, 1320, 75.0).r == pytest.approx(wilson_lower(80, 100))
+    assert choose_recall(TABLE, 1320, 75.0, "rough").r == pytest.approx(wilson_lower(60, 100))
+    assert choose_recall(TABLE, 1320, 75.0, "calm").measured == 0.8          # no calm row: mixed
+    assert choose_recall(TABLE, 1320, 95.0).altitude_m == 100.0              # nearest altitude
+    assert choose_recall(TABLE, 4000, 75.0).width_px == 5280                 # nearest width
+    assert choose_recall(TABLE, 1400, 75.0).width_px == 1320
+    c = choose_recall({}, 1320, 75.0, fallback=0.68)
+    assert c.r == 0.68 and "configured" in c.source
+    # an older metrics file without the table: boards (full width) / boards_sim
+    old = {"boards": {"tp": 48, "n_gt": 48, "recall": 1.0}, "full_res": {"width_px": 5280},
+           "boards_sim": {"tp": 124, "n_gt": 133, "recall": 0.93, "width_px": 1320}}
+    assert choose_recall(old, 1320, 75.0).r == pytest.approx(wilson_lower(124, 133))
+    assert choose_recall(old, 5280, 75.0).r == pytest.approx(wilson_lower(48, 48))
+
+
+def test_scenario_and_operator_overrides():
+    assert sensing_recall(SC, override=0.5).r == 0.5
+    sc = dataclasses.replace(SC, detector=dataclasses.replace(SC.detector, recall_override=0.68))
+    assert sensing_recall(sc).r == 0.68 and "recall_override" in sensing_recall(sc).source
+    assert sensing_recall(sc, override=0.4).r == 0.4         # the command line wins
+
+
+def test_shipped_metrics_give_r_for_the_simulators_width_and_full_resolution():
+    m = json.loads(METRICS_PATH.read_text())
+    sim = sensing_recall(SC, mission_id=1, metrics=m)        # image_w_px 0 -> camera.render_w_px
+    full = sensing_recall(SC, mission_id=1, image_w_px=SC.camera.image_w_px, metrics=m)
+    assert sim.width_px == SC.camera.render_w_px == 1320 and full.width_px == 5280
+    assert 0.5 < sim.r < full.r < 1.0                        # the small frames miss more boards
+    assert sim.altitude_m == 75.0 and sim.n_gt >= 90
