@@ -166,7 +166,9 @@ class Gateway:
         sources = {s.source_name: {"lines": s.lines, "errors": s.errors, "connected": s.connected}
                    for s in self.sources}
         return ServiceStatus(SERVICE, self.args.instance, now, state, counters,
-                             {"last_fix": last, "sources": sources, "log_dir": str(self.rawlog.dir)})
+                             {"last_fix": last, "sources": sources, "log_dir": str(self.rawlog.dir),
+                              "last_wind": ({"t_s": w.t_s, "speed_mps": w.speed_mps, "from_deg": w.from_deg}
+                                            if (w := self.core.last_wind) is not None else None)})
 
     def run(self) -> int:
         self.bus = Bus()
