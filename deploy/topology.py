@@ -30,11 +30,10 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-try:
-    from shared.keys import Keys
-except ImportError:  # run from a checkout without the package installed
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-    from shared.keys import Keys
+_ROOT = str(Path(__file__).resolve().parent.parent)
+if _ROOT not in sys.path:  # run as a script: this checkout's shared/, not an installed copy
+    sys.path.insert(0, _ROOT)
+from shared.keys import Keys  # noqa: E402
 
 LAND, WORKSTATION, SIM = "land", "workstation", "sim"
 

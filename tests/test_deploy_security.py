@@ -136,7 +136,7 @@ def _sample_keys(simulation: bool) -> dict[str, str]:
         if isinstance(attr, property):
             out[name] = getattr(K, name)
         elif callable(attr):
-            arg = {"status": "gcs", "operator_action": "gcs"}.get(name, 1)
+            arg = {"status": "gcs", "operator_action": "gcs", "wind": "station"}.get(name, 1)
             out[name] = getattr(K, name)(arg)
     if not simulation:
         out.pop("sim_truth", None)
@@ -156,12 +156,14 @@ def test_topology_gives_every_key_a_writer_and_keeps_commands_to_the_gcs():
     assert writers(K.uav_telemetry(1)) == writers(K.uav_capture(1)) == {"uav-agent-1"}
     assert writers(K.uav_telemetry(2)) == writers(K.uav_capture(2)) == {"uav-agent-2"}
     assert writers(K.drifter_fix(7)) == {"gateway"}
+    assert writers(K.wind("station")) == {"gateway"} and writers(K.wind("operator")) == {"web"}
     assert writers(K.flow_field) == {topology.WORKSTATION_USER}
     assert writers(K.clock) == {"supervisor"}
     # the gateway and flow-fit write nothing else than their stream and their status
-    for user, stream in (("gateway", K.drifter_fix("*")), (topology.WORKSTATION_USER, K.flow_field)):
+    for user, streams in (("gateway", [K.drifter_fix("*"), K.wind("station")]),
+                          (topology.WORKSTATION_USER, [K.flow_field])):
         ident = next(i for i in topology.identities(roles) if i.user == user)
-        assert [k for k in ident.writes() if "/status/" not in k] == [stream]
+        assert [k for k in ident.writes() if "/status/" not in k] == streams
 
 
 def test_generated_files(deployment):

@@ -90,3 +90,34 @@ def test_wind_from_station_to_gcs_leeway(services, bus, tmp_path):
     # nothing the GCS logged names the simulator's true windage
     assert "windage" not in gcs.output()
     time.sleep(0.2)
+
+
+def test_wind_forecast_publishes_the_file_at_the_search_area(services, bus, tmp_path):
+    import numpy as np
+
+    from shared.wind import write_cf_wind
+
+    sc = load_scenario()
+    k = Keys(sc.name)
+    t0 = sc.mission(1).start_s
+    clock = MissionClock(t0, 10.0)
+    ts = np.array([t0 - 3600.0, t0 + 3600.0])
+    lat, lon = np.array([44.90, 44.95]), np.array([14.35, 14.40])
+    e = np.stack([np.full((2, 2), -4.0), np.full((2, 2), 0.0)])      # east wind fading out
+    n = np.full((2, 2, 2), -1.0)
+    p = tmp_path / "forecast.nc"
+    write_cf_wind(p, ts, lat, lon, e, n)
+    got: list[WindEstimate] = []
+    bus.subscribe(k.wind("forecast"), lambda key, m: got.append(m), expect=WindEstimate)
+    fc = services.start("wind", "forecast", str(p), "--every-s", "60", "--sigma-mps", "1.5",
+                        env={"VALUN_CLOCK": clock.to_env()})
+    fc.wait_for("valun wind forecast ready", 30)
+    assert eventually(lambda: len(got) >= 2, 30), fc.output()
+    for w in got[:2]:
+        we, wn = wind_enu(w.speed_mps, w.from_deg)
+        frac = (w.t_s - ts[0]) / (ts[1] - ts[0])
+        assert (we, wn) == pytest.approx((-4.0 * (1 - frac), -1.0), abs=1e-3)
+        assert w.source == "forecast" and w.sigma_mps == 1.5
+    assert got[1].t_s - got[0].t_s == pytest.approx(60.0)
+    bad = services.start("wind", "forecast", str(tmp_path / "missing.nc"))
+    assert bad.p.wait(30) == 2 and "valun wind:" in bad.output()
