@@ -1,4 +1,4 @@
-"""`valun simulate`: deterministic seeded runs of the GCS cores against the sea truth."""
+"""`valun simulate`: deterministic seeded runs of the GCS station against the sea truth."""
 from __future__ import annotations
 
 import io
@@ -9,8 +9,7 @@ from contextlib import redirect_stdout
 import numpy as np
 import pytest
 
-from services.gcs.baselines import expanding_square, parallel_track
-from services.gcs.field import ProbabilityField
+from services.gcs.baselines import datum_drift, expanding_square, parallel_track, plan_pattern
 from shared.domain import SeaGrid
 from shared.scenario import load_scenario
 from simulators.mission import run as sim
@@ -24,24 +23,37 @@ def cache(tmp_path_factory):
 @pytest.fixture(scope="module")
 def prep(cache):
     sc = load_scenario()
-    return sim.prepare(sc, 1, "truth", True, "tvd", cache, need_potential=True)
+    return sim.prepare(sc, 1, "truth", "estimate", None, cache, need_potential=True)
 
 
-def test_presearch_is_evolved_and_cached(prep, cache):
-    assert prep.field_at_start.t_s == pytest.approx(prep.mission.start_s)
-    assert prep.field_at_start.eta == pytest.approx(0.0, abs=1e-9)
+def test_presearch_is_the_station_run_to_the_start_and_cached(prep, cache):
+    st, lw = sim.station_at_start(prep, "hedac")
+    assert st.field.t_s == pytest.approx(prep.mission.start_s)
+    assert st.field.eta == pytest.approx(0.0, abs=1e-9)
     assert prep.flow_label == "truth_sampled"
-    assert list(cache.glob("presearch-*.npz"))
+    assert list(cache.glob("presearch-*.pkl"))
     T_u = prep.scenario.flow.T_u_s
     assert all(b.t_start_s - a.t_start_s == pytest.approx(T_u) for a, b in zip(prep.windows, prep.windows[1:]))
     assert all(prep.scenario.flow.D_min_m2s <= w.D_m2s <= prep.scenario.flow.D_max_m2s for w in prep.windows)
+    # the GCS's leeway came from the weather station's wind through the declared category,
+    # never from the truth windage; it is in force and adds its uncertainty to D
+    assert lw is not None and lw.last is not None
+    le, ln = st.leeway_now(prep.mission.start_s)
+    assert math.hypot(le, ln) > 0.005
+    truth_lw = prep.truth.leeway_mps()
+    assert (le, ln) != pytest.approx(truth_lw)
+    assert st.timeline.leeway_at(st.timeline.k).D_add_m2s > 0
     # the mass moved with the flow + leeway from the deployment circle
     g = prep.scenario.grid
-    X, Y = g.meshgrid()
-    f = prep.field_at_start
-    cx = (f.m * X).sum() / f.total
-    d0 = prep.m0
-    assert abs(cx - (d0 * X).sum()) > 20.0
+    X, _ = g.meshgrid()
+    f = st.field
+    dep = prep.scenario.deployment(prep.mission.deployment)
+    cx0, _ = prep.scenario.frame.to_enu(dep.center.lat, dep.center.lon)
+    assert abs((f.m * X).sum() / f.total - cx0) > 20.0
+    # a second prepare is the memo; the disk cache gives the same start
+    sim._MEMO.clear()
+    again = sim.prepare(prep.scenario, 1, "truth", "estimate", None, cache)
+    assert np.array_equal(again.start["field"].m, prep.start["field"].m)
 
 
 def test_hedac_run_is_deterministic_and_detects(prep):
@@ -58,14 +70,24 @@ def test_hedac_run_is_deterministic_and_detects(prep):
     assert a["min_uav_separation_m"] >= prep.scenario.hedac.min_clearance_m
     c = sim.run_seed(prep, "hedac", 4, duration_s=240.0)
     assert c["eta_final"] == pytest.approx(a["eta_final"])   # m does not depend on the targets
-    assert a["compute_ms_per_step"]["step"]["median"] > 0
+    assert a["counters"]["captures_applied"] == 160
 
 
-@pytest.mark.parametrize("strategy", ["lawnmower", "expanding_square"])
-def test_baselines_fly_through_the_same_sensing(prep, strategy):
+@pytest.mark.parametrize("strategy", ["lawnmower", "expanding_square", "adaptive"])
+def test_baselines_fly_through_the_same_station(prep, strategy):
     r = sim.run_seed(prep, strategy, 1, duration_s=300.0)
     assert r["eta_final"] > 0.02
     assert all(u["images"] == 100 for u in r["uavs"])
+    assert r["pattern_layouts"] >= 1
+
+
+def test_true_detection_probability_differs_from_the_modelled_r(cache):
+    # the camera never detects (true p = 0) while m assumes r: m still drains, nothing is found
+    sc = sim.variant(load_scenario(), detection_prob=0.0)
+    p = sim.prepare(sc, 1, "truth", "estimate", None, cache)
+    r = sim.run_seed(p, "hedac", 3, duration_s=240.0)
+    assert r["detection_prob_true"] == 0.0 and r["recall_modelled"] > 0.5
+    assert r["targets_detected"] == 0 and r["eta_final"] > 0.05
 
 
 def test_cli_json_monte_carlo(cache):
@@ -99,8 +121,10 @@ def test_pattern_geometry():
     assert legs[:, 0].min() == pytest.approx(600.0, abs=1.0) and legs[:, 0].max() == pytest.approx(1400.0, abs=1.0)
     assert ys.min() >= 800 and ys.max() <= 1200
     assert len(ys) == math.ceil(400 / 95.0)
-    # each UAV starts at the corner of its strip nearest to it
-    assert np.hypot(*(pats[0].waypoints[0] - [0, 0])) < np.hypot(*(pats[0].waypoints[-1] - [0, 0]))
+    # UAV 1 (south-west) flies the southern strip, starting at its end nearer to it
+    p1 = next(p for p in pats if p.uav_id == 1)
+    assert p1.waypoints[:, 1].max() <= 1000
+    assert np.hypot(*(p1.waypoints[0] - [0, 0])) < np.hypot(*(p1.waypoints[1] - [0, 0]))
     sq = expanding_square(m, g, [1, 2], 95.0, 0.0)
     w = sq[0].waypoints
     seg = np.hypot(*np.diff(w, axis=0).T)
@@ -111,16 +135,34 @@ def test_pattern_geometry():
     assert math.degrees(math.atan2(d[0], d[1])) == pytest.approx(45.0)
 
 
-def test_evolve_swaps_flow_windows():
-    g = SeaGrid(0.0, 0.0, 20.0, 60, 20, np.ones((20, 60), bool))
+def test_parallel_track_starts_at_the_highest_probability_end():
+    g = SeaGrid(0.0, 0.0, 20.0, 100, 100, np.ones((100, 100), bool))
     X, Y = g.meshgrid()
-    m = np.exp(-((X - 300) ** 2 + (Y - 200) ** 2) / (2 * 40.0 ** 2))
-    f = ProbabilityField(g, m / m.sum())
-    w = [sim.FlowWindow(0.0, np.full(g.shape, 0.2, np.float32), np.zeros(g.shape, np.float32), 0.0, 0.0),
-         sim.FlowWindow(1000.0, np.full(g.shape, -0.1, np.float32), np.zeros(g.shape, np.float32), 0.0, 0.0)]
-    sim.evolve(f, w, 2000.0)
-    cx = (f.m * X).sum() / f.total
-    assert cx == pytest.approx(300 + 200 - 100, abs=2.0)
+    box = (np.abs(X - 1000) < 400) & (np.abs(Y - 1000) < 200)
+    m = np.where(box, 1.0 + (Y > 1000) * 3.0, 0.0)     # the northern half holds 3/4 of m
+    m /= m.sum()
+    (p,) = parallel_track(m, g, [np.array([0.0, 0.0])], [1], 95.0, 0.0, area_fraction=1.0)
+    assert p.waypoints[0][1] > 1100 and p.waypoints[-1][1] < 900
+
+
+def test_plan_pattern_is_drift_compensated_and_timed():
+    g = SeaGrid(0.0, 0.0, 20.0, 100, 100, np.ones((100, 100), bool))
+    X, Y = g.meshgrid()
+    m = np.where((np.abs(X - 1000) < 400) & (np.abs(Y - 1000) < 200), 1.0, 0.0)
+    m /= m.sum()
+    u, v = np.full(g.shape, 0.1), np.full(g.shape, -0.05)
+    assert datum_drift(m, g, u, v) == pytest.approx((0.1, -0.05))
+    still = plan_pattern("lawnmower", g, m, None, None, [(1, 0.0, 0.0, 8.0)], 100.0, 95.0)[1]
+    moving = plan_pattern("lawnmower", g, m, u, v, [(1, 0.0, 0.0, 8.0)], 100.0, 95.0)[1]
+    assert len(still) == len(moving) and still[0][0] > 100.0
+    times = np.array([w[0] for w in moving])
+    assert np.all(np.diff(times) > 0)
+    for (t, x, y), (_, xs, ys) in zip(moving, still):
+        # each waypoint drifted with the datum to the time it is reached
+        assert x - xs == pytest.approx(0.1 * (t - 100.0), abs=1.0)
+        assert y - ys == pytest.approx(-0.05 * (t - 100.0), abs=1.0)
+    sq = plan_pattern("expanding_square", g, m, u, v, [(1, 0.0, 0.0, 8.0), (2, 50.0, 0.0, 8.0)], 100.0, 95.0)
+    assert set(sq) == {1, 2}
 
 
 def test_failed_captures_change_nothing(prep):
@@ -131,3 +173,9 @@ def test_failed_captures_change_nothing(prep):
     alone = sim.run_seed(prep, "lawnmower", 1, duration_s=300.0)
     assert r["eta_final"] < alone["eta_final"]
     assert sim._parse_capture_success("2:0.1,1:1") == {2: 0.1, 1: 1.0}
+
+
+def test_adaptive_pattern_covers_for_a_failing_camera(prep):
+    r = sim.run_seed(prep, "adaptive", 1, capture_success={2: 0.0}, duration_s=300.0)
+    # laid at the start, and again once UAV 2's camera was found failing
+    assert r["pattern_layouts"] >= 2

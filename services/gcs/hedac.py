@@ -140,9 +140,8 @@ class GuidanceConfig:
     @classmethod
     def from_scenario(cls, scenario) -> "GuidanceConfig":
         h = scenario.hedac
-        return cls(control_dt_s=float(h.get("control_dt_s", 3.0)),
-                   min_turn_radius_m=float(h.get("min_turn_radius_m", 40.0)),
-                   min_clearance_m=float(h.get("min_clearance_m", 50.0)))
+        return cls(control_dt_s=float(h.control_dt_s), min_turn_radius_m=float(h.min_turn_radius_m),
+                   min_clearance_m=float(h.min_clearance_m))
 
 
 def needs_return(uav: UavState, margin_s: float = 0.0) -> bool:

@@ -9,8 +9,13 @@ positions ENU metres (lat/lon only at the message boundary).
 - m lives on a lattice of control-period times (services.gcs.timeline): every flow and
   capture goes in at its own mission time, however late it arrives, so m does not depend
   on radio delays or outages; ``field`` is m at the last lattice time reached.
-- Flow: a FlowField on any GridSpec is interpolated to the m grid; the leeway (m/s)
-  given at construction is added. D is the message's D_m2s, else estimated from its S_m.
+- Flow: a FlowField on any GridSpec is interpolated to the m grid. D is the message's
+  D_m2s, else estimated from its S_m.
+- Leeway: the search object's drift relative to the water that the GCS believes (its
+  declared category's leeway x the wind estimate, shared.leeway), a timed input like a
+  flow (``on_leeway``): from its time on m moves with current + leeway and D gains the
+  leeway's uncertainty term. ``StationConfig.leeway_mps`` is the value before the first
+  one (default none). The GCS is never told the truth windage.
   It drives m from its t_valid_s on. If no newer flow arrives, the last one is kept and
   D grows linearly with the time since it became valid beyond one T_u:
   D(t) = D * max(1, (t - t_valid) / T_u), capped at D_max (the drift error S grows
@@ -18,6 +23,10 @@ positions ENU metres (lat/lon only at the message boundary).
 - Captures: de-duplicated by capture_id; a failed one changes nothing; the footprint is
   the message's footprint_latlon when it has 4 corners, else the camera model at the
   capture pose; it is applied at the first lattice time at or after its t_s.
+- Patterns (lawnmower, expanding_square, adaptive: services.gcs.baselines): laid at
+  the search start over the probability area with the datum drift of the latest flow +
+  leeway, the drift updated at the first control step that sees a newer flow, the
+  adaptive one re-laid every T_u and when a camera is found failing.
 - UAVs: known from telemetry; ``lost`` when their agent's liveliness goes away (their
   footprints stay applied and the others keep searching); sent home on low endurance or
   by the operator.
@@ -32,11 +41,11 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from services.gcs.baselines import PatternController
+from services.gcs.baselines import PATTERNS, PatternController, datum_drift
 from services.gcs.field import ProbabilityField, face_velocities, initial_uniform_disc, resample_flow
 from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, m_centroid
 from services.gcs.sensing import Sensor, capture_footprint
-from services.gcs.timeline import CaptureEvent, FieldTimeline, FlowEpoch
+from services.gcs.timeline import CaptureEvent, FieldTimeline, FlowEpoch, LeewayEpoch
 from shared.geo import valid_latlon
 from shared.messages import (ActionAck, FieldSnapshot, FlowField, GridSpec, ImageCapture, OperatorAction, UavCommand,
                              UavTelemetry)
@@ -54,12 +63,28 @@ def estimate_D(scenario: Scenario, S_m: float, T_u_s: float) -> float:
     """Diffusion from the drift error S after T_u (paper: S^2/(4 T_u); rao: S^2/(2 T_u);
     mean_distance: S^2/(pi T_u)), clamped to the scenario's [D_min, D_max]."""
     f = scenario.flow
-    est = f.get("D_estimator", "paper")
+    est = f.D_estimator
     denom = {"paper": 4.0, "rao": 2.0, "mean_distance": math.pi}.get(est)
     if denom is None:
         raise ValueError(f"unknown D_estimator {est!r}")
     D = S_m ** 2 / (denom * T_u_s)
-    return float(np.clip(D, float(f.get("D_min_m2s", 0.05)), float(f.get("D_max_m2s", 20.0))))
+    return float(np.clip(D, float(f.D_min_m2s), float(f.D_max_m2s)))
+
+
+def modelled_recall(scenario: Scenario, override: float | None = None) -> float:
+    """The recall r the sensing model assumes: ``override`` (the operator's, e.g. for
+    real imagery), else the shipped detector's measured recall for the images flown
+    (services.detector.recall.sensing_recall), else ``detector.recall``."""
+    if override is not None:
+        return float(override)
+    try:
+        from services.detector.recall import sensing_recall
+    except ImportError:
+        return float(scenario.detector.recall_override or scenario.detector.recall)
+    return float(sensing_recall(scenario).r)
+
+
+STRATEGIES = ("hedac",) + PATTERNS
 
 
 @dataclass
@@ -70,35 +95,38 @@ class StationConfig:
     snapshot_factor: int = 4          # snapshot cells are this many m-grid cells wide
     telemetry_timeout_s: float = 30.0  # mission seconds without telemetry: not commanded
     sensing_model: str | None = None
+    recall: float | None = None        # the sensing model's r; None: modelled_recall(scenario)
 
 
 class Station:
     def __init__(self, scenario: Scenario, cfg: StationConfig, potential: HedacPotential | None = None) -> None:
-        if cfg.strategy not in ("hedac", "lawnmower", "expanding_square"):
-            raise ValueError(f"unknown strategy {cfg.strategy!r}: hedac | lawnmower | expanding_square")
+        if cfg.strategy not in STRATEGIES:
+            raise ValueError(f"unknown strategy {cfg.strategy!r}: {' | '.join(STRATEGIES)}")
         self.scenario, self.cfg = scenario, cfg
         self.grid = scenario.grid
         self.mission = scenario.mission(cfg.mission_id)
         self.deployment = scenario.deployment(self.mission.deployment)
-        self.T_u = float(scenario.flow.get("T_u_s", 600.0))
-        self.D_max = float(scenario.flow.get("D_max_m2s", 20.0))
-        self.potential = potential or HedacPotential(self.grid, float(scenario.hedac.get("alpha", 5000.0)),
-                                                     float(scenario.hedac.get("beta", 0.1)))
+        self.T_u = float(scenario.flow.T_u_s)
+        self.D_max = float(scenario.flow.D_max_m2s)
+        self.potential = potential or HedacPotential(self.grid, float(scenario.hedac.alpha),
+                                                     float(scenario.hedac.beta))
         self.guidance = GuidanceConfig.from_scenario(scenario)
         self.controller = HedacController(self.potential, self.guidance)
         # the IAMSAR baselines fly through the same station (sensing, battery, commands)
         self.pattern = (None if cfg.strategy == "hedac" else
                         PatternController(cfg.strategy, self.grid, scenario.camera.footprint_w_m,
-                                          float(scenario.hedac.get("control_dt_s", 3.0))))
-        self.sensor = Sensor(self.grid, scenario.detector_recall,
-                             cfg.sensing_model or str(scenario.hedac.get("sensing", "per_image")))
+                                          float(scenario.hedac.control_dt_s), relay_s=self.T_u))
+        self.recall = modelled_recall(scenario, cfg.recall)
+        self.sensor = Sensor(self.grid, self.recall, cfg.sensing_model or str(scenario.hedac.sensing))
         cx, cy = scenario.frame.to_enu(self.deployment.center.lat, self.deployment.center.lon)
         self.counters: Counter[str] = Counter()
         fld = ProbabilityField(self.grid, initial_uniform_disc(self.grid, cx, cy, self.deployment.radius_m),
                                t_s=self.deployment.time_s)
-        D_min = float(scenario.flow.get("D_min_m2s", 0.05))
+        D_min = float(scenario.flow.D_min_m2s)
         fld.set_diffusion(D_min)
-        self.timeline = self._timeline(fld, None, -1, D_min, "none yet")
+        self.flow_cells: tuple[float, int, np.ndarray, np.ndarray] | None = None  # newest flow, cell-centred
+        self.pattern_flow: tuple[float, int] | None = None    # the flow the pattern's drift came from
+        self.timeline = self._timeline(fld, None, -1, D_min, "none yet", self._leeway_epoch(None, *cfg.leeway_mps))
         self.applied: set[str] = set()
         self.flows_seen: set[tuple[float, int]] = set()   # (t_valid_s, window) taken
         self.uavs: dict[int, UavState] = {}
@@ -110,13 +138,19 @@ class Station:
         self.last_u: np.ndarray | None = None
 
     def _timeline(self, fld: ProbabilityField, t_valid_s: float | None, window: int, D_base_m2s: float,
-                  detail: str) -> FieldTimeline:
+                  detail: str, leeway: LeewayEpoch) -> FieldTimeline:
         """m on the mission-time lattice of the control period, anchored at the deployment."""
         uf, vf = fld.faces()
         start = FlowEpoch(0, t_valid_s, window, D_base_m2s, uf, vf, detail)
         return FieldTimeline(fld, self.sensor, self.deployment.time_s, self.guidance.control_dt_s, start,
                              T_u_s=self.T_u, D_max_m2s=self.D_max, counters=self.counters,
-                             horizon_s=float(self.scenario.hedac.get("replay_horizon_s", 7200.0)))
+                             horizon_s=float(self.scenario.hedac.replay_horizon_s), leeway=leeway)
+
+    def _leeway_epoch(self, t_valid_s: float | None, east_mps: float, north_mps: float, D_add_m2s: float = 0.0,
+                      detail: str = "", k_from: int = 0) -> LeewayEpoch:
+        sea = self.grid.sea
+        uf, vf = face_velocities(self.grid, np.where(sea, float(east_mps), 0.0), np.where(sea, float(north_mps), 0.0))
+        return LeewayEpoch(k_from, t_valid_s, float(east_mps), float(north_mps), float(D_add_m2s), uf, vf, detail)
 
     @property
     def field(self) -> ProbabilityField:
@@ -160,8 +194,8 @@ class Station:
             self.counters["bad_flow"] += 1
             log.error("flow field without a valid time (%r)", msg.t_valid_s)
             return False
-        lu, lv = self.cfg.leeway_mps
-        uf, vf = face_velocities(self.grid, np.where(self.grid.sea, uu + lu, 0.0), np.where(self.grid.sea, vv + lv, 0.0))
+        uu, vv = np.where(self.grid.sea, uu, 0.0), np.where(self.grid.sea, vv, 0.0)
+        uf, vf = face_velocities(self.grid, uu, vv)
         if math.isfinite(msg.D_m2s) and msg.D_m2s >= 0:
             D_base = float(min(msg.D_m2s, self.D_max))
         elif math.isfinite(msg.S_m):
@@ -170,6 +204,9 @@ class Station:
             D_base = self.D_base
         # in force from its own time: a fit that arrives late rewrites m since then
         self.flows_seen.add(self.flow_identity(msg))
+        ident = self.flow_identity(msg)
+        if self.flow_cells is None or ident > self.flow_cells[:2]:
+            self.flow_cells = (ident[0], ident[1], uu, vv)
         self.timeline.add_flow(float(msg.t_valid_s), int(msg.window), D_base, uf, vf,
                                f"{msg.status} window {msg.window}")
         self.counters["flows"] += 1
@@ -178,6 +215,33 @@ class Station:
     @staticmethod
     def flow_identity(msg: FlowField) -> tuple[float, int]:
         return (float(msg.t_valid_s), int(msg.window))
+
+    def on_leeway(self, t_valid_s: float, east_mps: float, north_mps: float, D_add_m2s: float = 0.0,
+                  detail: str = "") -> bool:
+        """The leeway (ENU m/s relative to the water) and the diffusion its uncertainty adds
+        (m^2/s), in force from t_valid_s (a late one replays m); False (counted) when unusable."""
+        vals = (t_valid_s, east_mps, north_mps, D_add_m2s)
+        if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in vals) or D_add_m2s < 0 \
+                or math.hypot(east_mps, north_mps) > 5.0:
+            self.counters["bad_leeway"] += 1
+            log.error("leeway (%r, %r) m/s, D_add %r m^2/s at %r refused", east_mps, north_mps, D_add_m2s, t_valid_s)
+            return False
+        e = self._leeway_epoch(float(t_valid_s), east_mps, north_mps, D_add_m2s, detail)
+        self.timeline.add_leeway(e.t_valid_s, e.east_mps, e.north_mps, e.D_add_m2s, e.uf_mps, e.vf_mps, detail)
+        self.counters["leeways"] += 1
+        return True
+
+    def leeway_now(self, t_s: float) -> tuple[float, float]:
+        lw = self.timeline.leeway_at(self.timeline.index_at(t_s))
+        return (lw.east_mps, lw.north_mps)
+
+    def drift_cells(self, t_s: float) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The newest flow estimate plus the leeway in force at t_s, cell-centred (m/s)."""
+        if self.flow_cells is None:
+            return None, None
+        le, ln = self.leeway_now(t_s)
+        sea = self.grid.sea
+        return np.where(sea, self.flow_cells[2] + le, 0.0), np.where(sea, self.flow_cells[3] + ln, 0.0)
 
     def on_telemetry(self, msg: UavTelemetry) -> bool:
         if msg.uav_id not in self.mission.uavs:
@@ -239,6 +303,8 @@ class Station:
         if cap.capture_id in self.applied:
             self.counters["captures_duplicate"] += 1
             return False
+        if self.pattern is not None:
+            self.pattern.note_capture(cap.uav_id, bool(cap.success))
         if not cap.success:
             self.applied.add(cap.capture_id)
             self.counters["captures_failed"] += 1
@@ -332,8 +398,14 @@ class Station:
                 if uav.mode in ("search", "hold"):
                     uav.mode = "return"
         if self.pattern is not None:
-            if self.pattern.follower is None and active:
-                self.pattern.lay(self.field.m, active, t_s)
+            newest = None if self.flow_cells is None else self.flow_cells[:2]
+            if self.pattern.due(active, t_s):
+                m = self.field.m
+                self.pattern.lay(m, active, t_s, datum_drift(m, self.grid, *self.drift_cells(t_s)))
+                self.pattern_flow = newest
+            elif self.pattern.follower is not None and newest != self.pattern_flow:
+                self.pattern.update_drift(datum_drift(self.field.m, self.grid, *self.drift_cells(t_s)), t_s)
+                self.pattern_flow = newest
             cmds = self.pattern.commands(active, t_s, paused=self.paused)
         else:
             self.last_u = self.potential.solve(self.field.density())
@@ -368,7 +440,7 @@ class Station:
         index, and the epochs' face velocities as arrays. A restart replays from the base
         to the head, so an input up to that lag late still goes in at its own time."""
         tl = self.timeline
-        base = tl.checkpoint_base(float(self.scenario.hedac.get("checkpoint_lag_s", 120.0)))
+        base = tl.checkpoint_base(float(self.scenario.hedac.checkpoint_lag_s))
         fld, memory = tl.state_at(base)
         epochs, caps = tl.inputs_after(base)
         meta = self.meta()
@@ -379,8 +451,14 @@ class Station:
             "captures": [{"k": c.k, "t_s": c.t_s, "capture_id": c.capture_id, "uav_id": c.uav_id,
                           "corners_m": np.asarray(c.corners_m).tolist()} for c in caps],
             "pass_memory": {str(u): [shapely.to_wkb(p, hex=True) for p in polys] for u, polys in memory.items()},
+            "leeways": [{"k_from": e.k_from, "t_valid_s": e.t_valid_s, "east_mps": e.east_mps,
+                         "north_mps": e.north_mps, "D_add_m2s": e.D_add_m2s, "detail": e.detail}
+                        for e in tl.leeways_after(base)],
+            "flow_cells": None if self.flow_cells is None else list(self.flow_cells[:2]),
         }
         arrays: dict[str, np.ndarray] = {}
+        if self.flow_cells is not None:
+            arrays["flow_cells_u"], arrays["flow_cells_v"] = self.flow_cells[2], self.flow_cells[3]
         for n, e in enumerate(epochs[1:], 1):     # epoch 0's faces are the saved field's
             arrays[f"flow{n}_uf"], arrays[f"flow{n}_vf"] = e.uf_mps, e.vf_mps
         return fld, meta, arrays
@@ -411,8 +489,19 @@ class Station:
         memory = {int(u): [shapely.from_wkb(w) for w in ws] for u, ws in tlm.get("pass_memory", {}).items()}
         self.sensor.restore_pass_memory(memory)
         e0 = flows[0]
+        lws = tlm.get("leeways") or [{"k_from": 0, "t_valid_s": None, "east_mps": self.cfg.leeway_mps[0],
+                                      "north_mps": self.cfg.leeway_mps[1], "D_add_m2s": 0.0, "detail": "config"}]
+        lw_epochs = [self._leeway_epoch(None if d["t_valid_s"] is None else float(d["t_valid_s"]), d["east_mps"],
+                                        d["north_mps"], d["D_add_m2s"], str(d["detail"]), int(d["k_from"]))
+                     for d in lws]
         self.timeline = self._timeline(fld, None if e0["t_valid_s"] is None else float(e0["t_valid_s"]),
-                                       int(e0["window"]), float(e0["D_base_m2s"]), str(e0["detail"]))
+                                       int(e0["window"]), float(e0["D_base_m2s"]), str(e0["detail"]), lw_epochs[0])
+        for e in lw_epochs[1:]:
+            self.timeline.insert_leeway(e)
+        fc = tlm.get("flow_cells")
+        if fc is not None and "flow_cells_u" in arrays:
+            self.flow_cells = (float(fc[0]), int(fc[1]), np.asarray(arrays["flow_cells_u"], float),
+                               np.asarray(arrays["flow_cells_v"], float))
         for n, e in enumerate(flows[1:], 1):
             self.timeline.insert_flow(FlowEpoch(int(e["k_from"]), float(e["t_valid_s"]), int(e["window"]),
                                                 float(e["D_base_m2s"]), np.asarray(arrays[f"flow{n}_uf"], float),

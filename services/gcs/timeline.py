@@ -11,7 +11,11 @@ defines each state from the previous one:
           with the diffusion D(t_k) of that epoch.
 
 A flow fitted for ``t_valid_s`` is in force from the first lattice time at or after it
-(the newest ``(t_valid_s, window)`` among those already started wins). When an input
+(the newest ``(t_valid_s, window)`` among those already started wins). The leeway (the
+search object's drift relative to the water, from its declared category and the wind
+estimate) is a timed input of its own (``LeewayEpoch``): from its lattice time on, m moves
+with the flow epoch's current plus the leeway in force, and D is the flow's D plus the
+leeway's ``D_add_m2s`` (capped at D_max). When an input
 belongs before the current state, the timeline goes back to the newest kept state before
 it and replays the steps since; the result is bit-for-bit the state it would have had
 with the input on time, so after a link outage m equals the m of a run without it.
@@ -68,6 +72,33 @@ class FlowEpoch:
 
 
 @dataclass(frozen=True)
+class LeewayEpoch:
+    """The leeway m moves with (ENU m/s, relative to the water) from lattice index k_from,
+    its face velocities, and the diffusion its uncertainty adds (m^2/s)."""
+
+    k_from: int
+    t_valid_s: float | None          # None: the start value (StationConfig.leeway_mps)
+    east_mps: float
+    north_mps: float
+    D_add_m2s: float
+    uf_mps: np.ndarray = field(repr=False)
+    vf_mps: np.ndarray = field(repr=False)
+    detail: str = ""
+
+    @property
+    def identity(self) -> float:
+        return -math.inf if self.t_valid_s is None else self.t_valid_s
+
+    @property
+    def order(self) -> tuple[int, float]:
+        return (self.k_from, self.identity)
+
+    def same_as(self, other: "LeewayEpoch") -> bool:
+        return (self.identity == other.identity and
+                (self.east_mps, self.north_mps, self.D_add_m2s) == (other.east_mps, other.north_mps, other.D_add_m2s))
+
+
+@dataclass(frozen=True)
 class CaptureEvent:
     """A successful capture's footprint (ENU m corners [4, 2]) at its lattice index."""
 
@@ -99,7 +130,7 @@ class FieldTimeline:
     def __init__(self, fld: ProbabilityField, sensor: Sensor, t0_s: float, step_s: float, start: FlowEpoch, *,
                  T_u_s: float, D_max_m2s: float, dense_s: float = 60.0, mid_s: float = 900.0, mid_every: int = 10,
                  horizon_s: float = 7200.0, far_every: int = 100,
-                 counters: Counter[str] | None = None) -> None:
+                 counters: Counter[str] | None = None, leeway: LeewayEpoch | None = None) -> None:
         if not (step_s > 0 and math.isfinite(step_s)):
             raise ValueError(f"bad lattice step {step_s!r}")
         self.t0_s, self.step_s = float(t0_s), float(step_s)
@@ -115,9 +146,15 @@ class FieldTimeline:
         self.kept: dict[int, _Kept] = {}
         self._kept_order: list[int] = []
         self.dirty_from: int | None = None   # the first state that must be recomputed
-        self._flow_in_field: FlowEpoch | None = None
+        self._flow_in_field: tuple | None = None
+        self._faces_sum: tuple | None = None
         self.counters: Counter[str] = Counter() if counters is None else counters
-        self._install_flow(self.flows[0])
+        if leeway is None:   # the flow faces as given (leeway already in them, or none)
+            z = (np.zeros_like(start.uf_mps), np.zeros_like(start.vf_mps))
+            leeway = LeewayEpoch(self.k, None, 0.0, 0.0, 0.0, *z, "none")
+        self.leeways: list[LeewayEpoch] = [LeewayEpoch(self.k, leeway.t_valid_s, leeway.east_mps, leeway.north_mps,
+                                                       leeway.D_add_m2s, leeway.uf_mps, leeway.vf_mps, leeway.detail)]
+        self._install_flow(self.flows[0], self.leeways[0])
         self._keep()
 
     # --- lattice ------------------------------------------------------------------------
@@ -156,6 +193,33 @@ class FieldTimeline:
             self.counters["flows_replayed"] += 1
         self.insert_flow(new)
         return k_from
+
+    def add_leeway(self, t_valid_s: float, east_mps: float, north_mps: float, D_add_m2s: float,
+                   uf_mps: np.ndarray, vf_mps: np.ndarray, detail: str = "") -> int:
+        """Put a leeway in force from the lattice time at or after t_valid_s (the faces:
+        the leeway's face velocities on the m grid); returns that lattice index."""
+        natural = max(self.index_at(t_valid_s, "ceil"), 0)
+        k_from = max(natural, self.oldest_kept)
+        if k_from > natural:
+            self.counters["leeways_beyond_replay"] += 1
+        new = LeewayEpoch(k_from, float(t_valid_s), float(east_mps), float(north_mps), float(D_add_m2s),
+                          uf_mps, vf_mps, detail)
+        old = next((e for e in self.leeways if e.identity == new.identity), None)
+        if old is not None:
+            if old.same_as(new):
+                self.counters["leeways_repeated"] += 1
+                return old.k_from
+            self._mark_dirty(old.k_from + 1)
+        if k_from < self.k:
+            self.counters["leeways_replayed"] += 1
+        self.insert_leeway(new)
+        return k_from
+
+    def insert_leeway(self, e: LeewayEpoch) -> None:
+        """Put a leeway epoch in at its own k_from (replacing one of the same identity)."""
+        self.leeways = [x for x in self.leeways if x.identity != e.identity]
+        bisect.insort(self.leeways, e, key=lambda x: x.order)
+        self._mark_dirty(e.k_from + 1)
 
     def add_capture(self, t_s: float, capture_id: str, uav_id: int, corners_m: np.ndarray) -> int:
         """Apply a capture's footprint at the lattice time at or after t_s; returns it."""
@@ -204,13 +268,17 @@ class FieldTimeline:
                                window_tol=cur.window_tol, mass_out=s.mass_out, mass_sensed=s.mass_sensed,
                                m0_total=cur.m0_total, substeps_done=s.substeps_done)
         e = self.epoch_at(k)
-        fld.set_face_velocities(e.uf_mps, e.vf_mps)
+        fld.set_face_velocities(e.uf_mps, e.vf_mps)   # the flow alone: the leeway is its own input
         return fld, {u: list(v) for u, v in s.recent.items()}
 
     def inputs_after(self, k: int) -> tuple[list[FlowEpoch], list[CaptureEvent]]:
         """The flow epochs that drive the steps from k on, and the captures after k."""
         flows = [e for e in self.flows if e.k_from > k]
         return [self.epoch_at(k)] + flows, [ev for kk in sorted(self.captures) if kk > k for ev in self.captures[kk]]
+
+    def leeways_after(self, k: int) -> list[LeewayEpoch]:
+        """The leeway epochs in force from k on (the one at k first)."""
+        return [self.leeway_at(k)] + [e for e in self.leeways if e.k_from > k]
 
     # --- state --------------------------------------------------------------------------
     @property
@@ -229,8 +297,23 @@ class FieldTimeline:
                 break
         return best
 
+    def leeway_at(self, k: int) -> LeewayEpoch:
+        """The leeway epoch in force for the step k -> k+1."""
+        best = self.leeways[0]
+        for e in self.leeways:
+            if e.k_from <= k:
+                best = e
+            else:
+                break
+        return best
+
     def D_at(self, t_s: float) -> float:
-        return self.epoch_at(self.index_at(t_s)).D_at(t_s, self.T_u_s, self.D_max_m2s)
+        k = self.index_at(t_s)
+        return self._D(self.epoch_at(k), self.leeway_at(k), t_s)
+
+    def _D(self, flow: FlowEpoch, leeway: LeewayEpoch, t_s: float) -> float:
+        D = flow.D_at(t_s, self.T_u_s, self.D_max_m2s)
+        return float(min(self.D_max_m2s, D + leeway.D_add_m2s)) if leeway.D_add_m2s else D
 
     def advance(self, t_s: float) -> int:
         """Evolve to the last lattice time <= t_s (never backwards); returns sub-steps."""
@@ -261,17 +344,25 @@ class FieldTimeline:
         k = max(k, self.oldest_kept + 1)   # nothing before the oldest kept state can change
         self.dirty_from = k if self.dirty_from is None else min(self.dirty_from, k)
 
-    def _install_flow(self, e: FlowEpoch) -> None:
-        if self._flow_in_field is not e:
-            self._field.set_face_velocities(e.uf_mps, e.vf_mps)
-            self._flow_in_field = e
+    def _install_flow(self, e: FlowEpoch, lw: LeewayEpoch) -> None:
+        cur = self._flow_in_field
+        if cur is None or cur[0] is not e or cur[1] is not lw:
+            key = (e, lw)
+            if lw.east_mps == 0.0 and lw.north_mps == 0.0:
+                self._field.set_face_velocities(e.uf_mps, e.vf_mps)
+            else:
+                fs = self._faces_sum
+                if fs is None or fs[0][0] is not e or fs[0][1] is not lw:
+                    self._faces_sum = fs = (key, e.uf_mps + lw.uf_mps, e.vf_mps + lw.vf_mps)
+                self._field.set_face_velocities(fs[1], fs[2])
+            self._flow_in_field = key
 
     def _step(self) -> int:
         fld, k = self._field, self.k + 1
-        epoch = self.epoch_at(self.k)
-        self._install_flow(epoch)
+        epoch, lw = self.epoch_at(self.k), self.leeway_at(self.k)
+        self._install_flow(epoch, lw)
         t = self.t_at(k)
-        fld.set_diffusion(epoch.D_at(t, self.T_u_s, self.D_max_m2s))
+        fld.set_diffusion(self._D(epoch, lw, t))
         n = fld.step(self.step_s)
         fld.t_s = t                       # the lattice time exactly, no accumulated round-off
         for ev in self.captures.get(k, ()):
@@ -318,6 +409,8 @@ class FieldTimeline:
             del self.captures[k]
         while len(self.flows) > 1 and self.flows[1].k_from <= oldest:
             self.flows.pop(0)
+        while len(self.leeways) > 1 and self.leeways[1].k_from <= oldest:
+            self.leeways.pop(0)
 
     def _restore(self, k: int) -> None:
         s, fld = self.kept[k], self._field

@@ -1,12 +1,16 @@
 """``valun simulate``: an in-process, deterministic, seeded search mission (no network).
 
-The same cores as the live system: the sea truth (simulators.sea.truth.SeaTruthModel)
-drifts the targets (current + leeway); the GCS's m field (services.gcs.field) is evolved
-from the target deployment with the *flow estimate*; UAVs fly Dubins kinematics at
-constant speed under HEDAC (services.gcs.hedac) or an IAMSAR pattern
-(services.gcs.baselines); every image (camera interval) applies the sensing model
-(services.gcs.sensing) to m and draws detections on the same geometry: a target inside a
-successful footprint's effective polygon is detected with probability r.
+One code path with the live system: the GCS is services.gcs.station.Station (its m
+timeline, sensing, HEDAC and the IAMSAR pattern controllers) fed the messages the live
+service would get from the bus (FlowField, the leeway from the wind estimate,
+UavTelemetry, ImageCapture), in order, and asked for its commands every control period
+(``apply_input``: the same mapping as services.gcs.service's drain). What is simulated
+around it: the sea truth (simulators.sea.truth.SeaTruthModel) drifts the targets (current
++ their TRUE leeway, which the GCS is never told); the UAVs fly the commanded course at
+constant speed with the Dubins turn limit; the camera takes an image every interval,
+which succeeds with ``capture_success``; a target inside a successful image's effective
+footprint is detected with the TRUE detection probability (``truth.detection_prob``, by
+default the r the GCS's sensing model assumes), drawn on the same geometry.
 
 Flow estimate (``--flow``):
 - ``fit``: services.flow_fit.fit.fit_flow on simulated AIS fixes of the scenario's fit
@@ -15,27 +19,36 @@ Flow estimate (``--flow``):
   held for the window (the documented error: the flow's change within a window, i.e.
   what a perfect fit that is refreshed every T_u still misses);
 - ``auto`` (default): ``fit`` when services/flow_fit/fit.py is importable, else ``truth``.
-Diffusion D per window: the paper's estimator D = S^2 / (4 T_u) (or the scenario's
-``flow.D_estimator``) with S the mean distance, after one window, between the fit
-drifters advected by the truth and by the estimate; clamped to [D_min, D_max]. The m
-flow adds the targets' leeway (windage x wind, the SAR leeway model) unless
-``--no-leeway``.
+Each window is a FlowField valid from its start, given to the station at that time, with
+D = the paper's estimator of the drift error S (mean distance, after one window, between
+the fit drifters advected by the truth and by the estimate) of the previous window.
+
+Leeway (``--leeway``): ``estimate`` (default): the sea simulator's weather station
+(simulators.sea.wind.WindReporter: the truth wind with the ``[sim_wind]`` bias and noise)
+reports every ``sim_wind.interval_s``; each report becomes the station's leeway input
+through shared.leeway.leeway_for_wind (the scenario's declared ``search.category``), as
+the live GCS does; ``none``: m drifts with the current only.
 
 Targets (``--targets``): ``uniform`` (default) draws each seed's targets from m0 (uniform
 in the deployment circle, on sea), so eta is an unbiased prediction of the detected
 fraction; ``plus`` uses the scenario's fixed plus pattern.
 
-The evolution from the deployment to the search start does not depend on the seed: it is
-computed once per flow estimate and cached (in memory and in ``--cache-dir``).
+The evolution from the deployment to the search start does not depend on the seed: the
+station is run once to the search start per case and its checkpoint
+(Station.checkpoint_parts, what a restarted live GCS restores) is cached in memory and in
+``--cache-dir``; each seed restores it.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import hashlib
 import json
 import logging
 import math
 import os
+import pickle
 import sys
 import time
 from dataclasses import dataclass
@@ -43,18 +56,17 @@ from pathlib import Path
 
 import numpy as np
 
-from services.gcs.baselines import WaypointFollower, expanding_square, parallel_track
-from services.gcs.field import ProbabilityField, initial_uniform_disc
-from services.gcs.hedac import (GuidanceConfig, HedacController, HedacPotential, UavState, advance_dubins,
-                                limited_turn, m_centroid, needs_return, probability_area, wrap_deg)
+from services.gcs.inputs import apply_input, replay  # noqa: F401  (replay: the recorded-inputs path)
+from services.gcs.hedac import (HedacPotential, advance_dubins, course_to, limited_turn, m_centroid, probability_area,
+                                wrap_deg)
 from services.gcs.sensing import Sensor, capture_footprint
-from services.gcs.station import estimate_D
+from services.gcs.station import STRATEGIES, Station, StationConfig, estimate_D
+from shared.messages import FlowField, GridSpec, ImageCapture, UavCommand, UavTelemetry
 from shared.scenario import Scenario, load_scenario
 
 log = logging.getLogger("valun.simulate")
 
-CACHE_VERSION = 3
-STRATEGIES = ("hedac", "lawnmower", "expanding_square")
+CACHE_VERSION = 5
 
 
 # --------------------------------------------------------------------------------------
@@ -64,7 +76,7 @@ STRATEGIES = ("hedac", "lawnmower", "expanding_square")
 @dataclass
 class FlowWindow:
     t_start_s: float
-    u_mps: np.ndarray   # [ny, nx] on scenario.grid, leeway included when asked
+    u_mps: np.ndarray   # [ny, nx] on scenario.grid: the current estimate (no leeway)
     v_mps: np.ndarray
     D_m2s: float
     S_m: float
@@ -91,11 +103,11 @@ def _simulated_fixes(truth, scenario: Scenario, t_end_s: float, rng: np.random.G
     """AIS fixes of the deployed drifters over the averaging window ending at t_end_s."""
     from shared.messages import DrifterFix
 
-    dep = scenario.drifters_at(t_end_s - float(scenario.flow.get("averaging_window_s", 120.0)))
+    win = float(scenario.flow.averaging_window_s)
+    dep = scenario.drifters_at(t_end_s - win)
     if dep is None:
         return []
-    win = float(scenario.flow.get("averaging_window_s", 120.0))
-    dt_ais = float(scenario.ais.get("interval_s", 10.0))
+    dt_ais = float(scenario.ais.interval_s)
     times = np.arange(t_end_s - win, t_end_s + 1e-6, dt_ais)
     times = times[times >= dep.time_s]
     if len(times) == 0:
@@ -120,12 +132,11 @@ def _simulated_fixes(truth, scenario: Scenario, t_end_s: float, rng: np.random.G
 
 
 def build_flow_windows(scenario: Scenario, truth, t0_s: float, t1_s: float, source: str,
-                       leeway: bool, fit_budget_s: float | None = None) -> tuple[list[FlowWindow], str]:
-    """Flow-estimate windows every T_u from t0_s (target deployment) to t1_s."""
+                       fit_budget_s: float | None = None) -> tuple[list[FlowWindow], str]:
+    """Flow-estimate windows (the current only) every T_u from t0_s (deployment) to t1_s."""
     g = scenario.grid
-    T_u = float(scenario.flow.get("T_u_s", 600.0))
+    T_u = float(scenario.flow.T_u_s)
     starts = np.arange(t0_s, t1_s, T_u)
-    lu, lv = truth.leeway_mps() if leeway else (0.0, 0.0)
     fit_fn = None
     label = "truth_sampled"
     if source in ("auto", "fit"):
@@ -145,7 +156,7 @@ def build_flow_windows(scenario: Scenario, truth, t0_s: float, t1_s: float, sour
         if fit_fn is not None:
             try:
                 fixes = _simulated_fixes(truth, scenario, t, rng)
-                budget = float(scenario.flow.get("fit_budget_s", 30.0) if fit_budget_s is None else fit_budget_s)
+                budget = float(scenario.flow.fit_budget_s if fit_budget_s is None else fit_budget_s)
                 res = fit_fn(scenario, fixes, previous=previous, budget_s=budget)
                 previous = res
                 u, v = np.asarray(res.u_mps, float), np.asarray(res.v_mps, float)
@@ -165,8 +176,8 @@ def build_flow_windows(scenario: Scenario, truth, t0_s: float, t1_s: float, sour
             S = float(np.mean(np.hypot(*(est - tru).T)))
         else:
             S = 0.0
-        uu = np.where(g.sea, u + lu, 0.0)
-        vv = np.where(g.sea, v + lv, 0.0)
+        uu = np.where(g.sea, u, 0.0)
+        vv = np.where(g.sea, v, 0.0)
         windows.append(FlowWindow(t, uu.astype(np.float32), vv.astype(np.float32), 0.0, S))
     # D of a window comes from the error measured over the previous one (the first: its own)
     for k, w in enumerate(windows):
@@ -182,9 +193,73 @@ def window_at(windows: list[FlowWindow], t_s: float) -> int:
     return k
 
 
+def flow_message(scenario: Scenario, w: FlowWindow, window: int, label: str) -> FlowField:
+    """A flow window as the flow-fit service would publish it (on the m grid)."""
+    g = scenario.grid
+    return FlowField(w.t_start_s, GridSpec(g.x0_m, g.y0_m, g.cell_m, g.nx, g.ny), w.u_mps, w.v_mps, "ok", label,
+                     S_m=w.S_m, D_m2s=w.D_m2s, window=window)
+
+
 # --------------------------------------------------------------------------------------
-# Preparation (seed independent, cached)
+# Wind inputs: the simulated weather station, through the live GCS's leeway updater
 # --------------------------------------------------------------------------------------
+
+def wind_inputs(scenario: Scenario, t0_s: float, t1_s: float, mode: str = "estimate") -> list[tuple]:
+    """The weather station's reports from t0_s to t1_s as the GCS gets them
+    (simulators.sea.wind.WindReporter: the truth wind + ``[sim_wind]`` bias and noise,
+    through its MWV sentence): [(t_s, "wind", WindEstimate)]. The GCS turns them into its
+    leeway with shared.leeway.LeewayFromWind, as the live service does."""
+    if mode == "none":
+        return []
+    if mode != "estimate":
+        raise ValueError(f"unknown leeway mode {mode!r}: estimate | none")
+    from simulators.sea.wind import WindReporter
+
+    rep = WindReporter(scenario)
+    return [(float(t), "wind", rep.estimate(float(t))) for t in rep.report_times(t0_s, t1_s)]
+
+
+def _leeway_updater(scenario: Scenario, mission, mode: str):
+    if mode != "estimate":
+        return None
+    from shared.leeway import LeewayFromWind
+
+    return LeewayFromWind(scenario, mission, scenario.search.category)
+
+
+def _leeway_state(lw) -> dict | None:
+    return None if lw is None else {"avg": lw.avg, "next_s": lw.next_s, "source_in_use": lw.source_in_use,
+                                    "last": lw.last, "category": lw.category}
+
+
+# --------------------------------------------------------------------------------------
+# Cases (scenario variants) and preparation (seed independent, cached)
+# --------------------------------------------------------------------------------------
+
+def variant(sc: Scenario, *, radius_m: float | None = None, n_targets: int | None = None,
+            uavs: tuple[int, ...] | None = None, detection_prob: float | None = None,
+            recall_override: float | None = None, wind_error: tuple[float, float, float] | None = None,
+            mission_id: int = 1) -> Scenario:
+    """The scenario with one mission's deployment / UAVs / truth / wind error changed
+    (the benchmark's cases); the coastline grid is shared, not rebuilt."""
+    mission = sc.mission(mission_id)
+    deps = tuple(dataclasses.replace(d, radius_m=radius_m if radius_m is not None else d.radius_m,
+                                     n_targets=n_targets if n_targets is not None else d.n_targets)
+                 if d.name == mission.deployment else d for d in sc.deployments)
+    miss = tuple(dataclasses.replace(m, uavs=tuple(uavs)) if (m.id == mission_id and uavs) else m for m in sc.missions)
+    truth = dataclasses.replace(sc.truth, detection_prob=detection_prob) if detection_prob is not None else sc.truth
+    det = dataclasses.replace(sc.detector, recall_override=recall_override) if recall_override is not None \
+        else sc.detector
+    wind = sc.sim_wind
+    if wind_error is not None:
+        wind = dataclasses.replace(wind, bias_speed_mps=wind_error[0], bias_dir_deg=wind_error[1],
+                                   noise_mps=wind_error[2])
+    out = dataclasses.replace(sc, deployments=deps, missions=miss, truth=truth, detector=det, sim_wind=wind)
+    for name in ("frame", "domain", "grid", "flow_grid"):
+        if name in sc.__dict__:
+            out.__dict__[name] = sc.__dict__[name]
+    return out
+
 
 @dataclass
 class Prepared:
@@ -193,98 +268,142 @@ class Prepared:
     mission: object
     windows: list[FlowWindow]
     flow_label: str
-    field_at_start: ProbabilityField
-    m0: np.ndarray
+    winds: list[tuple]
+    start: dict             # Station.checkpoint_parts() at the search start, and the leeway updater's state
     potential: HedacPotential | None
     prep_s: float
+    key: str
+    leeway_mode: str
+    sensing_model: str
 
 
 _MEMO: dict[str, Prepared] = {}
+_POTENTIALS: dict[tuple, HedacPotential] = {}
 
 
-def _cache_key(scenario: Scenario, mission_id: int, flow: str, leeway: bool, scheme: str,
+def _potential(sc: Scenario) -> HedacPotential:
+    key = (str(sc.path), sc.cell_m, float(sc.hedac.alpha), float(sc.hedac.beta))
+    if key not in _POTENTIALS:
+        _POTENTIALS[key] = HedacPotential(sc.grid, float(sc.hedac.alpha), float(sc.hedac.beta))
+    return _POTENTIALS[key]
+
+
+def _cache_key(scenario: Scenario, mission_id: int, flow: str, leeway: str, sensing: str,
                fit_budget_s: float | None = None) -> str:
     h = hashlib.sha256()
     h.update(scenario.path.read_bytes())
-    key = [CACHE_VERSION, mission_id, flow, leeway, scheme] + ([] if fit_budget_s is None else [fit_budget_s])
+    sections = (scenario.deployments, scenario.missions, scenario.truth, scenario.sim_wind, scenario.search,
+                scenario.detector, scenario.flow, scenario.hedac)
+    h.update(repr(sections).encode())
+    key = [CACHE_VERSION, mission_id, flow, leeway, sensing] + ([] if fit_budget_s is None else [fit_budget_s])
     h.update(json.dumps(key).encode())
-    for mod in ("services/gcs/field.py", "simulators/sea/truth.py", "services/flow_fit/fit.py"):
-        p = Path(__file__).resolve().parents[2] / mod
-        if p.exists():
-            h.update(p.read_bytes())
+    h.update(_code_hash().encode())
     return h.hexdigest()[:16]
 
 
-def prepare(scenario: Scenario, mission_id: int, flow: str = "auto", leeway: bool = True,
-            scheme: str = "tvd", cache_dir: Path | None = None, need_potential: bool = True,
+@functools.lru_cache(maxsize=1)
+def _code_hash() -> str:
+    """The code the presearch depends on, read once per process (a benchmark's workers
+    keep the parent's, whatever is edited while they run)."""
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parents[2]
+    for mod in ("services/gcs/field.py", "services/gcs/timeline.py", "services/gcs/station.py",
+                "services/gcs/sensing.py", "simulators/sea/truth.py", "services/flow_fit/fit.py",
+                "shared/leeway.py", "shared/wind.py", "simulators/sea/wind.py", "simulators/mission/run.py"):
+        p = root / mod
+        if p.exists():
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def prepare(scenario: Scenario, mission_id: int, flow: str = "auto", leeway: str = "estimate",
+            sensing: str | None = None, cache_dir: Path | None = None, need_potential: bool = True,
             fit_budget_s: float | None = None) -> Prepared:
+    """The flow windows, leeway inputs and the station evolved to the search start."""
     from simulators.sea.truth import SeaTruthModel
 
-    key = _cache_key(scenario, mission_id, flow, leeway, scheme, fit_budget_s)
+    sensing = sensing or str(scenario.hedac.sensing)
+    key = _cache_key(scenario, mission_id, flow, leeway, sensing, fit_budget_s)
     if key in _MEMO:
         p = _MEMO[key]
         if need_potential and p.potential is None:
-            p.potential = HedacPotential(scenario.grid, float(scenario.hedac.get("alpha", 5000.0)),
-                                         float(scenario.hedac.get("beta", 0.1)))
+            p.potential = _potential(scenario)
         return p
     t0 = time.perf_counter()
     mission = scenario.mission(mission_id)
     dep = scenario.deployment(mission.deployment)
     truth = SeaTruthModel(scenario)
-    g = scenario.grid
-    cx, cy = scenario.frame.to_enu(dep.center.lat, dep.center.lon)
-    m0 = initial_uniform_disc(g, cx, cy, dep.radius_m)
-    path = (cache_dir / f"presearch-{key}.npz") if cache_dir else None
-    fld = None
+    pot = _potential(scenario)
+    path = (cache_dir / f"presearch-{key}.pkl") if cache_dir else None
+    got = None
     if path is not None and path.exists():
         try:
-            z = np.load(path, allow_pickle=False)
-            nw = int(z["n_windows"])
-            windows = [FlowWindow(float(z["w_t"][k]), z["w_u"][k], z["w_v"][k], float(z["w_D"][k]), float(z["w_S"][k]))
-                       for k in range(nw)]
-            label = str(z["label"])
-            fld = ProbabilityField(g, z["m"], t_s=float(z["t_s"]), scheme=scheme, mass_out=float(z["mass_out"]))
-            k = window_at(windows, mission.start_s)
-            fld.set_flow(windows[k].u_mps, windows[k].v_mps)
-            fld.set_diffusion(windows[k].D_m2s)
-            fld.substeps_done = int(z["substeps"])
+            with open(path, "rb") as f:
+                got = pickle.load(f)
         except Exception as exc:
             log.warning("ignoring unreadable cache %s: %s", path, exc)
-            fld = None
-    if fld is None:
-        windows, label = build_flow_windows(scenario, truth, dep.time_s, mission.end_s + 1.0, flow, leeway,
-                                            fit_budget_s)
-        fld = ProbabilityField(g, m0, t_s=dep.time_s, scheme=scheme)
-        evolve(fld, windows, mission.start_s)
+    if got is None:
+        windows, label = build_flow_windows(scenario, truth, dep.time_s, mission.end_s + 1.0, flow, fit_budget_s)
+        winds = wind_inputs(scenario, dep.time_s, mission.end_s + 1.0, leeway)
+        st = Station(scenario, StationConfig(mission_id, "hedac", (0.0, 0.0), sensing_model=sensing), potential=pot)
+        lw = _leeway_updater(scenario, mission, leeway)
+        # the drift period as the live GCS runs it: the inputs of each control period, the
+        # leeway update; m advanced once at the end (the timeline places every input at
+        # its own lattice time, so this is the state of a step-by-step run)
+        pending = _timed_inputs(scenario, windows, label, winds, dep.time_s, mission.start_s + 1e-6)
+        dt = float(scenario.hedac.control_dt_s)
+        for k in range(int(math.floor((mission.start_s - dep.time_s) / dt + 1e-9)) + 1):
+            t = dep.time_s + k * dt
+            while pending and pending[0][0] <= t + 1e-6:
+                tt, kind, msg = pending.pop(0)
+                apply_input(st, kind, msg, tt, lw)
+            if lw is not None:
+                lw.step(st, t)
+        st.advance(mission.start_s)
+        fld, meta, arrays = st.checkpoint_parts()
+        got = {"windows": windows, "label": label, "winds": winds,
+               "start": {"field": fld, "meta": meta, "arrays": arrays, "leeway": _leeway_state(lw)}}
         if path is not None:
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-                np.savez(tmp, m=fld.m, t_s=fld.t_s, mass_out=fld.mass_out, substeps=fld.substeps_done,
-                         n_windows=len(windows), w_t=np.array([w.t_start_s for w in windows]),
-                         w_u=np.stack([w.u_mps for w in windows]), w_v=np.stack([w.v_mps for w in windows]),
-                         w_D=np.array([w.D_m2s for w in windows]), w_S=np.array([w.S_m for w in windows]),
-                         label=label)
+                tmp = path.with_suffix(f".{os.getpid()}.tmp")
+                with open(tmp, "wb") as f:
+                    pickle.dump(got, f, protocol=pickle.HIGHEST_PROTOCOL)
                 os.replace(tmp, path)
             except OSError as exc:  # a read-only home: run without the disk cache
                 log.warning("presearch cache not written to %s: %s", path, exc)
-    pot = None
-    if need_potential:
-        pot = HedacPotential(g, float(scenario.hedac.get("alpha", 5000.0)), float(scenario.hedac.get("beta", 0.1)))
-    p = Prepared(scenario, truth, mission, windows, label, fld, m0, pot, time.perf_counter() - t0)
+    p = Prepared(scenario, truth, mission, got["windows"], got["label"], got["winds"], got["start"],
+                 pot if need_potential else None, time.perf_counter() - t0, key, leeway, sensing)
     _MEMO[key] = p
     return p
 
 
-def evolve(fld: ProbabilityField, windows: list[FlowWindow], t_end_s: float) -> None:
-    """Advance a field to t_end_s, swapping the flow at window boundaries."""
-    while fld.t_s < t_end_s - 1e-6:
-        k = window_at(windows, fld.t_s)
-        w = windows[k]
-        fld.set_flow(w.u_mps, w.v_mps)
-        fld.set_diffusion(w.D_m2s)
-        t_next = windows[k + 1].t_start_s if k + 1 < len(windows) else math.inf
-        fld.step(min(t_end_s, t_next) - fld.t_s)
+def _timed_inputs(scenario: Scenario, windows: list[FlowWindow], label: str, winds: list[tuple],
+                  t0_s: float, t1_s: float) -> list[tuple[float, str, object]]:
+    """The flow and wind inputs with t0_s <= t < t1_s, in time order (flow first)."""
+    ev = [(w.t_start_s, 0, "flow", flow_message(scenario, w, k, label)) for k, w in enumerate(windows)]
+    ev += [(t, 1, kind, msg) for t, kind, msg in winds]
+    ev = [e for e in ev if t0_s - 1e-6 <= e[0] < t1_s]
+    ev.sort(key=lambda e: (e[0], e[1]))
+    return [(t, kind, msg) for t, _, kind, msg in ev]
+
+
+def station_at_start(prep: Prepared, strategy: str) -> tuple[Station, object]:
+    """A fresh station (the live GCS restarted from the search-start checkpoint) and its
+    leeway updater (None with ``--leeway none``)."""
+    import copy
+
+    sc = prep.scenario
+    st = Station(sc, StationConfig(prep.mission.id, strategy, (0.0, 0.0), sensing_model=prep.sensing_model),
+                 potential=prep.potential or _potential(sc))
+    s0 = prep.start
+    st.restore(s0["field"].copy(), json.loads(json.dumps(s0["meta"])), {k: np.array(v) for k, v in s0["arrays"].items()})
+    lw = _leeway_updater(sc, prep.mission, prep.leeway_mode)
+    if lw is not None and s0["leeway"] is not None:
+        saved = copy.deepcopy(s0["leeway"])
+        lw.avg, lw.next_s, lw.source_in_use, lw.last = saved["avg"], saved["next_s"], saved["source_in_use"], saved["last"]
+        lw.category = saved["category"]
+    return st, lw
 
 
 # --------------------------------------------------------------------------------------
@@ -299,20 +418,49 @@ def _draw_targets(scenario: Scenario, deployment: str, mode: str, rng: np.random
         raise ValueError(f"unknown targets mode {mode!r}")
     cx, cy = scenario.frame.to_enu(dep.center.lat, dep.center.lon)
     g = scenario.grid
-    out = []
+    out = np.zeros((0, 2))
     while len(out) < dep.n_targets:
-        r = dep.radius_m * math.sqrt(rng.random())
-        a = rng.random() * 2 * math.pi
-        x, y = cx + r * math.cos(a), cy + r * math.sin(a)
-        if g.is_sea(x, y):
-            out.append((x, y))
-    return np.array(out)
+        n = 2 * (dep.n_targets - len(out)) + 8
+        r = dep.radius_m * np.sqrt(rng.random(n))
+        a = rng.random(n) * 2 * math.pi
+        xy = np.stack([cx + r * np.cos(a), cy + r * np.sin(a)], axis=1)
+        out = np.concatenate([out, xy[g.is_sea(xy[:, 0], xy[:, 1])]])
+    return out[:dep.n_targets]
 
 
-def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "uniform", sensing_model: str | None = None,
-             capture_success: float | dict[int, float] = 1.0, timeline_dt_s: float = 30.0, drift_compensation: bool = True,
-             duration_s: float | None = None) -> dict:
-    """One deterministic mission run; returns its JSON-able record."""
+@dataclass
+class SimUav:
+    """The simulated aircraft (truth pose), flying the GCS's commands."""
+
+    uav_id: int
+    x_m: float
+    y_m: float
+    heading_deg: float
+    speed_mps: float
+    altitude_m: float
+    endurance_left_s: float
+    endurance_s: float
+    state: str = "SEARCH"       # SEARCH | RETURN | LANDED
+    search_s: float = 0.0
+    transit_s: float = 0.0
+    entered_area: bool = False
+
+
+def _telemetry(sc: Scenario, u: SimUav, t_s: float, seq: int) -> UavTelemetry:
+    lat, lon = sc.frame.to_latlon(u.x_m, u.y_m)
+    mode = {"SEARCH": "GUIDED", "RETURN": "RTL", "LANDED": "LAND"}[u.state]
+    return UavTelemetry(u.uav_id, t_s, float(lat), float(lon), u.altitude_m, u.heading_deg,
+                        0.0 if u.state == "LANDED" else u.speed_mps, max(u.endurance_left_s, 0.0) / u.endurance_s,
+                        max(u.endurance_left_s, 0.0), mode, u.state != "LANDED", state=u.state, seq=seq)
+
+
+def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "uniform",
+             capture_success: float | dict[int, float] = 1.0, timeline_dt_s: float = 30.0,
+             duration_s: float | None = None, record: list | None = None, detector=None) -> dict:
+    """One deterministic mission run through the GCS station; returns its JSON-able record.
+    ``record``: a list that gets every station input (kind, t_s, msg) in order.
+    ``detector``: a callable (ImageCapture, target positions [n, 2]) -> bool [n] that
+    decides the detections instead of the draw (detector in the loop)."""
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}")
     t_wall0 = time.perf_counter()
@@ -320,151 +468,143 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
     g = sc.grid
     rng = np.random.default_rng(seed)
     dep = sc.deployment(mission.deployment)
-    cfg = GuidanceConfig.from_scenario(sc)
+    station, leeway = station_at_start(prep, strategy)
+    cfg = station.guidance
     dt = cfg.control_dt_s
-    fld = prep.field_at_start.copy()
-    sensor = Sensor(g, sc.detector_recall, sensing_model or str(sc.hedac.get("sensing", "per_image")))
+    p_true = sc.truth.detection_prob
+    p_true = station.recall if p_true is None else float(p_true)
+    truth_sensor = Sensor(g, p_true, prep.sensing_model)
     tgt = truth.advect(_draw_targets(sc, mission.deployment, targets_mode, rng), dep.time_s,
                        mission.start_s - dep.time_s, windage=True)
     n_targets = len(tgt)
     detected_at = [None] * n_targets
     n_detections = 0
-    uavs = []
-    cen = m_centroid(fld.m, g)
+    uavs: list[SimUav] = []
+    cen = m_centroid(station.field.m, g)
     for uid in mission.uavs:
         spec = sc.uav(uid)
         hx, hy = sc.frame.to_enu(spec.launch.lat, spec.launch.lon)
-        head = math.degrees(math.atan2(cen[0] - hx, cen[1] - hy)) % 360 if cen else 0.0
-        uavs.append(UavState(uid, hx, hy, head, spec.speed_mps, spec.altitude_m, hx, hy, spec.endurance_s,
-                             spec.reserve_s))
+        head = course_to(cen[0] - hx, cen[1] - hy) if cen else 0.0   # on the ground, facing the datum
+        uavs.append(SimUav(uid, hx, hy, head, spec.speed_mps, spec.altitude_m, spec.endurance_s, spec.endurance_s))
+    home = {u.uav_id: sc.frame.to_enu(sc.uav(u.uav_id).launch.lat, sc.uav(u.uav_id).launch.lon) for u in uavs}
     images = {u.uav_id: 0 for u in uavs}
     images_failed = {u.uav_id: 0 for u in uavs}
     # the area for search/transit accounting: the 95 % area at start, grown for drift
     from scipy import ndimage
-    area0 = probability_area(fld.m, 0.95)
-    area = ndimage.binary_dilation(area0, iterations=max(1, int(300.0 / g.cell_m)))
-
-    controller = HedacController(prep.potential, cfg) if strategy == "hedac" else None
-    follower = None
-    if strategy != "hedac":
-        w = prep.windows[window_at(prep.windows, mission.start_s)]
-        drift = (0.0, 0.0)
-        if drift_compensation:
-            mask = probability_area(fld.m, 0.95)
-            wts = fld.m[mask]
-            drift = (float((w.u_mps[mask] * wts).sum() / wts.sum()), float((w.v_mps[mask] * wts).sum() / wts.sum()))
-        spacing = sc.camera.footprint_w_m
-        ids = [u.uav_id for u in uavs]
-        if strategy == "lawnmower":
-            pats = parallel_track(fld.m, g, [u.xy for u in uavs], ids, spacing, mission.start_s, drift)
-        else:
-            pats = expanding_square(fld.m, g, ids, spacing, mission.start_s, drift)
-        follower = WaypointFollower({p.uav_id: p for p in pats})
-
+    fld = station.field
+    area = ndimage.binary_dilation(probability_area(fld.m, 0.95), iterations=max(1, int(300.0 / g.cell_m)))
+    # the flow and leeway inputs of the search, at their own times
+    pending = _timed_inputs(sc, prep.windows, prep.flow_label, prep.winds, mission.start_s + 1e-6, mission.end_s + 1)
     duration = mission.duration_s if duration_s is None else duration_s
     n_steps = int(round(duration / dt))
     t = mission.start_s
     last_capture = {u.uav_id: -math.inf for u in uavs}
     timeline = {"t_rel_s": [0.0], "eta": [fld.eta], "detected": [0], "expected_found": [fld.eta * n_targets]}
-    parts = {"advect_ms": [], "sensing_ms": [], "solve_ms": [], "guidance_ms": [], "step_ms": []}
-    wi = window_at(prep.windows, t)
-    tracks = {u.uav_id: [(0.0, u.x_m, u.y_m)] for u in uavs}
+    step_ms: list[float] = []
+    tracks = {u.uav_id: [(0.0, round(u.x_m, 1), round(u.y_m, 1))] for u in uavs}
     min_sep = math.inf
+    seq = 0
+
+    def give(kind: str, t_s: float, msg) -> list[UavCommand]:
+        if record is not None:
+            record.append((kind, t_s, msg))
+        return apply_input(station, kind, msg, t_s, leeway)
+
+    caps: list[ImageCapture] = []
     for step in range(n_steps):
         ts0 = time.perf_counter()
-        # --- guidance --------------------------------------------------------------
-        t_solve = 0.0
-        tg0 = time.perf_counter()
-        if controller is not None:
-            ta = time.perf_counter()
-            u = prep.potential.solve(fld.density())
-            t_solve = time.perf_counter() - ta
-            cmds = {c.uav_id: c for c in controller.commands(uavs, u, m_centroid(fld.m, g))}
-            turns = {k: c.turn_deg for k, c in cmds.items()}
-        else:
-            turns = {}
-            for uav in uavs:
-                if uav.mode == "search" and needs_return(uav, margin_s=dt):
-                    uav.mode = "return"
-                if uav.mode == "return" and uav.home_distance_m() <= cfg.home_radius_m:
-                    uav.mode = "landed"
-                if uav.mode == "landed":
-                    continue
-                if uav.mode == "return":
-                    want = math.degrees(math.atan2(uav.home_x_m - uav.x_m, uav.home_y_m - uav.y_m)) % 360
-                else:
-                    want = follower.course(uav, t)
-                max_turn = math.degrees(uav.speed_mps / cfg.min_turn_radius_m * dt)
-                turns[uav.uav_id] = wrap_deg(limited_turn(uav.heading_deg, want, max_turn) - uav.heading_deg)
-        t_guid = time.perf_counter() - tg0 - t_solve
-        # --- fly ----------------------------------------------------------------------
-        for uav in uavs:
-            if uav.mode == "landed" or uav.uav_id not in turns:
+        # --- what reached the GCS by t, then its control step ---------------------------
+        while pending and pending[0][0] <= t + 1e-6:
+            tt, kind, msg = pending.pop(0)
+            give(kind, tt, msg)
+        for u in uavs:
+            seq += 1
+            give("telemetry", t, _telemetry(sc, u, t, seq))
+        for cap in caps:
+            give("capture", cap.t_s, cap)
+        caps = []
+        cmds = {c.uav_id: c for c in give("step", t, None)}
+        # --- the aircraft fly the commands ----------------------------------------------
+        for u in uavs:
+            if u.state == "LANDED":
                 continue
-            uav.x_m, uav.y_m, uav.heading_deg = advance_dubins(uav.x_m, uav.y_m, uav.heading_deg,
-                                                              turns[uav.uav_id], uav.speed_mps, dt)
-            uav.endurance_left_s -= dt
-            j, i = g.cell_index(uav.x_m, uav.y_m)
-            if uav.mode == "search" and (uav.entered_area or area[j, i]):
-                uav.entered_area = True
-                uav.search_s += dt
+            c = cmds.get(u.uav_id)
+            hx, hy = home[u.uav_id]
+            max_turn = math.degrees(u.speed_mps / cfg.min_turn_radius_m * dt)
+            if c is None:          # no command (before the GCS knows it): hold the course
+                want = u.heading_deg
+            elif c.action == "land":
+                u.state = "LANDED"
+                continue
+            elif c.action == "return":
+                u.state = "RETURN"
+                want = course_to(hx - u.x_m, hy - u.y_m)
+            elif c.action == "hold":
+                want = (u.heading_deg + max_turn) % 360
             else:
-                uav.transit_s += dt
+                want = c.course_deg
+            turn = wrap_deg(limited_turn(u.heading_deg, want, max_turn) - u.heading_deg)
+            u.x_m, u.y_m, u.heading_deg = advance_dubins(u.x_m, u.y_m, u.heading_deg, turn, u.speed_mps, dt)
+            u.endurance_left_s -= dt
+            j, i = g.cell_index(u.x_m, u.y_m)
+            if u.state == "SEARCH" and (u.entered_area or area[j, i]):
+                u.entered_area = True
+                u.search_s += dt
+            else:
+                u.transit_s += dt
+            if u.state == "RETURN" and math.hypot(hx - u.x_m, hy - u.y_m) <= cfg.home_radius_m:
+                u.state = "LANDED"
         t += dt
-        # clearance is measured while searching: the launch points themselves are closer
-        flying = [u for u in uavs if u.mode == "search" and u.entered_area]
+        flying = [u for u in uavs if u.state == "SEARCH" and u.entered_area]
         for a in range(len(flying)):
             for b in range(a + 1, len(flying)):
                 min_sep = min(min_sep, math.hypot(flying[a].x_m - flying[b].x_m, flying[a].y_m - flying[b].y_m))
-        # --- the sea moves --------------------------------------------------------------
-        ta = time.perf_counter()
-        k = window_at(prep.windows, t - dt)
-        if k != wi:
-            wi = k
-            fld.set_flow(prep.windows[k].u_mps, prep.windows[k].v_mps)
-            fld.set_diffusion(prep.windows[k].D_m2s)
-        fld.step(dt)
-        t_adv = time.perf_counter() - ta
+        # --- the sea moves (truth) ---------------------------------------------------------
         tgt = truth.advect(tgt, t - dt, dt, windage=True, step_s=dt)
-        # --- images -------------------------------------------------------------------
-        ta = time.perf_counter()
-        for uav in uavs:
-            if uav.mode == "landed" or t - last_capture[uav.uav_id] < sc.camera.interval_s - 1e-6:
+        # --- images (the GCS gets them with the next step's inputs) ----------------------
+        for u in uavs:
+            if u.state == "LANDED" or t - last_capture[u.uav_id] < sc.camera.interval_s - 1e-6:
                 continue
-            last_capture[uav.uav_id] = t
-            images[uav.uav_id] += 1
-            p_ok = capture_success.get(uav.uav_id, 1.0) if isinstance(capture_success, dict) else capture_success
+            last_capture[u.uav_id] = t
+            images[u.uav_id] += 1
+            p_ok = capture_success.get(u.uav_id, 1.0) if isinstance(capture_success, dict) else capture_success
             ok = p_ok >= 1.0 or rng.random() < p_ok
+            lat, lon = sc.frame.to_latlon(u.x_m, u.y_m)
+            cap = ImageCapture(u.uav_id, f"{u.uav_id}-{images[u.uav_id]}", images[u.uav_id], t, float(lat),
+                               float(lon), u.altitude_m, np.zeros(0), u.heading_deg, bool(ok))
+            caps.append(cap)
             if not ok:
-                images_failed[uav.uav_id] += 1
+                images_failed[u.uav_id] += 1
                 continue
-            corners = capture_footprint(sc.camera, uav.x_m, uav.y_m, uav.altitude_m, uav.heading_deg)
-            poly = sensor.effective_polygon(uav.uav_id, corners)
-            sensor.apply(fld, uav.uav_id, corners, True, polygon=poly)
-            chance = sensor.detection_chance(poly, tgt)
-            hits = rng.random(n_targets) < chance
+            corners = capture_footprint(sc.camera, u.x_m, u.y_m, u.altitude_m, u.heading_deg)
+            poly = truth_sensor.effective_polygon(u.uav_id, corners)
+            if detector is not None:
+                hits = np.asarray(detector(cap, tgt), bool)
+            else:
+                hits = rng.random(n_targets) < truth_sensor.detection_chance(poly, tgt)
             n_detections += int(hits.sum())
             for n in np.flatnonzero(hits):
                 if detected_at[n] is None:
                     detected_at[n] = t - mission.start_s
-        t_sense = time.perf_counter() - ta
-        parts["advect_ms"].append(t_adv * 1e3)
-        parts["sensing_ms"].append(t_sense * 1e3)
-        parts["solve_ms"].append(t_solve * 1e3)
-        parts["guidance_ms"].append(t_guid * 1e3)
-        parts["step_ms"].append((time.perf_counter() - ts0) * 1e3)
+        step_ms.append((time.perf_counter() - ts0) * 1e3)
         t_rel = t - mission.start_s
         if t_rel + 1e-6 >= timeline["t_rel_s"][-1] + timeline_dt_s or step == n_steps - 1:
+            for cap in caps:            # m with the images up to now, for eta
+                give("capture", cap.t_s, cap)
+            caps = []
+            station.advance(t)
             nd = sum(d is not None for d in detected_at)
             timeline["t_rel_s"].append(round(t_rel, 3))
-            timeline["eta"].append(round(fld.eta, 5))
+            timeline["eta"].append(round(station.field.eta, 5))
             timeline["detected"].append(nd)
-            timeline["expected_found"].append(round(fld.eta * n_targets, 5))
-            for uav in uavs:
-                tracks[uav.uav_id].append((round(t_rel, 1), round(uav.x_m, 1), round(uav.y_m, 1)))
+            timeline["expected_found"].append(round(station.field.eta * n_targets, 5))
+            for u in uavs:
+                tracks[u.uav_id].append((round(t_rel, 1), round(u.x_m, 1), round(u.y_m, 1)))
+    fld = station.field
     nd = sum(d is not None for d in detected_at)
     return {
         "seed": seed,
+        "strategy": strategy,
         "targets_total": n_targets,
         "targets_detected": nd,
         "detected_fraction": nd / n_targets if n_targets else 0.0,
@@ -473,13 +613,16 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
         "eta_final": fld.eta,
         "expected_found": fld.eta * n_targets,
         "mass_out": fld.mass_out,
+        "recall_modelled": station.recall,
+        "detection_prob_true": p_true,
         "min_uav_separation_m": None if math.isinf(min_sep) else round(min_sep, 1),
         "uavs": [{"id": u.uav_id, "search_s": u.search_s, "transit_s": u.transit_s,
-                  "final_mode": u.mode, "images": images[u.uav_id], "images_failed": images_failed[u.uav_id],
+                  "final_mode": u.state.lower(), "images": images[u.uav_id], "images_failed": images_failed[u.uav_id],
                   "endurance_left_s": u.endurance_left_s, "track": tracks[u.uav_id]} for u in uavs],
         "timeline": timeline,
-        "compute_ms_per_step": {k.replace("_ms", ""): {"median": float(np.median(v)), "mean": float(np.mean(v))}
-                                for k, v in parts.items() if v},
+        "pattern_layouts": station.pattern.layouts if station.pattern is not None else 0,
+        "counters": {k: v for k, v in station.counters.items() if not k.startswith("telemetry")},
+        "compute_ms_per_step": {"step": {"median": float(np.median(step_ms)), "mean": float(np.mean(step_ms))}},
         "wall_s": time.perf_counter() - t_wall0,
     }
 
@@ -544,7 +687,8 @@ def summarize(strategy: str, runs: list[dict], prep: Prepared, extra: dict) -> d
         "transit_s_total_per_run": float(uav_transit),
         "compute_ms_per_step_median": float(np.median(step)) if len(step) else 0.0,
         "flow_source": prep.flow_label,
-        "detector_recall": prep.scenario.detector_recall,
+        "recall_modelled": runs[0]["recall_modelled"] if runs else None,
+        "detection_prob_true": runs[0]["detection_prob_true"] if runs else None,
         "prepare_s": prep.prep_s,
         **extra,
         "per_seed": runs,
@@ -569,9 +713,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--capture-success", default="1.0",
                     help="probability an image capture succeeds: P for every UAV, or UAV:P,UAV:P "
                          "(the paper's mission 1: 2:0.1)")
-    ap.add_argument("--no-leeway", action="store_true", help="m drifts with the current only")
-    ap.add_argument("--no-drift-compensation", action="store_true", help="baseline patterns fixed on the map")
-    ap.add_argument("--scheme", choices=("tvd", "upwind"), default="tvd")
+    ap.add_argument("--leeway", choices=("estimate", "none"), default="estimate",
+                    help="estimate: category x the simulated weather station's wind; none: current only")
+    ap.add_argument("--detection-prob", type=float, default=None,
+                    help="TRUE detection probability of a target in an image (default: truth.detection_prob, "
+                         "else the modelled r)")
+    ap.add_argument("--recall", type=float, default=None, help="the r the GCS's sensing model assumes")
+    ap.add_argument("--radius-m", type=float, default=None, help="last-known-position circle radius (m0 and targets)")
+    ap.add_argument("--n-targets", type=int, default=None)
+    ap.add_argument("--uavs", default=None, help="UAV ids flying, e.g. 1 or 1,2")
     ap.add_argument("--fit-budget-s", type=float, default=None,
                     help="flow-fit wall budget per window (default: the scenario's flow.fit_budget_s)")
     ap.add_argument("--duration-s", type=float, default=None, help="shorter search than the mission's")
@@ -587,16 +737,19 @@ def main(argv: list[str] | None = None) -> int:
         capture_success = _parse_capture_success(args.capture_success)
         sc = load_scenario(args.scenario)
         sc.mission(args.mission)
+        uavs = tuple(int(x) for x in args.uavs.split(",")) if args.uavs else None
+        if any(v is not None for v in (args.detection_prob, args.recall, args.radius_m, args.n_targets, uavs)):
+            sc = variant(sc, radius_m=args.radius_m, n_targets=args.n_targets, uavs=uavs,
+                         detection_prob=args.detection_prob, recall_override=args.recall, mission_id=args.mission)
     except (ValueError, KeyError, FileNotFoundError) as exc:
         print(f"valun simulate: {exc}", file=sys.stderr)
         return 2
     cache = None if args.no_cache else (args.cache_dir or default_cache_dir())
-    prep = prepare(sc, args.mission, args.flow, not args.no_leeway, args.scheme, cache,
+    prep = prepare(sc, args.mission, args.flow, args.leeway, args.sensing, cache,
                    need_potential=args.strategy == "hedac", fit_budget_s=args.fit_budget_s)
     runs = []
     for s in seeds:
-        r = run_seed(prep, args.strategy, s, args.targets, args.sensing, capture_success, args.timeline_dt,
-                     not args.no_drift_compensation, args.duration_s)
+        r = run_seed(prep, args.strategy, s, args.targets, capture_success, args.timeline_dt, args.duration_s)
         if args.no_tracks:
             for u in r["uavs"]:
                 u.pop("track", None)
@@ -607,10 +760,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"seed {s}: detected {r['targets_detected']}/{r['targets_total']} eta {r['eta_final']:.3f} "
                   f"({ups}) step {r['compute_ms_per_step']['step']['median']:.1f} ms wall {r['wall_s']:.1f} s",
                   flush=True)
-    out = summarize(args.strategy, runs, prep, {"targets": args.targets, "leeway": not args.no_leeway,
-                                                 "sensing": args.sensing or sc.hedac.get("sensing", "per_image"),
-                                                 "capture_success": args.capture_success,
-                                                 "drift_compensation": not args.no_drift_compensation})
+    out = summarize(args.strategy, runs, prep, {"targets": args.targets, "leeway": args.leeway,
+                                                 "sensing": prep.sensing_model,
+                                                 "capture_success": args.capture_success})
     text = json.dumps(out, default=lambda o: o.item() if hasattr(o, "item") else str(o))
     if args.out:
         args.out.write_text(text)
