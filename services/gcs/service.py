@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from services.gcs.checkpoint import CaptureJournal, FlowJournal, resume, save_checkpoint
-from services.gcs.station import InputRecorder, Station, StationConfig
+from services.gcs.inputs import InputRecorder
+from services.gcs.station import Station, StationConfig
 from shared.bus import Bus
 from shared.clock import MissionClock
 from shared.keys import Keys
@@ -77,7 +78,7 @@ class GcsService:
         self.stop = threading.Event()
         self.instance = str(args.mission_id)
         self.dt = self.station.guidance.control_dt_s
-        # every input in the order applied, and each control step (services.gcs.station.InputRecorder)
+        # every input in the order applied, and each control step (services.gcs.inputs.InputRecorder)
         self.recorder = InputRecorder(Path(args.record_inputs)) if getattr(args, "record_inputs", None) else None
 
     # --- handlers (worker threads): queue only -------------------------------------------
