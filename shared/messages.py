@@ -206,7 +206,7 @@ class OperatorAction:
     """An operator's order from the GCS map (send home, pause, resume, confirm...)."""
 
     action_id: str
-    action: str                # send_home | pause | resume | confirm_detection | reject_detection
+    action: str                # send_home | pause | resume | set_leeway_category | confirm_detection | reject_detection
     target: str = ""           # uav id or detection id
     t_s: float = 0.0
     operator: str = ""

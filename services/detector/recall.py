@@ -5,7 +5,8 @@ The shipped detector's measured figures travel with its weights
 ``recall_conditions`` is a table of board recall per flight condition (render width px,
 altitude m, sea state), ``boards`` (full resolution) and ``boards_sim`` (the simulator's
 width) the test split at 75 m. ``choose_recall`` (pure) picks the row for the images the
-detector is given and returns the lower end of its 95 % Wilson interval, so a small set
+detector is given and returns the lower end of its 95 % Wilson score interval (E. B. Wilson, J. Am. Stat.
+Assoc. 22, 1927, 209-212), so a small set
 that found every board does not make one image certain (r = 1 would zero m under every
 footprint). ``sensing_recall`` is the adapter: it reads the file once (the GCS service
 and ``valun simulate`` call it at start) and applies the configured or command-line

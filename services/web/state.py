@@ -33,6 +33,7 @@ ACTION_OWNERS: dict[str, str] = {
     "send_home": "gcs",
     "pause": "gcs",
     "resume": "gcs",
+    "set_leeway_category": "gcs",   # target: a shared.leeway category (the search object)
     "confirm_detection": "web",
     "reject_detection": "web",
 }
