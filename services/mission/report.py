@@ -2,6 +2,14 @@
 paper's figures for the run, truth beside the estimate), detections.geojson,
 tracks.geojson, tracks.kml and the fitted flows as CF NetCDF.
 
+Belief against truth (``belief_vs_truth``, figure ``figure_belief``): the m the GCS
+believed (its FieldSnapshot at the search start and at the end) beside where the targets
+really were then (the sea simulator's SeaTruth): for each true target, the smallest
+probability area of the believed m that holds it (the densest cells holding that fraction
+of m: 0.3 = inside the densest 30 %, 1.0 = where m saw nothing), and the distance from the
+m centroid to the targets' centroid. A target outside the believed 95 % area says the
+estimate (flow, leeway, D) was off there.
+
 Pure functions of (scenario, mission, record) plus the file writers at the end.
 """
 from __future__ import annotations
@@ -141,9 +149,94 @@ def mission_metrics(scenario: Scenario, mission: MissionSpec, record: MissionRec
     m["captures"] = {"total": len(caps), "successful": sum(c.success for c in caps),
                      "late": sum(c.late for c in caps)}
     m["message_counts"] = dict(record.message_counts)
+    m["belief_vs_truth"] = {}
+    for name, snap in (("search_start", record.snapshot_at_search_start), ("end", record.last_snapshot)):
+        tr = _truth_at(record, snap.t_s) if snap is not None else None
+        if tr is not None and len(tr.target_ids):
+            m["belief_vs_truth"][name] = belief_vs_truth(snap, np.asarray(tr.target_xy_m, float))
     if extra:
         m.update(extra)
     return m
+
+
+def area_fraction_at(m: np.ndarray, j: np.ndarray, i: np.ndarray) -> np.ndarray:
+    """For cells (j, i): the smallest probability area of m holding each, as the fraction
+    of m's mass in cells at least as dense (1.0 for a cell m gives nothing)."""
+    flat = np.asarray(m, float).ravel()
+    tot = float(flat.sum())
+    out = np.ones(len(j))
+    if tot <= 0:
+        return out
+    order = np.sort(flat)[::-1]
+    csum = np.cumsum(order) / tot
+    for n, (jj, ii) in enumerate(zip(j, i)):
+        v = float(m[jj, ii])
+        if v > 0:
+            k = int(np.searchsorted(-order, -v, side="right")) - 1   # last cell as dense as this one
+            out[n] = float(csum[max(k, 0)])
+    return out
+
+
+def belief_vs_truth(snap, targets_xy_m: np.ndarray) -> dict[str, Any]:
+    """How the believed m (a FieldSnapshot) sat on the true targets (ENU m [k, 2])."""
+    g = grid_of(snap.grid)
+    xy = np.atleast_2d(targets_xy_m)
+    i = np.clip(np.floor((xy[:, 0] - g.x0_m) / g.cell_m).astype(int), 0, g.nx - 1)
+    j = np.clip(np.floor((xy[:, 1] - g.y0_m) / g.cell_m).astype(int), 0, g.ny - 1)
+    frac = area_fraction_at(snap.m, j, i)
+    c = _m_centroid_m(snap)
+    dist = None if c is None else float(np.hypot(*(xy.mean(axis=0) - np.asarray(c))))
+    return {"t_s": float(snap.t_s), "target_area_fraction": [round(float(f), 4) for f in frac],
+            "inside_50pct_area": int((frac <= 0.5).sum()), "inside_95pct_area": int((frac <= 0.95).sum()),
+            "targets": int(len(frac)), "m_centroid_to_targets_centroid_m": None if dist is None else round(dist, 1)}
+
+
+def figure_belief(scenario: Scenario, mission: MissionSpec, record: MissionRecord, snap, title: str) -> str:
+    """The believed m (50 % and 95 % probability areas) beside the true targets then."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    g = grid_of(snap.grid)
+    tr = _truth_at(record, snap.t_s)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.2))
+    x0, x1, y0, y1 = g.extent_m
+    dens = snap.m / g.cell_area_m2
+    frac_map = np.ones(snap.m.shape)
+    flat = np.asarray(snap.m, float).ravel()
+    if flat.sum() > 0:
+        order = np.argsort(flat)[::-1]
+        cum = np.cumsum(flat[order]) / flat.sum()
+        frac_map.ravel()[order] = cum
+        frac_map[snap.m <= 0] = 1.0
+    xy = None if tr is None else np.asarray(tr.target_xy_m, float)
+    for ax, panel in zip(axes, ("believed m", "believed probability areas and the true targets")):
+        if panel == "believed m":
+            mm = np.ma.masked_less_equal(dens, 1e-3 * float(dens.max()) if dens.size and dens.max() > 0 else 0.0)
+            ax.imshow(mm, origin="lower", extent=(x0 / 1000, x1 / 1000, y0 / 1000, y1 / 1000), cmap="magma_r",
+                      interpolation="nearest", zorder=2)
+        else:
+            X = (g.x0_m + (np.arange(g.nx) + 0.5) * g.cell_m) / 1000
+            Y = (g.y0_m + (np.arange(g.ny) + 0.5) * g.cell_m) / 1000
+            ax.contourf(X, Y, frac_map, levels=[0, 0.5, 0.95, 1.0], colors=["#d95f02", "#fdb863", "none"], zorder=2)
+            ax.contour(X, Y, frac_map, levels=[0.5, 0.95], colors=["#b35806", "#e08214"], linewidths=0.8, zorder=3)
+        _base_map(scenario, ax)
+        if xy is not None and len(xy):
+            ax.plot(xy[:, 0] / 1000, xy[:, 1] / 1000, "s", color="yellow", mec="k", ms=6, zorder=9,
+                    label="true targets")
+        pts = xy if xy is not None and len(xy) else None
+        c = _m_centroid_m(snap)
+        if c is not None:
+            ax.plot(c[0] / 1000, c[1] / 1000, "+", color="blue", ms=12, mew=2, zorder=9, label="m centroid")
+            allp = np.vstack([pts, [c]]) if pts is not None else np.array([c])
+            mid = allp.mean(axis=0)
+            half = max(1200.0, float(np.abs(allp - mid).max()) * 1.4)
+            ax.set_xlim((mid[0] - half) / 1000, (mid[0] + half) / 1000)
+            ax.set_ylim((mid[1] - half) / 1000, (mid[1] + half) / 1000)
+        ax.set_title(panel, fontsize=9)
+        ax.legend(loc="lower left", fontsize=8)
+    fig.suptitle(f"{title} {scenario.unix_to_clock(snap.t_s)}: the GCS's belief against the truth (orange: the "
+                 f"densest 50 %, light: 95 % of m)", fontsize=9)
+    return _fig_png(fig)
 
 
 # ---------------------------------------------------------------------------------------
@@ -398,6 +491,12 @@ def build_html(scenario: Scenario, mission: MissionSpec, record: MissionRecord, 
     if record.last_snapshot is not None:
         figs.append(("m at the end of the search with UAV tracks and target detections (red crosses)",
                      figure_m(scenario, mission, record, record.last_snapshot, "m at end", est, truth_all, True)))
+    for snap, when in ((start_snap, "at the search start"), (record.last_snapshot, "at the end")):
+        if snap is not None and _truth_at(record, snap.t_s) is not None:
+            figs.append((f"Belief against truth {when}: the m the GCS believed (left) and its 50 % / 95 % probability "
+                         "areas with the true target positions then (right); a target outside the 95 % area means the "
+                         "flow, leeway or diffusion the GCS assumed was off",
+                         figure_belief(scenario, mission, record, snap, f"m {when}")))
     figs.append(("UAV tracks, detections against the true target positions",
                  figure_zoom(scenario, mission, record, true_target_paths(record, t0=mission.start_s))))
     figs.append(("Survey accomplishment eta(t) and detections over time", figure_eta(scenario, mission, record, metrics)))
