@@ -179,3 +179,18 @@ def test_adaptive_pattern_covers_for_a_failing_camera(prep):
     r = sim.run_seed(prep, "adaptive", 1, capture_success={2: 0.0}, duration_s=300.0)
     # laid at the start, and again once UAV 2's camera was found failing
     assert r["pattern_layouts"] >= 2
+
+
+def test_detector_in_the_loop_renders_and_detects():
+    from shared.messages import ImageCapture
+    from simulators.mission.detect_loop import DetectorInLoop
+
+    sc = load_scenario()
+    det = DetectorInLoop(sc, 1)
+    xy = sc.target_positions_m("A")
+    lat, lon = sc.frame.to_latlon(*(xy[0] + [4.0, -3.0]))
+    hits = det(ImageCapture(1, "1-1", 1, 0.0, lat, lon, 75.0, np.zeros(0), 30.0, True), xy)
+    assert hits.tolist() == [True, False, False, False] and det.rendered == 1
+    lat, lon = sc.frame.to_latlon(*(xy.mean(axis=0) + [0.0, 2000.0]))     # no target in view: not rendered
+    assert not det(ImageCapture(1, "1-2", 2, 3.0, lat, lon, 75.0, np.zeros(0), 30.0, True), xy).any()
+    assert det.rendered == 1

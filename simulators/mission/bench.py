@@ -258,6 +258,31 @@ def plot(summary: dict, runs: list[dict], path: Path, duration_s: float) -> None
     plt.close(fig)
 
 
+def markdown(summary: dict) -> str:
+    """The summary as markdown tables (docs/gcs.md): one row per case and strategy, and the
+    HEDAC-minus-baseline AUC differences with their intervals."""
+    rows = ["| case | seeds | strategy | found 5 / 10 / 15 / 25 min | AUC (95 % t-CI) | t50 / t90 (s; reached) | "
+            "eta end - found |", "|---|---|---|---|---|---|---|"]
+    diffs = ["| case | HEDAC - baseline | AUC difference (95 % t-CI; bootstrap) | AUC ratio (bootstrap 95 %) |",
+             "|---|---|---|---|"]
+    for c, v in summary["cases"].items():
+        if not v.get("n_seeds_paired"):
+            continue
+        for s, d in v["strategies"].items():
+            lo, hi = d["auc_ci95_t"]
+            rows.append(f"| {c} | {v['n_seeds_paired']} | {s} | "
+                        + " / ".join(f"{d[f'found_{m}min']:.2f}" for m in AT_MIN)
+                        + f" | {d['auc']:.3f} ({lo:.3f}..{hi:.3f}) | {d['t50_s']:.0f} ({d['t50_reached_fraction']:.0%}) / "
+                        f"{d['t90_s']:.0f} ({d['t90_reached_fraction']:.0%}) | {d['eta_minus_detected']:+.3f} |")
+        for b, cm in v.get("hedac_minus", {}).items():
+            a = cm["auc"]
+            t, bs, rb = a["diff_ci95_t"], a["diff_ci95_bootstrap"], a.get("ratio_ci95_bootstrap") or [math.nan] * 2
+            ratio = a.get("ratio")
+            diffs.append(f"| {c} | {b} | {a['mean_diff']:+.3f} ({t[0]:+.3f}..{t[1]:+.3f}; {bs[0]:+.3f}..{bs[1]:+.3f}) | "
+                         + ("n/a" if ratio is None else f"{ratio:.2f}x ({rb[0]:.2f}..{rb[1]:.2f})") + " |")
+    return "\n".join(rows) + "\n\n" + "\n".join(diffs) + "\n"
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="valun bench strategies", description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", default="valun_bay")
@@ -276,6 +301,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--plot", type=Path, default=None, help="PNG of detected fraction against search time")
     ap.add_argument("--detector", action="store_true", help="detector in the loop (render + detect every image)")
     ap.add_argument("--summarize-only", action="store_true", help="only summarise --runs")
+    ap.add_argument("--markdown", type=Path, default=None, help="also write the summary as markdown tables")
     args = ap.parse_args(argv)
     from simulators.mission.run import default_cache_dir
 
@@ -349,4 +375,6 @@ def main(argv: list[str]) -> int:
         print(text)
     if args.plot:
         plot(summary, runs, args.plot, duration)
+    if args.markdown:
+        args.markdown.write_text(markdown(summary))
     return 0
