@@ -21,7 +21,7 @@ def test_shortened_mission_end_to_end(tmp_path):
     assert all(n == 0 for n in m["restarts"].values()), m["restarts"]
     counts = m["message_counts"]
     for kind in ("DrifterFix", "FlowField", "FieldSnapshot", "UavTelemetry", "UavCommand", "ImageCapture",
-                 "Detection", "ServiceStatus", "SeaTruth", "ClockState"):
+                 "Detection", "ServiceStatus", "SeaTruth", "ClockState", "WindEstimate"):
         assert counts.get(kind, 0) > 0, f"no {kind} on the bus: {counts}"
     assert m["targets_detected"] >= 1, m
     assert 0.0 < m["eta_final"] <= 1.0
