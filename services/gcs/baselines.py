@@ -11,7 +11,9 @@ exports its timed waypoints as a mission file). Track spacing S is the footprint
   track into n strips flown simultaneously. Each strip starts at its highest-probability
   end (the across-track end whose half of the strip holds more of m, by a factor 1.25;
   IAMSAR: "commence the search where the probability is highest"; between about equal
-  halves the end nearer the UAV), at the along-track end nearer the UAV.
+  halves the end nearer the UAV), at the along-track end nearer the UAV. Outer legs whose
+  swath holds under a quarter of the mean swath's mass (an edge already searched, or the
+  empty corners of the rectangle) are left out.
   At the end of the pattern it is flown again in reverse.
 - Expanding square: from the datum (the m centroid), legs S, S, 2S, 2S, 3S, ... until the
   square covers the area; the k-th of n UAVs flies the pattern rotated by 90/n * k degrees
@@ -141,10 +143,12 @@ def area_axes(m: np.ndarray, grid: SeaGrid, area_fraction: float = 0.95) -> tupl
 
 def parallel_track(m: np.ndarray, grid: SeaGrid, starts_xy: list[np.ndarray], uav_ids: list[int],
                    spacing_m: float, t_start_s: float, drift_mps=(0.0, 0.0),
-                   area_fraction: float = 0.95, start_bias: float = 1.25) -> list[Pattern]:
+                   area_fraction: float = 0.95, start_bias: float = 1.25,
+                   trim_fraction: float = 0.25) -> list[Pattern]:
     """One parallel-track pattern per UAV over its strip of the probability area; a strip
     starts at its across-track half holding more than ``start_bias`` times the other's
-    mass, else at the half nearer the UAV."""
+    mass, else at the half nearer the UAV; outer legs whose swath holds less than
+    ``trim_fraction`` of the mean swath's mass are left out."""
     c, axes, ext = area_axes(m, grid, area_fraction)
     (a0, a1), (b0, b1) = ext
     n = len(uav_ids)
@@ -154,7 +158,6 @@ def parallel_track(m: np.ndarray, grid: SeaGrid, starts_xy: list[np.ndarray], ua
     # one leg per UAV, contiguous strips as even as the leg count allows
     n_legs = max(n_legs_total, n)
     offsets = 0.5 * (b0 + b1) + spacing_m * (np.arange(n_legs) - (n_legs - 1) / 2)
-    strips = np.array_split(offsets, n)
     # m's mass across track, to start each strip at its highest-probability end
     from services.gcs.hedac import probability_area
 
@@ -162,6 +165,13 @@ def parallel_track(m: np.ndarray, grid: SeaGrid, starts_xy: list[np.ndarray], ua
     X, Y = grid.meshgrid()
     cross = (np.stack([X[mask], Y[mask]], axis=1) - c) @ axes[1]
     wm = m[mask]
+    # legs over an (already searched) empty edge of the rectangle are not flown: trim the
+    # outer legs whose swath holds under a quarter of the mean swath's mass
+    band = np.array([wm[np.abs(cross - b) <= spacing_m / 2].sum() for b in offsets])
+    keep = np.flatnonzero(band >= trim_fraction * band.mean()) if band.sum() > 0 else np.arange(n_legs)
+    if len(keep) >= n:
+        offsets = offsets[keep[0]:keep[-1] + 1]
+    strips = np.array_split(offsets, n)
     # UAVs sorted across track so that each flies the strip on its side
     order = np.argsort([float((np.asarray(p) - c) @ axes[1]) for p in starts_xy])
     uav_ids = [uav_ids[k] for k in order]
