@@ -26,6 +26,7 @@ import numpy as np
 from shared.camera import footprint_enu, nadir_quaternion
 from shared.messages import (ActionAck, ClockState, Detection, DrifterFix, FieldSnapshot, FlowField, ImageCapture,
                              OperatorAction, ServiceStatus, UavCommand, UavTelemetry)
+from shared.leeway import CATEGORIES
 from shared.scenario import Scenario
 
 # Actions the page can ask for, and the service that owns (executes and acknowledges) each.
@@ -630,4 +631,5 @@ def scenario_view(scenario: Scenario, mission_id: int = 1, simplify_m: float = 4
         "colormap": ["#%02x%02x%02x" % tuple(int(c) for c in lut[i]) for i in range(0, 256, 32)] +
                     ["#%02x%02x%02x" % tuple(int(c) for c in lut[255])],
         "actions": ACTION_OWNERS,
+        "search_object": {"category": scenario.search.category, "categories": sorted(CATEGORIES)},
     }

@@ -433,6 +433,13 @@ async function start() {
   setupPanZoom();
   $("btn-pause").addEventListener("click", () => sendAction("pause", ""));
   $("btn-resume").addEventListener("click", () => sendAction("resume", ""));
+  const so = S.scenario.search_object;
+  if (so) {
+    const sel = $("leeway-category");
+    for (const c of so.categories) { const o = document.createElement("option"); o.value = o.textContent = c; sel.appendChild(o); }
+    sel.value = so.category;
+    $("btn-category").addEventListener("click", () => sendAction("set_leeway_category", sel.value));
+  }
   renderSearch();
   connect();
   setInterval(() => { renderClock(); if (S.sections.flow) renderFlowInfo(); }, 250);
