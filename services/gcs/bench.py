@@ -34,21 +34,23 @@ def main(argv: list[str] | None = None) -> int:
     from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, advance_dubins, m_centroid
     from services.gcs.sensing import Sensor, capture_footprint
     from shared.scenario import load_scenario
-    from simulators.mission.run import default_cache_dir, prepare
+    from simulators.mission.run import default_cache_dir, prepare, station_at_start
 
     sc = load_scenario(args.scenario)
     g = sc.grid
     t0 = time.perf_counter()
-    prep = prepare(sc, args.mission, "auto", True, "tvd", None if args.no_cache else default_cache_dir(),
+    prep = prepare(sc, args.mission, "auto", "estimate", None, None if args.no_cache else default_cache_dir(),
                    need_potential=False)
     prep_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pot = HedacPotential(g, float(sc.hedac.get("alpha", 5000.0)), float(sc.hedac.get("beta", 0.1)))
+    pot = HedacPotential(g, float(sc.hedac.alpha), float(sc.hedac.beta))
     factor_s = time.perf_counter() - t0
     cfg = GuidanceConfig.from_scenario(sc)
     ctl = HedacController(pot, cfg)
-    sensor = Sensor(g, sc.detector_recall)
-    fld = prep.field_at_start.copy()
+    station, _ = station_at_start(prep, "hedac")
+    field_at_start = station.field.copy()      # m at the search start, its flow + leeway faces installed
+    sensor = Sensor(g, station.recall)
+    fld = field_at_start.copy()
     cen = m_centroid(fld.m, g)
     uavs = []
     for k, uid in enumerate(prep.mission.uavs):
@@ -77,14 +79,14 @@ def main(argv: list[str] | None = None) -> int:
         for k, v in (("advect_ms", tb - ta), ("sensing_ms", tc - tb), ("solve_ms", td - tc),
                      ("guidance_ms", te - td), ("step_ms", te - ta)):
             parts[k].append(v * 1e3)
-    full = prep.field_at_start.copy()
+    full = field_at_start.copy()
     full.window_tol = 0.0
     full_ms = []
     for _ in range(20):
         ta = time.perf_counter()
         full.step(dt)
         full_ms.append((time.perf_counter() - ta) * 1e3)
-    timeline = _bench_timeline(sc, prep.field_at_start, sensor, uavs, dt)
+    timeline = _bench_timeline(sc, field_at_start, sensor, uavs, dt)
     out = {
         "bench": "field",
         "scenario": sc.name,
@@ -118,9 +120,9 @@ def _bench_timeline(sc, field_at_start, sensor, uavs, dt: float) -> dict:
 
     fld = field_at_start.copy()
     uf, vf = fld.faces()
-    T_u = float(sc.flow.get("T_u_s", 600.0))
+    T_u = float(sc.flow.T_u_s)
     tl = FieldTimeline(fld, sensor, fld.t_s, dt, FlowEpoch(0, fld.t_s, 0, fld.D_m2s, uf, vf, "bench"),
-                       T_u_s=T_u, D_max_m2s=float(sc.flow.get("D_max_m2s", 20.0)))
+                       T_u_s=T_u, D_max_m2s=float(sc.flow.D_max_m2s))
     step_ms, n = [], 0
 
     def captures(t_from: float, t_to: float) -> None:
