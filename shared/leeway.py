@@ -353,6 +353,7 @@ class LeewayFromWind:
         self.next_s = -math.inf
         self.source_in_use = ""
         self.last = None    # the last LeewayEstimate applied
+        self.last_given: tuple | None = None   # ... and the station input it made (t_valid, e, n, D_add, detail)
 
     def add(self, msg) -> bool:
         if msg.source not in self.avg or not (math.isfinite(msg.speed_mps) and math.isfinite(msg.from_deg)) \
@@ -383,9 +384,10 @@ class LeewayFromWind:
         first = not any(e.t_valid_s is not None for e in station.timeline.leeways)
         dep_t = self.scenario.deployment(self.mission.deployment).time_s
         t_valid = dep_t if first else max(dep_t, t_s)
-        ok = station.on_leeway(t_valid, est.east_mps, est.north_mps, est.D_add_m2s, f"{src}: {est.detail}")
+        given = (t_valid, est.east_mps, est.north_mps, est.D_add_m2s, f"{src}: {est.detail}")
+        ok = station.on_leeway(*given)
         if ok:
-            self.source_in_use, self.last = src, est
+            self.source_in_use, self.last, self.last_given = src, est, given
             log.info("leeway from %s wind %.1f m/s from %.0f deg: %s", src, w.speed_mps, w.from_deg, est.detail)
         self.next_s = t_s + self.scenario.search.leeway_update_s
         return ok

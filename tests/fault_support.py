@@ -9,7 +9,6 @@ from typing import Iterator
 import pytest
 
 from services.gcs.checkpoint import resume
-from services.gcs.service import parse_leeway
 from services.gcs.station import Station, StationConfig
 from services.mission.mission import MissionOptions
 from shared.scenario import load_scenario
@@ -31,7 +30,7 @@ def gcs_station(run_dir: Path) -> Station:
     """A Station restored from the GCS's state dir of a finished run (its checkpoint plus
     the journalled captures the checkpoint had not applied)."""
     scenario = load_scenario(run_dir / "scenario.toml")
-    st = Station(scenario, StationConfig(1, "hedac", parse_leeway("auto", scenario)))
+    st = Station(scenario, StationConfig(1, "hedac"))   # the leeways come back with the checkpoint
     resume(st, run_dir / "state" / "gcs")
     return st
 

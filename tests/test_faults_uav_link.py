@@ -13,7 +13,7 @@ each late capture at its own mission time: services.gcs.timeline).
 import numpy as np
 import pytest
 
-from services.gcs.checkpoint import CaptureJournal, FlowJournal
+from services.gcs.checkpoint import CaptureJournal, FlowJournal, LeewayJournal
 from services.mission.mission import run_mission
 from shared.scenario import load_scenario
 from conftest import free_port
@@ -88,8 +88,10 @@ def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav
     sc = load_scenario(run / "scenario.toml")
     caps = CaptureJournal.read(run / "state" / "gcs")
     flows = FlowJournal.read(run / "state" / "gcs")
-    ref = replay_m(sc, flows, caps, st.field.t_s)
-    lost = replay_m(sc, flows, caps, st.field.t_s, skip=in_outage)
+    lws = LeewayJournal.read(run / "state" / "gcs")
+    assert lws, "the GCS took no leeway from the wind"
+    ref = replay_m(sc, flows, caps, st.field.t_s, leeways=lws)
+    lost = replay_m(sc, flows, caps, st.field.t_s, skip=in_outage, leeways=lws)
     diff = np.abs(st.field.m - ref.field.m).max()
     effect = np.abs(lost.field.m - ref.field.m).sum()      # what the outage's captures did to m
     print(f"m: service vs on-time replay max |dm| {diff:.3e}, outage captures' effect (L1) {effect:.3e}; "
@@ -118,13 +120,14 @@ def _agent_captures(run):
     return out
 
 
-def replay_m(scenario, flows, captures, t_end_s, skip=frozenset()):
+def replay_m(scenario, flows, captures, t_end_s, skip=frozenset(), leeways=()):
     """m from giving a fresh GCS station core every field and capture (but ``skip``) at
     the start, as if each had arrived on time, then evolving it to t_end_s."""
-    from services.gcs.service import parse_leeway
     from services.gcs.station import Station, StationConfig
 
-    st = Station(scenario, StationConfig(1, "hedac", parse_leeway("auto", scenario)))
+    st = Station(scenario, StationConfig(1, "hedac"))
+    for lw in leeways:                # the leeways the GCS took from the wind, at their times
+        st.on_leeway(*lw)
     for f in flows:
         st.on_flow(f)
     for c in captures:

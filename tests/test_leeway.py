@@ -113,3 +113,30 @@ def test_leeway_from_wind_sources_precedence_and_cadence():
     with pytest.raises(ValueError):
         lw.set_category("NOPE")
     assert not lw.add(WindEstimate(t0, "rumour", 3.0, 0.0))
+
+
+def test_leeways_are_journalled_and_taken_again_after_a_restart(tmp_path):
+    from services.gcs.checkpoint import LeewayJournal, resume, save_checkpoint
+
+    mis = SC.mission(1)
+    dep = SC.deployment(mis.deployment)
+    st = Station(SC, StationConfig(1, "hedac"))
+    lw = LeewayFromWind(SC, mis, "FV-DEBRIS")
+    jr = LeewayJournal(tmp_path)
+    t = dep.time_s + 300
+    lw.add(WindEstimate(t, "station", 3.6, 33.7))
+    assert lw.step(st, t)
+    jr.append(*lw.last_given)
+    st.advance(t + 30)
+    save_checkpoint(tmp_path, *st.checkpoint_parts())
+    lw.add(WindEstimate(t + 60, "operator", 6.0, 90.0))      # given after the checkpoint
+    assert lw.step(st, t + 60)
+    jr.append(*lw.last_given)
+    jr.close()
+    assert [x[0] for x in LeewayJournal.read(tmp_path)] == [dep.time_s, t + 60]
+    again = Station(SC, StationConfig(1, "hedac"))
+    out = resume(again, tmp_path)
+    assert out.get("leeways_retaken") == 1
+    got = sorted((e.t_valid_s, round(e.east_mps, 9)) for e in again.timeline.leeways if e.t_valid_s is not None)
+    want = sorted((e.t_valid_s, round(e.east_mps, 9)) for e in st.timeline.leeways if e.t_valid_s is not None)
+    assert got == want

@@ -9,6 +9,10 @@
   appended and flushed *before* it is applied, one JSON line with the message's msgpack
   bytes in base64. After a restart the journalled captures and flows the checkpoint had
   not taken are given to the station again (it puts each at its own mission time).
+- ``leeways.jsonl``: every leeway the service gave the station (from the wind estimates,
+  shared.leeway.LeewayFromWind): t_valid_s, east/north m/s, D_add m^2/s, detail. After a
+  restart those newer than the checkpoint's are given again; a replay of the mission from
+  its start takes them all (tests/fault_support.py).
 """
 from __future__ import annotations
 
@@ -30,6 +34,7 @@ log = logging.getLogger("valun.gcs.checkpoint")
 CHECKPOINT = "gcs-checkpoint.npz"
 JOURNAL = "captures.jsonl"
 FLOW_JOURNAL = "flows.jsonl"
+LEEWAY_JOURNAL = "leeways.jsonl"
 EXTRA = "extra_"          # prefix of the further arrays in the checkpoint file
 
 
@@ -114,6 +119,40 @@ class FlowJournal(MessageJournal):
     message_type = FlowField
 
 
+class LeewayJournal:
+    """Append-only log of the leeway inputs given to the station (JSON lines)."""
+
+    def __init__(self, state_dir: Path) -> None:
+        state_dir.mkdir(parents=True, exist_ok=True)
+        self._f = open(state_dir / LEEWAY_JOURNAL, "a", encoding="ascii")
+
+    def append(self, t_valid_s: float, east_mps: float, north_mps: float, D_add_m2s: float, detail: str) -> None:
+        self._f.write(json.dumps({"t_valid_s": t_valid_s, "east_mps": east_mps, "north_mps": north_mps,
+                                  "D_add_m2s": D_add_m2s, "detail": detail}) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+    @staticmethod
+    def read(state_dir: Path) -> list[tuple[float, float, float, float, str]]:
+        """(t_valid_s, east_mps, north_mps, D_add_m2s, detail) in the order given."""
+        path = state_dir / LEEWAY_JOURNAL
+        out: list[tuple[float, float, float, float, str]] = []
+        if not path.exists():
+            return out
+        for n, line in enumerate(path.read_text(encoding="ascii", errors="replace").splitlines()):
+            if not line.strip():
+                continue
+            try:
+                r = json.loads(line)
+                out.append((float(r["t_valid_s"]), float(r["east_mps"]), float(r["north_mps"]),
+                            float(r["D_add_m2s"]), str(r.get("detail", ""))))
+            except (ValueError, KeyError, TypeError) as exc:
+                log.warning("journal %s line %d unreadable: %s", path, n + 1, exc)
+        return out
+
+
 def resume(station, state_dir: Path) -> dict[str, int]:
     """Restore a services.gcs.station.Station from ``state_dir``: the checkpoint, then the
     journalled flows and captures the checkpoint had not taken (oldest first)."""
@@ -132,6 +171,11 @@ def resume(station, state_dir: Path) -> dict[str, int]:
     for flow in FlowJournal.read(state_dir):
         if station.flow_identity(flow) not in station.flows_seen and station.on_flow(flow):
             out["flows_retaken"] += 1
+    held = [e.t_valid_s for e in station.timeline.leeways if e.t_valid_s is not None]
+    newest = max(held) if held else -float("inf")
+    for lw in LeewayJournal.read(state_dir):
+        if lw[0] > newest and station.on_leeway(*lw):   # given after the checkpoint
+            out["leeways_retaken"] = out.get("leeways_retaken", 0) + 1
     missed = [c for c in CaptureJournal.read(state_dir) if c.capture_id not in station.applied]
     for cap in sorted(missed, key=lambda c: c.t_s):
         if station.on_capture(cap):

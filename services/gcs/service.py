@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.gcs.checkpoint import CaptureJournal, FlowJournal, resume, save_checkpoint
+from services.gcs.checkpoint import CaptureJournal, FlowJournal, LeewayJournal, resume, save_checkpoint
 from services.gcs.inputs import InputRecorder
 from services.gcs.station import Station, StationConfig
 from shared.bus import Bus
@@ -201,6 +201,7 @@ class GcsService:
         self.bus = bus = Bus()
         k = self.keys
         journal, flow_journal = CaptureJournal(self.state_dir), FlowJournal(self.state_dir)
+        leeway_journal = LeewayJournal(self.state_dir)
         bus.subscribe(k.flow_field, self._queue("flow"), expect=FlowField, maxsize=16)
         bus.subscribe(k.uav_telemetry("*"), self._queue("telemetry"), expect=UavTelemetry)
         bus.subscribe(k.uav_capture("*"), self._queue("capture"), expect=ImageCapture)
@@ -230,7 +231,8 @@ class GcsService:
                     self.recorder.append("step", now, None)
                 if self.leeway is not None:
                     try:
-                        self.leeway.step(self.station, now)
+                        if self.leeway.step(self.station, now):
+                            leeway_journal.append(*self.leeway.last_given)
                     except Exception:  # a bad estimate must not stop the station
                         self.station.counters["leeway_errors"] += 1
                         log.exception("leeway update failed")
@@ -266,6 +268,7 @@ class GcsService:
                 pass
             journal.close()
             flow_journal.close()
+            leeway_journal.close()
             bus.close()
         return 0
 
