@@ -59,8 +59,11 @@ def test_flow_fit_unreachable_for_two_windows_gcs_grows_D_then_fits_resume(tmp_p
     # session announces a 3 s lease (the router's stays at 10 s), so both ends give up on it
     conf = tmp_path / "workstation-zenoh.json5"
     conf.write_text(json.dumps({"mode": "client", "transport": {"link": {"tx": {"lease": 3000}}}}))
+    # the GCS without the leeway's added spread (a constant D_leeway of ~6.5 m^2/s): this test
+    # follows the flow's own D as the field ages
     metrics = run_mission(short_mission(run, search_minutes=3, drift_scale=100.0, router_host="0.0.0.0",
                                         router_port=port, on_tick=on_tick, on_end=on_end,
+                                        extra_args={"gcs": ["--leeway", "none"]},
                                         prefix={"flow-fit": workstation.prefix(port, {"VALUN_ZENOH_CONFIG": str(conf)})}))
     assert "cont" in s, s.keys()
     assert metrics["restarts"]["flow-fit"] == 0 and metrics["restarts"]["gcs"] == 0
