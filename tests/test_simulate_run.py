@@ -194,3 +194,11 @@ def test_detector_in_the_loop_renders_and_detects():
     lat, lon = sc.frame.to_latlon(*(xy.mean(axis=0) + [0.0, 2000.0]))     # no target in view: not rendered
     assert not det(ImageCapture(1, "1-2", 2, 3.0, lat, lon, 75.0, np.zeros(0), 30.0, True), xy).any()
     assert det.rendered == 1
+
+
+def test_hedac_sends_a_failing_camera_home(prep):
+    r = sim.run_seed(prep, "hedac", 1, capture_success={2: 0.0}, duration_s=300.0)
+    assert r["counters"]["camera_failed_sent_home"] == 1
+    u1, u2 = r["uavs"]
+    assert u2["final_mode"] in ("return", "landed") and u1["final_mode"] == "search"
+    assert u2["search_s"] < 200.0

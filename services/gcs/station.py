@@ -27,6 +27,10 @@ positions ENU metres (lat/lon only at the message boundary).
   the search start over the probability area with the datum drift of the latest flow +
   leeway, the drift updated at the first control step that sees a newer flow, the
   adaptive one re-laid every T_u and when a camera is found failing.
+- A failing camera (fewer than half of a UAV's last 20 captures succeeded, from the
+  ImageCapture success flags): under HEDAC the UAV is sent home (it could not search the
+  mass it flies to and would hold the working UAVs off it); the adaptive pattern re-lays
+  its strips over the working UAVs.
 - UAVs: known from telemetry; ``lost`` when their agent's liveliness goes away (their
   footprints stay applied and the others keep searching); sent home on low endurance or
   by the operator.
@@ -96,6 +100,11 @@ class StationConfig:
     telemetry_timeout_s: float = 30.0  # mission seconds without telemetry: not commanded
     sensing_model: str | None = None
     recall: float | None = None        # the sensing model's r; None: modelled_recall(scenario)
+    # HEDAC: a UAV whose camera is failing (fewer than half of its last 20 captures
+    # succeeded) is sent home instead of flying on the mass it cannot search (it would
+    # hold the working UAVs off it); False: it keeps searching
+    return_failed_cameras: bool = True
+    camera_window: int = 20
 
 
 class Station:
@@ -136,6 +145,7 @@ class Station:
         self.paused = False
         self.seq = 0
         self.last_u: np.ndarray | None = None
+        self.capture_outcomes: dict[int, list[bool]] = {}   # recent capture success per UAV
 
     def _timeline(self, fld: ProbabilityField, t_valid_s: float | None, window: int, D_base_m2s: float,
                   detail: str, leeway: LeewayEpoch) -> FieldTimeline:
@@ -303,6 +313,9 @@ class Station:
         if cap.capture_id in self.applied:
             self.counters["captures_duplicate"] += 1
             return False
+        h = self.capture_outcomes.setdefault(cap.uav_id, [])
+        h.append(bool(cap.success))
+        del h[:-self.cfg.camera_window]
         if self.pattern is not None:
             self.pattern.note_capture(cap.uav_id, bool(cap.success))
         if not cap.success:
@@ -375,6 +388,11 @@ class Station:
         sub-steps taken."""
         return self.timeline.advance(t_s)
 
+    def camera_failing(self, uav_id: int) -> bool:
+        """Most of the UAV's last ``camera_window`` captures failed (a full window seen)."""
+        h = self.capture_outcomes.get(uav_id, [])
+        return len(h) >= self.cfg.camera_window and sum(h) < 0.5 * len(h)
+
     def active_uavs(self, t_s: float) -> list[UavState]:
         out = []
         for uid, uav in self.uavs.items():
@@ -408,6 +426,15 @@ class Station:
                 self.pattern_flow = newest
             cmds = self.pattern.commands(active, t_s, paused=self.paused)
         else:
+            if self.cfg.return_failed_cameras:
+                for uav in active:
+                    if uav.mode == "search" and self.camera_failing(uav.uav_id):
+                        uav.mode = "return"
+                        self.sent_home.add(uav.uav_id)
+                        self.counters["camera_failed_sent_home"] += 1
+                        log.warning("UAV %s: camera failing (%d of its last %d captures failed): sent home",
+                                    uav.uav_id, len(self.capture_outcomes[uav.uav_id]) -
+                                    sum(self.capture_outcomes[uav.uav_id]), self.cfg.camera_window)
             self.last_u = self.potential.solve(self.field.density())
             cmds = self.controller.commands(active, self.last_u, m_centroid(self.field.m, self.grid),
                                             paused=self.paused)
