@@ -43,6 +43,7 @@ KEY_TABLE: dict[str, tuple[str, str]] = {
     "sim_current": ("GridSpec query -> FlowField reply", "query: truth current on the asked grid (simulation only)"),
     "operator_action": ("OperatorAction", "stream: to the owner named in the key (gcs, supervisor, uav-N)"),
     "action_ack": ("ActionAck", "stream"),
+    "wind": ("WindEstimate", "state: per source (station = the land unit's weather station, operator, forecast)"),
     "everything": ("(wildcard)", "key expression for the whole key space"),
 }
 

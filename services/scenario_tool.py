@@ -1,4 +1,6 @@
-"""``valun scenario new|check``: a new search area without editing code.
+"""``valun scenario show|check|new``: a scenario's configuration, its places, a new search area.
+
+``show S`` prints the resolved configuration with units (shared/scenario.py).
 
 ``new NAME --bbox LON_MIN,LAT_MIN,LON_MAX,LAT_MAX --land-unit LAT,LON`` writes
 ``<out>/NAME.toml`` and its coastline ``<out>/data/NAME_coastline.geojson``: from GSHHG
@@ -190,8 +192,13 @@ def cmd_check(argv: list[str]) -> int:
     return 1 if problems else 0
 
 
+def cmd_show(argv: list[str]) -> int:
+    from shared.scenario import main as show_main
+    return show_main(["show", *argv])
+
+
 def main(argv: list[str]) -> int:
-    cmds = {"new": cmd_new, "check": cmd_check}
+    cmds = {"show": cmd_show, "new": cmd_new, "check": cmd_check}
     if not argv or argv[0] not in cmds:
         print(f"usage: valun scenario {{{'|'.join(cmds)}}} ...", file=sys.stderr)
         return 2

@@ -58,9 +58,8 @@ def diffusion_from_scenario(scenario, S_m: float, T_u_s: float | None = None) ->
     (D_min_m2s, D_max_m2s: required, the scenario is their one source); ``T_u_s``
     defaults to the scenario's window."""
     fl = scenario.flow
-    T_u = float(fl.get("T_u_s", 600.0) if T_u_s is None else T_u_s)
-    return diffusion_coefficient(S_m, T_u, str(fl.get("D_estimator", "paper")), float(fl["D_min_m2s"]),
-                                 float(fl["D_max_m2s"]))
+    T_u = float(fl.T_u_s if T_u_s is None else T_u_s)
+    return diffusion_coefficient(S_m, T_u, fl.D_estimator, float(fl.D_min_m2s), float(fl.D_max_m2s))
 
 
 # --------------------------------------------------------------------------------------

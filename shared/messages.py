@@ -98,6 +98,7 @@ class OperatorVerb(StrEnum):
     SEND_HOME = "send_home"
     PAUSE = "pause"
     RESUME = "resume"
+    SET_LEEWAY_CATEGORY = "set_leeway_category"
     CONFIRM_DETECTION = "confirm_detection"
     REJECT_DETECTION = "reject_detection"
 
@@ -290,7 +291,7 @@ class OperatorAction:
     """An operator's order from the GCS map (send home, pause, resume, confirm...)."""
 
     action_id: str
-    action: OperatorVerb
+    action: OperatorVerb       # send_home | pause | resume | set_leeway_category | confirm_detection | reject_detection
     target: str = ""           # uav id or detection id
     t_s: float = 0.0
     operator: str = ""
@@ -305,10 +306,24 @@ class ActionAck:
     t_s: float = 0.0
 
 
+@dataclass
+class WindEstimate:
+    """A 10 m wind estimate for the GCS's leeway, from a source a field team has: the
+    land unit's weather station (NMEA 0183 MWV/MWD through the gateway, ``station``),
+    the operator (``operator``), or a CF NetCDF forecast (``forecast``)."""
+
+    t_s: float                 # time the estimate is for (UTC Unix s)
+    source: str                # station | operator | forecast
+    speed_mps: float           # wind speed
+    from_deg: float            # direction the wind blows FROM, clockwise from true north
+    sigma_mps: float = math.nan  # error per ENU component (NaN: the GCS assumes [search] wind_sigma_mps)
+    detail: str = ""
+
+
 MESSAGE_TYPES: dict[str, type] = {
     cls.__name__: cls
     for cls in (GridSpec, DrifterFix, FlowField, FieldSnapshot, UavTelemetry, UavCommand, ImageCapture,
-                Detection, ServiceStatus, SeaTruth, ClockState, OperatorAction, ActionAck)
+                Detection, ServiceStatus, SeaTruth, ClockState, OperatorAction, ActionAck, WindEstimate)
 }
 
 

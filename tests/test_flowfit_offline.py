@@ -53,9 +53,9 @@ def test_fit_json(outputs):
     assert fit["n_fit"] == 9 and fit["n_validation"] == 3
     ids = {d["id"] for d in fit["drifters"]}
     assert {"buoy north", "972000002", "3"} <= ids and len(ids) == 12
-    assert len(fit["b"]) == 2 * (sc.flow["n_cp_bounded"] + sc.flow["n_cp_open"])
+    assert len(fit["b"]) == 2 * (sc.flow.n_cp_bounded + sc.flow.n_cp_open)
     assert 0 < fit["E_d_mps"] < 0.2 and fit["S_m"] > 0
-    assert sc.flow["D_min_m2s"] <= fit["D_m2s"] <= sc.flow["D_max_m2s"]
+    assert sc.flow.D_min_m2s <= fit["D_m2s"] <= sc.flow.D_max_m2s
     assert printed["E_d_mps"] == pytest.approx(fit["E_d_mps"])
     assert (out / "flow.png").stat().st_size > 10_000
 

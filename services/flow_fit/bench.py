@@ -30,6 +30,7 @@ it imports the sea simulator's truth; the flow-fit service itself never does.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -208,11 +209,10 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     from services.flow_fit.synthetic import truth_fixes
     from services.flow_fit.uncertainty import diffusion_field, drift_particles, region_rank
 
-    sc = copy.copy(scenario)
-    object.__setattr__(sc, "truth", {**scenario.truth, **overrides})
+    sc = dataclasses.replace(scenario, truth=dataclasses.replace(scenario.truth, **overrides))
     fl = sc.flow
-    T_u = float(fl.get("T_u_s", 600.0))
-    D_min, D_max = float(fl.get("D_min_m2s", 0.0)), float(fl.get("D_max_m2s", math.inf))
+    T_u = float(fl.T_u_s)
+    D_min, D_max = float(fl.D_min_m2s), float(fl.D_max_m2s)
     horizons = (600.0, 3600.0)
     truth = SeaTruthModel(sc)
     fixes, tracks = truth_fixes(sc, truth, deployment, t - T_u - 60.0, t + max(horizons), seed=seed)

@@ -31,6 +31,7 @@ The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from 
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -177,21 +178,21 @@ class FlowModel:
     def __init__(self, scenario) -> None:
         fl = scenario.flow
         self.scenario = scenario
-        nu = float(fl.get("eddy_viscosity_m2s", 5.0))
+        nu = fl.eddy_viscosity_m2s
         g = scenario.flow_grid
-        self.bounded = bounded_model(g, int(fl.get("n_cp_bounded", 8)), nu)
+        self.bounded = bounded_model(g, fl.n_cp_bounded, nu)
         x_min, x_max, y_min, y_max = g.extent_m
-        centre = fl.get("open_centre_m") or (0.5 * (x_min + x_max), 0.5 * (y_min + y_max))
-        self.open = open_model(g, (float(centre[0]), float(centre[1])), float(fl.get("open_radius_m", 3000.0)),
-                               int(fl.get("n_cp_open", 8)), nu)
+        centre = fl.open_centre_m or (0.5 * (x_min + x_max), 0.5 * (y_min + y_max))
+        self.open = open_model(g, (float(centre[0]), float(centre[1])), fl.open_radius_m,
+                               fl.n_cp_open, nu)
         self.models = (self.bounded, self.open)
         nb = self.bounded.n_b + self.open.n_b
         bound = np.empty(nb)
-        bound[0::2] = float(fl.get("wt_bound_mps", 0.3))
-        bound[1::2] = float(fl.get("p_bound_m2s2", 0.02))
+        bound[0::2] = fl.wt_bound_mps
+        bound[1::2] = fl.p_bound_m2s2
         self.lo, self.hi = -bound, bound
         # velocity scale for the solver's pseudo time step
-        self.u_ref = max(float(fl.get("wt_bound_mps", 0.3)), math.sqrt(2 * 2 * float(fl.get("p_bound_m2s2", 0.02))))
+        self.u_ref = max(fl.wt_bound_mps, math.sqrt(2 * 2 * fl.p_bound_m2s2))
         self._grid_ops: tuple | None = None
         self.tol = 1e-6   # Newton: relative velocity update (1e-7 m/s at 0.1 m/s)
 
@@ -273,7 +274,7 @@ _MODELS: dict[tuple[str, str], FlowModel] = {}
 def flow_model(scenario) -> FlowModel:
     """The scenario's FlowModel, built once per scenario file and [flow] settings (a few
     hundred ms)."""
-    key = (str(scenario.path), json.dumps(scenario.flow, sort_keys=True, default=str))
+    key = (str(scenario.path), json.dumps(dataclasses.asdict(scenario.flow), sort_keys=True, default=str))
     fm = _MODELS.get(key)
     if fm is None:
         if len(_MODELS) >= 4:

@@ -2,7 +2,8 @@
 
 Subscribes: FlowField (keys.flow_field, plus its latest value at start), UavTelemetry
 (keys.uav_telemetry('*')), ImageCapture (keys.uav_capture('*')), OperatorAction
-(keys.operator_action('gcs')), and the liveliness of the UAV agents
+(keys.operator_action('gcs')), WindEstimate (keys.wind('*'), plus their latest values at
+start: the leeway, see LeewayFromWind) and the liveliness of the UAV agents
 (keys.alive('uav-agent', id)). Publishes every control step (scenario.hedac.control_dt_s
 of mission time) one UavCommand per active UAV on keys.uav_command(id), FieldSnapshot on
 keys.field_snapshot (publish_state, at most ``--snapshot-hz`` per wall second),
@@ -29,27 +30,28 @@ from pathlib import Path
 
 import numpy as np
 
-from services.gcs.checkpoint import CaptureJournal, FlowJournal, resume, save_checkpoint
+from services.gcs.checkpoint import CaptureJournal, FlowJournal, LeewayJournal, resume, save_checkpoint
+from services.gcs.inputs import InputRecorder
 from services.gcs.station import Station, StationConfig
 from shared.bus import Bus
 from shared.clock import MissionClock
 from shared.keys import Keys
-from shared.messages import (ClockState, FlowField, ImageCapture, OperatorAction, ServiceStatus,
-                             UavTelemetry)
+from services.detector.recall import sensing_recall
+from shared.leeway import LeewayFromWind
+from shared.messages import (ActionAck, ClockState, FlowField, ImageCapture, OperatorAction, ServiceStatus,
+                             UavTelemetry, WindEstimate)
 from shared.scenario import load_scenario
 
 log = logging.getLogger("valun.gcs")
 
 
-def parse_leeway(text: str, scenario) -> tuple[float, float]:
-    """'auto': the scenario's target windage x wind report; 'none'; or 'E,N' m/s."""
+def parse_leeway(text: str) -> tuple[float, float] | None:
+    """'wind' (the declared category's leeway in the wind estimates on the bus): None;
+    'none': no leeway; 'E,N': a fixed leeway the operator knows, m/s (no added spread)."""
+    if text == "wind":
+        return None
     if text == "none":
         return (0.0, 0.0)
-    if text == "auto":
-        t = scenario.truth
-        w = float(t.get("windage", 0.0))
-        we, wn = (float(v) for v in t.get("wind_mps", [0.0, 0.0]))
-        return (w * we, w * wn)
     e, n = (float(v) for v in text.split(","))
     return (e, n)
 
@@ -59,10 +61,15 @@ class GcsService:
         self.args = args
         self.scenario = load_scenario(args.scenario)
         self.keys = Keys(self.scenario.name)
-        self.station = Station(self.scenario, StationConfig(args.mission_id, args.strategy,
-                                                            parse_leeway(args.leeway, self.scenario),
-                                                            sensing_model=args.sensing))
+        fixed = parse_leeway(args.leeway)
+        self.recall = sensing_recall(self.scenario, args.mission_id, args.image_width_px, args.recall)
+        log.info("sensing recall r = %.3f (%s)", self.recall.r, self.recall.source)
+        self.station = Station(self.scenario, StationConfig(args.mission_id, args.strategy, fixed or (0.0, 0.0),
+                                                            sensing_model=args.sensing, recall=self.recall.r))
         self.mission = self.station.mission
+        # the leeway from the wind estimates on the bus (unless the operator fixed it)
+        self.leeway = None if fixed is not None else LeewayFromWind(self.scenario, self.mission,
+                                                                     args.category or self.scenario.search.category)
         self.clock = MissionClock.from_env(default_mission_s=self.mission.start_s)
         self.step_ms: deque[float] = deque(maxlen=5000)
         self.capture_latency_s: deque[float] = deque(maxlen=5000)
@@ -71,6 +78,8 @@ class GcsService:
         self.stop = threading.Event()
         self.instance = str(args.mission_id)
         self.dt = self.station.guidance.control_dt_s
+        # every input in the order applied, and each control step (services.gcs.inputs.InputRecorder)
+        self.recorder = InputRecorder(Path(args.record_inputs)) if getattr(args, "record_inputs", None) else None
 
     # --- handlers (worker threads): queue only -------------------------------------------
     def _queue(self, kind: str):
@@ -106,6 +115,8 @@ class GcsService:
                 kind, key, msg = self.inbox.get_nowait()
             except queue.Empty:
                 return new_flow
+            if self.recorder is not None and kind != "clock":
+                self.recorder.append(kind, self.clock.now(), msg)
             try:
                 if kind == "flow":
                     if st.flow_identity(msg) not in st.flows_seen:
@@ -123,6 +134,13 @@ class GcsService:
                         self.capture_latency_s.append(self.clock.now() - msg.t_s)
                 elif kind == "alive":
                     st.on_alive(*msg)
+                elif kind == "wind":
+                    if self.leeway is None or not self.leeway.add(msg):
+                        st.counters["wind_ignored"] += 1
+                    else:
+                        st.counters["wind_estimates"] += 1
+                elif kind == "action" and msg.action == "set_leeway_category":
+                    bus.publish(self.keys.action_ack, self.set_category(msg))
                 elif kind == "action":
                     ack = st.on_action(msg, self.clock.now())
                     bus.publish(self.keys.action_ack, ack)
@@ -132,6 +150,17 @@ class GcsService:
                 st.counters["handler_errors"] += 1
                 log.exception("failed to apply %s from %s", kind, key)
 
+    def set_category(self, msg: OperatorAction) -> ActionAck:
+        """Operator action ``set_leeway_category`` (target: a shared.leeway category name)."""
+        if self.leeway is None:
+            return ActionAck(msg.action_id, False, "gcs", "the leeway is fixed (--leeway)", self.clock.now())
+        try:
+            self.leeway.set_category(msg.target)
+        except ValueError as exc:
+            return ActionAck(msg.action_id, False, "gcs", str(exc)[:200], self.clock.now())
+        log.info("operator %s: search object category %s", msg.operator or "?", msg.target)
+        return ActionAck(msg.action_id, True, "gcs", f"category {msg.target}", self.clock.now())
+
     def status(self, state: str) -> ServiceStatus:
         st = self.station
         counters = dict(st.counters)
@@ -140,7 +169,18 @@ class GcsService:
                              {"eta": st.field.eta, "mass_out": st.field.mass_out, "D_m2s": st.field.D_m2s,
                               "flow": st.flow_detail, "paused": st.paused, "lost": sorted(st.lost),
                               "uavs": {str(k): u.mode for k, u in st.uavs.items()},
-                              "step_ms": round(self.last_step_ms, 2), **self.timing()})
+                              "step_ms": round(self.last_step_ms, 2), "recall": self.recall.r,
+                              "recall_source": self.recall.source, **self.leeway_detail(), **self.timing()})
+
+    def leeway_detail(self) -> dict:
+        if self.leeway is None:
+            return {"leeway": "fixed by --leeway"}
+        est = self.leeway.last
+        out = {"leeway_category": self.leeway.category, "wind_source": self.leeway.source_in_use,
+               "leeway": est.detail if est is not None else "no wind estimate yet"}
+        if est is not None:
+            out.update(leeway_east_mps=est.east_mps, leeway_north_mps=est.north_mps, leeway_D_add_m2s=est.D_add_m2s)
+        return out
 
     def timing(self) -> dict:
         """Control-step time (wall ms) and capture-to-m latency (mission s) over the
@@ -161,15 +201,19 @@ class GcsService:
         self.bus = bus = Bus()
         k = self.keys
         journal, flow_journal = CaptureJournal(self.state_dir), FlowJournal(self.state_dir)
+        leeway_journal = LeewayJournal(self.state_dir)
         bus.subscribe(k.flow_field, self._queue("flow"), expect=FlowField, maxsize=16)
         bus.subscribe(k.uav_telemetry("*"), self._queue("telemetry"), expect=UavTelemetry)
         bus.subscribe(k.uav_capture("*"), self._queue("capture"), expect=ImageCapture)
         bus.subscribe(k.operator_action("gcs"), self._queue("action"), expect=OperatorAction)
         bus.subscribe(k.clock, self._queue("clock"), expect=ClockState, maxsize=16)
+        bus.subscribe(k.wind("*"), self._queue("wind"), expect=WindEstimate, maxsize=64)
         bus.watch_alive(k.alive("uav-agent", "*"), self._on_alive)
         bus.alive(k.alive("gcs", self.instance))
         for msg in bus.get_latest(k.flow_field, FlowField, timeout_s=1.0):
             self.inbox.put(("flow", k.flow_field, msg))
+        for msg in bus.get_latest(k.wind("*"), WindEstimate, timeout_s=1.0):
+            self.inbox.put(("wind", k.wind(msg.source), msg))
         self.last_step_ms = 0.0
         bus.publish_state(k.status("gcs"), self.status("starting"))
         print("valun gcs ready", flush=True)
@@ -183,6 +227,15 @@ class GcsService:
                 now = self.clock.now()
                 t0 = time.perf_counter()
                 new_flow = self.drain(bus, journal, flow_journal)
+                if self.recorder is not None:
+                    self.recorder.append("step", now, None)
+                if self.leeway is not None:
+                    try:
+                        if self.leeway.step(self.station, now):
+                            leeway_journal.append(*self.leeway.last_given)
+                    except Exception:  # a bad estimate must not stop the station
+                        self.station.counters["leeway_errors"] += 1
+                        log.exception("leeway update failed")
                 try:
                     cmds = self.station.control_step(now)
                 except Exception:  # keep the station up; the next step tries again
@@ -215,6 +268,7 @@ class GcsService:
                 pass
             journal.close()
             flow_journal.close()
+            leeway_journal.close()
             bus.close()
         return 0
 
@@ -228,14 +282,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint-every", type=int, default=20, help="control steps between checkpoints")
     ap.add_argument("--snapshot-hz", type=float, default=1.0)
     ap.add_argument("--status-interval", type=float, default=2.0, help="wall seconds between statuses")
-    ap.add_argument("--leeway", default="auto", help="auto (scenario wind x windage) | none | E,N m/s")
+    ap.add_argument("--record-inputs", default=None,
+                    help="write every input the station is given, in order, with each control step (JSON lines; "
+                         "valun simulate's replay gives the same commands)")
+    ap.add_argument("--leeway", default="wind",
+                    help="wind: the search object's leeway in the wind estimates on the bus (default) | none | "
+                         "E,N: a fixed leeway in m/s")
+    ap.add_argument("--category", default=None,
+                    help="leeway category of the search object (default [search] category; shared.leeway)")
+    ap.add_argument("--recall", type=float, default=None,
+                    help="the sensing model's recall r, overriding the measured one (real imagery)")
+    ap.add_argument("--image-width-px", type=int, default=None,
+                    help="width of the images the detector gets, to choose r (default [detector] image_w_px)")
     ap.add_argument("--sensing", choices=("per_image", "per_pass"), default=None)
     args = ap.parse_args(argv)
     args.snapshot_hz = min(max(args.snapshot_hz, 0.01), 1.0)
     args.checkpoint_every = max(1, args.checkpoint_every)
     try:
         svc = GcsService(args)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
+    except (ValueError, KeyError, FileNotFoundError) as exc:  # ConfigError is a ValueError
         print(f"valun gcs: {exc}", file=sys.stderr)
         return 2
 

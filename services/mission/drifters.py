@@ -72,7 +72,7 @@ def write_outputs(run_dir: Path, scenario: Scenario, record: MissionRecord, t_st
     if errors.size:
         out["fix_error_m"] = {"median": float(np.median(errors)), "p95": float(np.percentile(errors, 95)),
                               "max": float(errors.max()), "n": int(errors.size),
-                              "gps_noise_m": float(scenario.truth.get("gps_noise_m", math.nan))}
+                              "gps_noise_m": float(scenario.truth.gps_noise_m)}
 
     doc = {k: to_jsonable(v) for k, v in sorted(record.status_by_instance.items())}
     (run_dir / "status.json").write_text(json.dumps(doc, indent=1, default=str))

@@ -27,6 +27,7 @@ from services.detector.objects import FusionConfig, ObjectFuser, detection_id, f
 from shared.camera import footprint_enu, nadir_quaternion
 from shared.messages import (ActionAck, ClockState, Detection, DrifterFix, FieldSnapshot, FlowField, ImageCapture,
                              OperatorAction, ServiceStatus, UavCommand, UavTelemetry)
+from shared.leeway import CATEGORIES
 from shared.scenario import Scenario
 from shared.messages import FlightMode, FlowStatus, OperatorVerb, ServiceState, UavAction
 
@@ -35,6 +36,7 @@ ACTION_OWNERS: dict[str, str] = {
     "send_home": "gcs",
     "pause": "gcs",
     "resume": "gcs",
+    "set_leeway_category": "gcs",   # target: a shared.leeway category (the search object)
     "confirm_detection": "web",
     "reject_detection": "web",
 }
@@ -150,7 +152,7 @@ class OperatorPicture:
             self.mission = scenario.mission(mission_id)
         except KeyError:
             self.mission = None
-        self.T_u_s = float(scenario.flow.get("T_u_s", 600.0))
+        self.T_u_s = scenario.flow.T_u_s
         self.versions: dict[str, int] = {s: 0 for s in self.SECTIONS}
         self.counters: dict[str, int] = {}
         self.uavs: dict[int, dict[str, Any]] = {}
@@ -670,9 +672,10 @@ def scenario_view(scenario: Scenario, mission_id: int = 1, simplify_m: float = 4
                   "endurance_s": u.endurance_s} for u in scenario.uavs],
         "land_unit": enu(scenario.land_unit.lat, scenario.land_unit.lon),
         "mission": mission,
-        "T_u_s": float(scenario.flow.get("T_u_s", 600.0)),
+        "T_u_s": scenario.flow.T_u_s,
         "camera": {"footprint_w_m": scenario.camera.footprint_w_m, "footprint_h_m": scenario.camera.footprint_h_m},
         "colormap": ["#%02x%02x%02x" % tuple(int(c) for c in lut[i]) for i in range(0, 256, 32)] +
                     ["#%02x%02x%02x" % tuple(int(c) for c in lut[255])],
         "actions": ACTION_OWNERS,
+        "search_object": {"category": scenario.search.category, "categories": sorted(CATEGORIES)},
     }
