@@ -96,9 +96,18 @@ class FlowConfig:
     wt_bound_mps: float = opt(0.3, "m/s", "|w_t| bound at the control points", lo=0.0, hi=5.0, lo_open=True)
     p_bound_m2s2: float = opt(0.02, "m^2/s^2", "|p0 / rho| bound at the control points", lo=0.0, hi=10.0,
                               lo_open=True)
-    fit_budget_s: float = opt(30.0, "s", "PSO wall-time budget per window", lo=0.1, hi=3600.0)
-    fit_regularization_mps: float = opt(0.0, "m/s", "Tikhonov weight on the control values (0: none)", lo=0.0,
-                                        hi=10.0)
+    fit_budget_s: float = opt(30.0, "s", "wall-time budget per window of the fit (trust region; PSO with "
+                                         "--method paper)", lo=0.1, hi=3600.0)
+    fit_regularization_mps: float | None = opt(None, "m/s", "Tikhonov weight on the control values (absent: chosen "
+                                                            "per window by leave-one-drifter-out cross-validation)",
+                                               lo=0.0, hi=10.0)
+    fit_time_trend: bool = opt(True, "", "fit each drifter's velocity as a straight line in time over the window "
+                                         "(false: the paper's average over averaging_window_s)")
+    trend_window_s: float | None = opt(None, "s", "span of fixes of the time-trend sample (absent: T_u_s)",
+                                       lo=10.0, hi=86400.0)
+    fit_residual_correction: bool = opt(True, "", "add the divergence-free, coast-tapered interpolation of the "
+                                                  "surrogate's residual at the drifters")
+    ensemble_members: int = opt(32, "", "bootstrap members of the flow's uncertainty (0: none)", lo=0, hi=1000)
     min_fit_drifters: int = opt(3, "", "fewest fitting drifters for a fit", lo=1, hi=1000)
     D_estimator: str = opt("paper", "", "diffusion from the drift error S: paper S^2/(4 T_u), rao S^2/(2 T_u), "
                                         "mean_distance S^2/(pi T_u)", choices=("paper", "rao", "mean_distance"))
@@ -227,6 +236,11 @@ class HedacConfig:
                                   hi=1e6)
     checkpoint_lag_s: float = opt(120.0, "s", "the GCS checkpoint holds m this far behind the head", lo=0.0,
                                   hi=1e5)
+    potential_solver: str = opt("auto", "", "HEDAC potential solve (services/gcs/potential.py): direct (factorised, "
+                                            "exact), coarse (a coarser lattice), amg (warm-started AMG-CG), auto "
+                                            "(direct up to 150 k sea cells, coarse above)",
+                                choices=("auto", "direct", "coarse", "amg"))
+    potential_coarsen: int = opt(4, "", "coarse solver: lattice cells per m-grid cell side", lo=1, hi=32)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -63,14 +63,14 @@ def test_drift_error_and_D_hand_checked():
 def test_D_from_the_scenario_uses_its_bounds_and_estimator():
     sc = load_scenario()
     fl = sc.flow
-    k = D_ESTIMATORS[fl["D_estimator"]]
+    k = D_ESTIMATORS[fl.D_estimator]
     assert diffusion_from_scenario(sc, 40.0) == pytest.approx(
-        min(max(1600.0 / (k * fl["T_u_s"]), fl["D_min_m2s"]), fl["D_max_m2s"]))
+        min(max(1600.0 / (k * fl.T_u_s), fl.D_min_m2s), fl.D_max_m2s))
     assert diffusion_from_scenario(sc, 40.0, T_u_s=60.0) == pytest.approx(
-        min(max(1600.0 / (k * 60.0), fl["D_min_m2s"]), fl["D_max_m2s"]))
-    assert diffusion_from_scenario(sc, 0.0) == fl["D_min_m2s"]
-    assert diffusion_from_scenario(sc, math.nan) == fl["D_min_m2s"]
-    assert diffusion_from_scenario(sc, 1e6) == fl["D_max_m2s"]
+        min(max(1600.0 / (k * 60.0), fl.D_min_m2s), fl.D_max_m2s))
+    assert diffusion_from_scenario(sc, 0.0) == fl.D_min_m2s
+    assert diffusion_from_scenario(sc, math.nan) == fl.D_min_m2s
+    assert diffusion_from_scenario(sc, 1e6) == fl.D_max_m2s
 
 
 def test_rk4_step_is_exact_for_a_time_dependent_polynomial_velocity():

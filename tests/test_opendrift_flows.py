@@ -51,8 +51,8 @@ def fitted(tmp_path_factory):
     sc = load_scenario("valun_bay")
     mission = sc.mission(1)
     t0 = sc.deployment(mission.deployment).time_s
-    T_u = float(sc.flow.get("T_u_s", 600.0))
-    win_s = float(sc.flow.get("averaging_window_s", 120.0))
+    T_u = float(sc.flow.T_u_s)
+    win_s = float(sc.flow.averaging_window_s)
     starts = t0 + T_u * np.arange(N_WINDOWS)
     assert starts[-1] < mission.start_s <= starts[-1] + T_u
     fixes, _ = truth_fixes(sc, SeaTruthModel(sc), "A", t0 - 720.0, starts[-1], interval_s=30.0, seed=4)

@@ -128,13 +128,15 @@ def test_plan_files_follow_the_published_formats(plans):
 def test_plan_waypoints_are_the_gcs_pattern(plans):
     """The lawnmower's waypoints are services.gcs.baselines' pattern for UAV 1, as the GCS
     lays it for both UAVs of mission 1 over the same m."""
-    from services.uav_agent.plan import lay_patterns
-    from simulators.mission.run import prepare
+    from services.uav_agent.plan import lay_patterns, m_and_drift
+    from simulators.mission.run import prepare, station_at_start
 
     out, lawn, _ = plans
     sc = load_scenario()
-    m = prepare(sc, 1, flow="truth", need_potential=False, cache_dir=out / "cache").field_at_start.m
-    pat = {p.uav_id: p for p in lay_patterns("lawnmower", m, sc, [1, 2], sc.mission(1).start_s)}[1]
+    st, _ = station_at_start(prepare(sc, 1, flow="truth", need_potential=False, cache_dir=out / "cache"), "lawnmower")
+    m, drift = m_and_drift(st, sc.mission(1).start_s)
+    assert lawn["drift_mps"] == pytest.approx(list(drift), abs=1e-4) and np.hypot(*drift) > 0.01   # compensated
+    pat = {p.uav_id: p for p in lay_patterns("lawnmower", m, sc, [1, 2], sc.mission(1).start_s, drift)}[1]
     doc = json.loads(Path(lawn["plan"]).read_text())
     pts = [it["params"][4:6] for it in doc["mission"]["items"] if it["command"] == mf.CMD_NAV_WAYPOINT]
     xy = np.array([sc.frame.to_enu(lat, lon) for lat, lon in pts])
@@ -221,17 +223,17 @@ def test_agent_uploads_the_plan_and_flies_it_in_auto(plans, services, router, tm
 
 def test_plan_from_a_flows_file_uses_the_gcs_station(plans, tmp_path):
     """``--flows``: m drifted by the GCS's station core through a flows.nc (written by the
-    writer the demo uses) with the scenario's leeway lands where ``valun simulate``'s
-    preparation puts it from the same currents plus the same leeway."""
+    writer the demo uses) lands where ``valun simulate``'s preparation puts it from the
+    same currents (both without leeway)."""
     from services.flow_fit.cf import write_flows_netcdf
     from services.flow_fit.fit import grid_spec
     from services.gcs.hedac import m_centroid
     from shared.messages import FlowField
-    from simulators.mission.run import prepare
+    from simulators.mission.run import prepare, station_at_start
 
     out, _, _ = plans
     sc = load_scenario()
-    bare = prepare(sc, 1, flow="truth", leeway=False, need_potential=False, cache_dir=out / "cache")
+    bare = prepare(sc, 1, flow="truth", leeway="none", need_potential=False, cache_dir=out / "cache")
     flows = [FlowField(w.t_start_s, grid_spec(sc), w.u_mps.astype(np.float32), w.v_mps.astype(np.float32),
                        D_m2s=w.D_m2s, window=k + 1) for k, w in enumerate(bare.windows)]
     write_flows_netcdf(tmp_path / "flows.nc", sc, flows)
@@ -241,9 +243,10 @@ def test_plan_from_a_flows_file_uses_the_gcs_station(plans, tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     summary = json.loads(p.stdout.strip().splitlines()[-1])
     assert summary["m_from"].startswith("GCS station on ") and summary["pattern_waypoints"] >= 4
-    from services.uav_agent.plan import m_at_search_start
+    from services.uav_agent.plan import station_from_flows
 
-    m_gcs, _ = m_at_search_start(sc, 1, tmp_path / "flows.nc", "truth", None)
-    m_sim = prepare(sc, 1, flow="truth", leeway=True, need_potential=False, cache_dir=out / "cache").field_at_start.m
+    st_gcs, _ = station_from_flows(sc, 1, tmp_path / "flows.nc", (0.0, 0.0))
+    m_gcs = st_gcs.field.m
+    m_sim = station_at_start(bare, "lawnmower")[0].field.m
     c_gcs, c_sim = np.array(m_centroid(m_gcs, sc.grid)), np.array(m_centroid(m_sim, sc.grid))
     assert np.hypot(*(c_gcs - c_sim)) < 30.0, (c_gcs, c_sim)

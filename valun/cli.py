@@ -31,7 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "scenario": ("services.scenario_tool:main", "scenario tools: show S (resolved configuration with units) | check S | new NAME"),
     "wind": ("services.wind:main", "wind estimates for the GCS: wind set --from-deg D --speed-mps S | forecast FILE"),
     "bench": ("valun.bench:main", "benchmarks printing JSON: flowfit | solver | field | scale | strategies | detector | mission"),
-    "plan": ("services.uav_agent.plan:main", "write the IAMSAR pattern as a QGroundControl .plan and a waypoint file"),
+    "plan": ("valun.plan:main", "write the IAMSAR pattern as a QGroundControl .plan and a waypoint file"),
 }
 
 

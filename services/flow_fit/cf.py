@@ -64,7 +64,7 @@ def write_flows_netcdf(path: Path | str, scenario, flows: list[FlowField], attrs
     for a, b in zip(flows, flows[1:]):
         if not b.t_valid_s > a.t_valid_s:
             raise ValueError(f"two flows valid from the same time {a.t_valid_s}")
-    T_u = float(scenario.flow.get("T_u_s", 600.0))
+    T_u = float(scenario.flow.T_u_s)
     rec_t, rec_win, rec_bnds = validity_records([f.t_valid_s for f in flows], T_u)
     X, Y = g.meshgrid()
     lat, lon = scenario.frame.to_latlon(X, Y)

@@ -94,10 +94,10 @@ def sample_window_s(scenario, trend: bool | None = None) -> float:
     the last update period carry the tide's and the eddy's change) with the time trend,
     flow.averaging_window_s (the paper's average) without."""
     fl = scenario.flow
-    trend = bool(fl.get("fit_time_trend", True)) if trend is None else trend
+    trend = bool(fl.fit_time_trend) if trend is None else trend
     if trend:
-        return float(fl.get("trend_window_s", fl.get("T_u_s", 600.0)))
-    return float(fl.get("averaging_window_s", 120.0))
+        return float(fl.T_u_s if fl.trend_window_s is None else fl.trend_window_s)
+    return float(fl.averaging_window_s)
 
 
 def _trend(t: np.ndarray, vals: list[np.ndarray], t_eval: float) -> tuple[list[float], float]:
@@ -122,7 +122,7 @@ def sample_drifters(scenario, fixes: list[DrifterFix], t_end_s: float | None = N
     of them is averaged); without, the fixes are averaged (the paper). Fixes with
     non-finite or absurd velocities are dropped; a drifter whose sample position is on
     land or outside the domain is rejected (reason in ``rejected``)."""
-    trend = bool(scenario.flow.get("fit_time_trend", True)) if trend is None else trend
+    trend = bool(scenario.flow.fit_time_trend) if trend is None else trend
     window_s = sample_window_s(scenario, trend) if window_s is None else float(window_s)
     good = [f for f in fixes if math.isfinite(f.t_s)]
     if t_end_s is None:
@@ -362,7 +362,7 @@ class _Objective:
 
 def _prepare(scenario, fixes, min_fit: int | None, trend: bool | None = None):
     s = sample_drifters(scenario, fixes, trend=trend)
-    min_fit = int(scenario.flow.get("min_fit_drifters", 3) if min_fit is None else min_fit)
+    min_fit = int(scenario.flow.min_fit_drifters if min_fit is None else min_fit)
     fit_s = s.select(s.roles == "fit")
     val_s = s.select(s.roles == "validation")
     if len(fit_s) < min_fit:
@@ -555,15 +555,15 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
 
     t0 = time.perf_counter()
     fl = scenario.flow
-    budget_s = float(fl.get("fit_budget_s", 30.0) if budget_s is None else budget_s)
+    budget_s = float(fl.fit_budget_s if budget_s is None else budget_s)
     deadline = t0 + budget_s
     model = flow_model(scenario)
     s, fit_s, val_s = _prepare(scenario, fixes, min_fit)
     fit_obj = _Objective(model, fit_s)
     scale = model.hi
-    fixed = fl.get("fit_regularization_mps") if regularization_mps is None else regularization_mps
-    residual = bool(fl.get("fit_residual_correction", True)) if residual is None else residual
-    n_members = int(fl.get("ensemble_members", 32) if ensemble_members is None else ensemble_members)
+    fixed = fl.fit_regularization_mps if regularization_mps is None else regularization_mps
+    residual = bool(fl.fit_residual_correction) if residual is None else residual
+    n_members = int(fl.ensemble_members if ensemble_members is None else ensemble_members)
     grid = scenario.grid
 
     def choose(sols_, b_) -> CvChoice:
@@ -632,7 +632,7 @@ def estimate_flow(scenario, fixes: list[DrifterFix], method: str = "tr-lsq", pre
     """One window by ``method``: ``tr-lsq`` (default, ``fit_flow``) or ``paper``
     (``fit_plain_pso``: PSO on full solves for ``budget_s``, default flow.fit_budget_s)."""
     if method == "paper":
-        budget = float(scenario.flow.get("fit_budget_s", 30.0) if budget_s is None else budget_s)
+        budget = float(scenario.flow.fit_budget_s if budget_s is None else budget_s)
         return fit_plain_pso(scenario, fixes, budget, previous=previous, min_fit=min_fit, seed=seed)
     if method != "tr-lsq":
         raise ValueError(f"unknown flow-fit method {method!r} (tr-lsq or paper)")

@@ -116,7 +116,7 @@ def _nan_to_none(v):
 def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_end_s: float | None,
         method: str = "tr-lsq", labels: dict[int, str] | None = None) -> dict:
     fl = scenario.flow
-    T_u = float(fl.get("T_u_s", 600.0))
+    T_u = float(fl.T_u_s)
     window_s = sample_window_s(scenario, None if method != "paper" else False)
     t_end = max(f.t_s for f in fixes) if t_end_s is None else t_end_s
     win = [f for f in fixes if t_end - window_s <= f.t_s <= t_end]
@@ -143,12 +143,12 @@ def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_
         var0 = (scenario.grid.bilinear(res.u_std_mps ** 2 + res.v_std_mps ** 2, starts[:, 0], starts[:, 1])
                 if starts is not None and len(starts) else None)
         D_field, D_res = diffusion_field(scenario.grid, res.u_std_mps, res.v_std_mps, T_u, errs, var0,
-                                         float(fl.get("D_min_m2s", 0.0)), float(fl.get("D_max_m2s", math.inf)))
+                                         float(fl.D_min_m2s), float(fl.D_max_m2s))
     out.mkdir(parents=True, exist_ok=True)
     summary = {
         "scenario": scenario.name, "t_valid_s": t_end, "E_d_mps": res.E_d_mps,
         "validation_error_mps": res.validation_error_mps, "S_m": S, "S_validation_m": S_val, "D_m2s": D,
-        "D_estimator": fl.get("D_estimator", "paper"), "method": res.method,
+        "D_estimator": fl.D_estimator, "method": res.method,
         "E_d_surrogate_mps": res.E_d_surrogate_mps,
         "cv": None if res.cv is None else {"lambda_mps": res.cv.lam_mps, "length_m": res.cv.length_m,
                                            "sigma_mps": res.cv.sigma_mps, "score_mps": res.cv.score_mps},

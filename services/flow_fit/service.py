@@ -75,7 +75,7 @@ class FlowFitService:
         self.args, self.scenario, self.bus, self.clock = args, scenario, bus, clock
         self.keys = Keys(scenario.name)
         fl = scenario.flow
-        self.T_u = float(args.t_u_s or fl.get("T_u_s", 600.0))
+        self.T_u = float(args.t_u_s or fl.T_u_s)
         self.method = getattr(args, "method", "tr-lsq")
         self.window_s = float(args.averaging_window_s or sample_window_s(scenario, False if self.method == "paper"
                                                                           else None))
@@ -156,8 +156,8 @@ class FlowFitService:
                 var0 = (g.bilinear(res.u_std_mps ** 2 + res.v_std_mps ** 2, starts[:, 0], starts[:, 1])
                         if len(starts) else None)
                 D_field, _ = diffusion_field(g, res.u_std_mps, res.v_std_mps, self.T_u, errs if len(errs) else None,
-                                             var0, float(fl.get("D_min_m2s", 0.0)),
-                                             float(fl.get("D_max_m2s", math.inf)))
+                                             var0, float(fl.D_min_m2s),
+                                             float(fl.D_max_m2s))
             msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail,
                                  D_field_m2s=D_field)
             self.last_good = FitState(res, msg)
@@ -189,7 +189,7 @@ class FlowFitService:
         hist = {k: [(f.t_s, f.x_m, f.y_m) for f in v] for k, v in snap.items()}
         roles = {k: (v[-1].role if v else "fit") for k, v in snap.items()}
         ids, a, b, d = endpoints(hist, t, self.T_u,
-                                 tol_s=max(60.0, float(self.scenario.flow.get("averaging_window_s", 120.0))))
+                                 tol_s=max(60.0, float(self.scenario.flow.averaging_window_s)))
         if not ids:
             return none
         msg = self.last_good.message

@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
                    need_potential=False)
     prep_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pot = HedacPotential(g, float(sc.hedac.alpha), float(sc.hedac.beta))
+    pot = HedacPotential(g, float(sc.hedac.alpha), float(sc.hedac.beta), solver=sc.hedac.potential_solver, coarsen=sc.hedac.potential_coarsen)
     factor_s = time.perf_counter() - t0
     cfg = GuidanceConfig.from_scenario(sc)
     ctl = HedacController(pot, cfg)

@@ -153,8 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     from shared.scenario import load_scenario
 
     sc = load_scenario(args.scenario)
-    h = sc.hedac
-    alpha, beta = float(h.get("alpha", 5000.0)), float(h.get("beta", 0.1))
+    alpha, beta = float(sc.hedac.alpha), float(sc.hedac.beta)
     uav_counts = [int(x) for x in args.uavs.split(",") if x]
     solvers = [x for x in args.solvers.split(",") if x]
     cases = []

@@ -109,7 +109,8 @@ class Station:
         self.T_u = float(scenario.flow.T_u_s)
         self.D_max = float(scenario.flow.D_max_m2s)
         self.potential = potential or HedacPotential(self.grid, float(scenario.hedac.alpha),
-                                                     float(scenario.hedac.beta))
+                                                     float(scenario.hedac.beta), solver=scenario.hedac.potential_solver,
+                                                     coarsen=scenario.hedac.potential_coarsen)
         self.guidance = GuidanceConfig.from_scenario(scenario)
         self.controller = HedacController(self.potential, self.guidance)
         # the IAMSAR baselines fly through the same station (sensing, battery, commands)

@@ -55,7 +55,7 @@ def write_outputs(run_dir: Path, scenario: Scenario, record: MissionRecord, t_st
     fixes_io.write_geojson(run_dir / "fixes.geojson", fixes)
     per = Counter(f.drifter_id for f in fixes)
     dep = scenario.drifters_at(t_start_s)
-    interval_s = float(scenario.ais.get("interval_s", 10.0))
+    interval_s = float(scenario.ais.interval_s)
     expected = len(dep.drifters) * int((t_end_s - t_start_s) // interval_s) if dep else 0
     out: dict[str, Any] = {"fixes": n, "fixes_expected": expected, "drifters_heard": len(per),
                            "fixes_per_drifter": dict(sorted(per.items())), "truth_samples": len(record.truth)}

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from services.detector.objects import FusionConfig, ObjectFuser, detection_id, flow_drift
+from services.detector.recall import sensing_recall
 from services.mission.record import MissionRecord
 from shared.domain import SeaGrid
 from shared.drift import gridded_velocity, rk4_step
@@ -677,7 +678,7 @@ def write_outputs(out_dir: Path, scenario: Scenario, mission: MissionSpec, recor
 
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics = mission_metrics(scenario, mission, record, extra_metrics)
-    fuser = fuse_objects(scenario, record, scenario.detector_recall)
+    fuser = fuse_objects(scenario, record, sensing_recall(scenario).r)
     metrics["detections"] = score_objects(scenario, mission, record, fuser)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     dets = detections_geojson(record, scenario, fuser)

@@ -8,11 +8,13 @@ without Valun's agent: a QGroundControl ``.plan`` and a MAVLink waypoint file (Q
 The probability field m at the search start is the GCS's: with ``--flows`` (a flows.nc
 of the flow fit, e.g. a run's or ``valun flowfit``'s) the GCS's own station core
 (services.gcs.station) drifts m from the target deployment through those windows with
-the scenario's leeway; without it, ``valun simulate``'s preparation
-(simulators.mission.run.prepare, ``--flow`` as there; truth-sampled flows are a
-declared stand-in, not an estimate) gives m. The pattern is laid over m's probability
-area by services.gcs.baselines (parallel_track / expanding_square) for all UAVs of the
-mission, as the GCS lays it, and UAV K's is written: take-off to its altitude, its
+the leeway given by ``--leeway``; without it (valun/plan.py), ``valun simulate``'s
+preparation (simulators.mission.run.prepare and station_at_start, ``--flow`` as there;
+truth-sampled flows are a declared stand-in, not an estimate) gives the station. The
+pattern is laid over m's probability area by services.gcs.baselines.lay_patterns (the
+geometry the live GCS and ``valun simulate`` fly) for all UAVs of the mission, from their
+launch points, drift-compensated by the datum's drift (the latest flow plus the leeway
+over the probability area, baselines.datum_drift), and UAV K's is written: take-off to its altitude, its
 cruise speed, camera on, the pattern's waypoints, flown forward and back again while the
 search time and the battery (way home and reserve) allow, camera off, RTL.
 
@@ -52,29 +54,26 @@ class PlannedMission:
     duration_s: float                # launch to landed at home
 
 
-def lay_patterns(strategy: str, m: np.ndarray, scenario: Scenario, uav_ids: list[int], t_start_s: float):
-    """The GCS's patterns for the mission's UAVs (as services.gcs.baselines.PatternController.lay)."""
-    from services.gcs.baselines import expanding_square, parallel_track
+def lay_patterns(strategy: str, m: np.ndarray, scenario: Scenario, uav_ids: list[int], t_start_s: float,
+                 drift_mps: tuple[float, float] = (0.0, 0.0)):
+    """The GCS's patterns for the mission's UAVs: services.gcs.baselines.lay_patterns, the
+    one geometry the live GCS and ``valun simulate`` lay (PatternController.lay), from the
+    launch points, drift-compensated by the datum's drift (baselines.datum_drift)."""
+    from services.gcs.baselines import lay_patterns as gcs_lay_patterns
 
-    g, spacing = scenario.grid, scenario.camera.footprint_w_m
-    starts = [np.array(scenario.frame.to_enu(scenario.uav(i).launch.lat, scenario.uav(i).launch.lon)) for i in uav_ids]
-    # SINGLE CALL SITE of the pattern geometry: switch to the drift-compensated pattern
-    # function of services.gcs.baselines (issue 13b) here at merge.
-    if strategy == "lawnmower":
-        return parallel_track(m, g, starts, uav_ids, spacing, t_start_s)
-    if strategy == "expanding_square":
-        return expanding_square(m, g, uav_ids, spacing, t_start_s)
-    raise ValueError(f"unknown strategy {strategy!r}: lawnmower | expanding_square")
+    starts = [(i, *scenario.frame.to_enu(scenario.uav(i).launch.lat, scenario.uav(i).launch.lon)) for i in uav_ids]
+    return gcs_lay_patterns(strategy, scenario.grid, m, [(i, float(x), float(y)) for i, x, y in starts], t_start_s,
+                            scenario.camera.footprint_w_m, drift_mps)
 
 
 def plan_uav(scenario: Scenario, mission_id: int, strategy: str, uav_id: int, m: np.ndarray,
-             camera: str = "interval") -> PlannedMission:
+             camera: str = "interval", drift_mps: tuple[float, float] = (0.0, 0.0)) -> PlannedMission:
     """UAV ``uav_id``'s mission items for the pattern over m (pure)."""
     mission = scenario.mission(mission_id)
     if uav_id not in mission.uavs:
         raise ValueError(f"UAV {uav_id} does not fly mission {mission_id} (UAVs {list(mission.uavs)})")
     spec = scenario.uav(uav_id)
-    pats = {p.uav_id: p for p in lay_patterns(strategy, m, scenario, sorted(mission.uavs), mission.start_s)}
+    pats = {p.uav_id: p for p in lay_patterns(strategy, m, scenario, sorted(mission.uavs), mission.start_s, drift_mps)}
     pat = pats[uav_id]
     home = np.array(scenario.frame.to_enu(spec.launch.lat, spec.launch.lon))
     v, alt = spec.speed_mps, spec.altitude_m
@@ -123,26 +122,29 @@ def plan_uav(scenario: Scenario, mission_id: int, strategy: str, uav_id: int, m:
     return PlannedMission(uav_id, strategy, items, np.array(wps), np.array(times), length, t_land - mission.start_s)
 
 
-def m_at_search_start(scenario: Scenario, mission_id: int, flows_nc: Path | None, flow: str,
-                      cache_dir: Path | None) -> tuple[np.ndarray, str]:
-    """(m at the mission's search start, where it came from)."""
+def station_from_flows(scenario: Scenario, mission_id: int, flows_nc: Path, leeway_mps: tuple[float, float]):
+    """The GCS's station core drifted from the target deployment to the search start
+    through the windows of a flows.nc (the flow fit's), with a fixed leeway (ENU m/s)."""
+    from services.flow_fit.cf import read_flows_netcdf
+    from services.gcs.station import Station, StationConfig
+
     mission = scenario.mission(mission_id)
-    if flows_nc is not None:
-        from services.flow_fit.cf import read_flows_netcdf
-        from services.gcs.service import parse_leeway
-        from services.gcs.station import Station, StationConfig
+    flows = read_flows_netcdf(flows_nc, scenario)
+    st = Station(scenario, StationConfig(mission_id, "lawnmower", leeway_mps))
+    used = sum(bool(st.on_flow(f)) for f in flows if f.t_valid_s <= mission.start_s)
+    if not used:
+        raise ValueError(f"{flows_nc}: no usable flow window before the search start")
+    st.advance(mission.start_s)
+    return st, f"GCS station on {used} windows of {flows_nc}"
 
-        flows = read_flows_netcdf(flows_nc, scenario)
-        st = Station(scenario, StationConfig(mission_id, "lawnmower", parse_leeway("auto", scenario)))
-        used = sum(bool(st.on_flow(f)) for f in flows if f.t_valid_s <= mission.start_s)
-        if not used:
-            raise ValueError(f"{flows_nc}: no usable flow window before the search start")
-        st.advance(mission.start_s)
-        return np.asarray(st.field.m), f"GCS station on {used} windows of {flows_nc}"
-    from simulators.mission.run import prepare
 
-    prep = prepare(scenario, mission_id, flow=flow, need_potential=False, cache_dir=cache_dir)
-    return np.asarray(prep.field_at_start.m), f"valun simulate preparation (flow {prep.flow_label})"
+def m_and_drift(station, t_s: float) -> tuple[np.ndarray, tuple[float, float]]:
+    """m of a station at t_s and its datum's drift (the latest flow plus the leeway over
+    m's probability area: what the GCS's drift compensation uses)."""
+    from services.gcs.baselines import datum_drift
+
+    m = np.asarray(station.field.m)
+    return m, datum_drift(m, station.grid, *station.drift_cells(t_s))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -154,6 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--uav", type=int, default=1)
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--flows", type=Path, default=None, help="flows.nc of the flow fit (CF, services/flow_fit/cf.py)")
+    ap.add_argument("--leeway", default="none", help="with --flows: the search object's leeway the GCS uses, 'E,N' "
+                                                      "m/s (valun gcs logs it), or none")
     ap.add_argument("--flow", choices=("auto", "fit", "truth"), default="auto",
                     help="without --flows: valun simulate's flow estimate")
     ap.add_argument("--camera", choices=("interval", "distance"), default="interval",
@@ -162,15 +166,23 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: list[str]) -> int:
+def main(argv: list[str], simulated_station=None) -> int:
+    """``valun plan``. ``simulated_station(scenario, mission_id, flow, cache_dir)`` gives the
+    station at the search start without --flows (valun/plan.py passes ``valun simulate``'s
+    preparation: a simulation, so it lives above the services)."""
+    from services.gcs.service import parse_leeway
+
     args = build_parser().parse_args(argv)
     scenario = load_scenario(args.scenario)
     try:
-        if args.cache_dir is None and args.flows is None:
-            from simulators.mission.run import default_cache_dir
-            args.cache_dir = default_cache_dir()
-        m, source = m_at_search_start(scenario, args.mission, args.flows, args.flow, args.cache_dir)
-        pm = plan_uav(scenario, args.mission, args.strategy, args.uav, m, args.camera)
+        if args.flows is not None:
+            st, source = station_from_flows(scenario, args.mission, args.flows, parse_leeway(args.leeway) or (0.0, 0.0))
+        elif simulated_station is not None:
+            st, source = simulated_station(scenario, args.mission, args.flow, args.cache_dir)
+        else:
+            raise ValueError("give --flows FILE (the flow fit's flows.nc)")
+        m, drift = m_and_drift(st, scenario.mission(args.mission).start_s)
+        pm = plan_uav(scenario, args.mission, args.strategy, args.uav, m, args.camera, drift)
     except (KeyError, ValueError, OSError) as exc:
         print(f"valun plan: {exc}", file=sys.stderr)
         return 2
@@ -183,7 +195,8 @@ def main(argv: list[str]) -> int:
     (args.out / f"{stem}.waypoints").write_text(mf.to_qgc_wpl(home.lat, home.lon, 0.0, pm.items))
     summary = {"plan": str(args.out / f"{stem}.plan"), "waypoints": str(args.out / f"{stem}.waypoints"),
                "items": len(pm.items), "pattern_waypoints": len(pm.waypoints_enu), "length_m": round(pm.length_m, 1),
-               "duration_s": round(pm.duration_s, 1), "m_from": source}
+               "duration_s": round(pm.duration_s, 1), "m_from": source,
+               "drift_mps": [round(drift[0], 4), round(drift[1], 4)]}
     log.info("%s", summary)
     print(json.dumps(summary))
     return 0

@@ -39,6 +39,7 @@ from urllib.parse import unquote, urlparse
 import numpy as np
 from aiohttp import WSMsgType, web
 
+from services.detector.recall import sensing_recall
 from shared.clock import MissionClock
 from shared.keys import Keys
 from shared.messages import (ActionAck, ClockState, Detection, DrifterFix, FieldSnapshot, FlowField, ImageCapture,
@@ -152,7 +153,7 @@ class WebService:
             log.error("scenario %s has no mission %d; showing the scenario without mission times",
                       scenario.name, mission_id)
         self.clock = MissionClock.from_env(default_mission_s=mission.start_s if mission else None)
-        self.picture = OperatorPicture(scenario, mission_id, config, recall=scenario.detector_recall)
+        self.picture = OperatorPicture(scenario, mission_id, config, recall=sensing_recall(scenario).r)
         self.picture.on_clock(self.clock.state, time.time())
         self.lock = threading.Lock()
         self.record = OperatorRecord(state_dir / "operator_record.jsonl")

@@ -283,9 +283,11 @@ _POTENTIALS: dict[tuple, HedacPotential] = {}
 
 
 def _potential(sc: Scenario) -> HedacPotential:
-    key = (str(sc.path), sc.cell_m, float(sc.hedac.alpha), float(sc.hedac.beta))
+    key = (str(sc.path), sc.cell_m, float(sc.hedac.alpha), float(sc.hedac.beta), sc.hedac.potential_solver,
+           sc.hedac.potential_coarsen)
     if key not in _POTENTIALS:
-        _POTENTIALS[key] = HedacPotential(sc.grid, float(sc.hedac.alpha), float(sc.hedac.beta))
+        _POTENTIALS[key] = HedacPotential(sc.grid, float(sc.hedac.alpha), float(sc.hedac.beta),
+                                          solver=sc.hedac.potential_solver, coarsen=sc.hedac.potential_coarsen)
     return _POTENTIALS[key]
 
 
