@@ -17,6 +17,8 @@ LOADER = {"shared/scenario.py", "shared/config.py"}   # the loader and the decla
 SIMULATIONS = {
     "services/flow_fit/synthetic.py": "synthetic drifter fixes from the sea truth for the flow-fit bench and tests",
     "services/mission/drifters.py": "the simulated demo run records the truth's GPS noise beside its results",
+    "services/flow_fit/bench.py": "the flow-fit bench varies the simulated sea (TRUTHS) to score every estimate "
+                                  "against it (a declared bench entry point, tests/test_layers.py)",
 }
 
 
