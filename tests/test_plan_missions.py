@@ -127,7 +127,7 @@ def test_plan_files_follow_the_published_formats(plans):
 
 def test_plan_waypoints_are_the_gcs_pattern(plans):
     """The lawnmower's waypoints are services.gcs.baselines' pattern for UAV 1, as the GCS
-    lays it for both UAVs of mission 1 over the same m."""
+    lays it for both UAVs of mission 1 over the same m, drift-compensated as the GCS flies it."""
     from services.uav_agent.plan import lay_patterns, m_and_drift
     from simulators.mission.run import prepare, station_at_start
 
@@ -140,9 +140,14 @@ def test_plan_waypoints_are_the_gcs_pattern(plans):
     doc = json.loads(Path(lawn["plan"]).read_text())
     pts = [it["params"][4:6] for it in doc["mission"]["items"] if it["command"] == mf.CMD_NAV_WAYPOINT]
     xy = np.array([sc.frame.to_enu(lat, lon) for lat, lon in pts])
-    n = len(pat.waypoints)
-    assert np.abs(xy[:n] - pat.waypoints).max() < 0.05      # first pass: the pattern itself
-    assert len(xy) > n and np.abs(xy[n] - pat.waypoints[-2]).max() < 0.05   # then flown back
+    # each planned point is the pattern's waypoint carried by the datum's drift to its
+    # planned arrival time: offsets along the drift only, growing along the pass
+    n = min(len(xy), len(pat.waypoints))
+    r = xy[:n] - pat.waypoints[:n]
+    dn = np.asarray(drift) / np.hypot(*drift)
+    along, cross = r @ dn, r @ np.array([-dn[1], dn[0]])
+    assert np.abs(cross).max() < 0.05 and along[0] >= 0 and np.all(np.diff(along) > 0)
+    assert along[-1] <= np.hypot(*drift) * sc.mission(1).duration_s
 
 
 @pytest.mark.integration
