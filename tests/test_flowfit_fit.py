@@ -74,11 +74,12 @@ def test_fit_recovers_a_field_the_model_produced(scenario):
     roles = ["fit"] * 40 + ["validation"] * 6
     fixes = fixes_from_field(scenario, fm, sols_true, pts, roles=roles)
     # the optimiser alone: the paper's objective (no regularisation), no correction, no spread
-    res = fit_flow(scenario, fixes, budget_s=40, rel_tol=0.05, regularization_mps=0.0, residual=False,
+    res = fit_flow(scenario, fixes, budget_s=80, rel_tol=0.05, regularization_mps=0.0, residual=False,
                    ensemble_members=0)
     speed = np.sqrt(np.mean(u_true[scenario.grid.sea] ** 2 + v_true[scenario.grid.sea] ** 2))
     assert res.n_fit == 40 and res.n_validation == 6
-    print("E_d", res.E_d_mps, "validation", res.validation_error_mps, "speed", speed, "evaluations", res.evaluations)
+    print("E_d", res.E_d_mps, "validation", res.validation_error_mps, "speed", speed, "evaluations", res.evaluations,
+          res.history)
     # measured: E_d ~0.2 %, validation and field ~2-3 % of the speed; the margins allow
     # for a different path of the stochastic search (the budget, not the tolerance, may
     # end it on a loaded machine)

@@ -271,7 +271,7 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     r = fit_flow(sc, fit_fixes, budget_s=budget_s, seed=seed)
     d = score(r.u_mps, r.v_mps)
     d.update(wall_s=r.wall_s, evaluations=r.evaluations, E_d_mps=r.E_d_mps, E_d_surrogate_mps=r.E_d_surrogate_mps,
-             cv_lambda_mps=r.cv.lam_mps, cv_length_m=r.cv.length_m, cv_sigma_mps=r.cv.sigma_mps,
+             cv_lambda_mps=r.cv.lam_mps, cv_length_m=r.cv.length_m, cv_sigma_mps=r.cv.sigma_mps, cv_kind=r.cv.kind,
              cv_score_mps=r.cv.score_mps)
     methods["default"] = d
     eu, ev = r.u_mps + r.ens_mean_du_mps, r.v_mps + r.ens_mean_dv_mps

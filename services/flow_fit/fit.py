@@ -15,11 +15,12 @@ explains the data), E_d(b) = sqrt(mean_i |w_measured,i - w_s(b; z_i)|^2):
      lsq_linear, bounded-variable least squares) is the candidate;
   3. a true solve at the candidate decides: accepted if the true objective fell; the
      region grows or shrinks with the ratio of actual to predicted improvement.
-lambda and the correction's length scale are chosen per window by leave-one-drifter-out
+lambda, the correction's kind and length scale are chosen per window by leave-one-drifter-out
 cross-validation of the whole estimate (surrogate + correction) over the fitting
 drifters on the linearised surrogate (``cv_choose``), before the trust region and again
 at its end. The surrogate's residual at the drifters is then interpolated by the
-divergence-free, coast-consistent Gaussian process of services.flow_fit.residual and
+divergence-free, coast-consistent Gaussian process of services.flow_fit.residual (or
+its coast-projected component variant, whichever the cross-validation prefers) and
 added to the surrogate: close to an interpolant near the drifters, the Navier-Stokes
 field far from them. The spread of a bootstrap over the fitting drifters (on the
 linearised surrogate) plus the correction's posterior variance is the published
@@ -44,7 +45,7 @@ from shared.messages import DrifterFix, FlowField, GridSpec
 from services.flow_fit.models import BaseModel, bounded_model, open_model
 from services.flow_fit.ns import NotConverged, Solution
 from services.flow_fit.pso import pso
-from services.flow_fit.residual import StreamGP
+from services.flow_fit.residual import ProjectedGP, StreamGP
 
 log = logging.getLogger("valun.flow-fit.fit")
 MAX_SPEED_MPS = 3.0
@@ -105,7 +106,8 @@ def _trend(t: np.ndarray, vals: list[np.ndarray], t_eval: float) -> tuple[list[f
     coef, *_ = np.linalg.lstsq(A, np.column_stack(vals), rcond=None)
     res = np.column_stack(vals) - A @ coef
     dof = max(len(t) - 2, 1)
-    s2 = float(np.mean(np.sum(res[:, :2] ** 2, axis=0) / dof)) if len(vals) >= 2 else float(np.sum(res[:, 0] ** 2) / dof)
+    s2 = (float(np.mean(np.sum(res[:, :2] ** 2, axis=0) / dof)) if len(vals) >= 2
+          else float(np.sum(res[:, 0] ** 2) / dof))
     cov00 = float(np.linalg.inv(A.T @ A)[0, 0])
     return [float(c) for c in coef[0]], math.sqrt(max(s2 * cov00, 0.0))
 
@@ -422,7 +424,26 @@ class CvChoice:
     length_m: float
     sigma_mps: float
     score_mps: float
-    table: list[tuple[float, float, float]] = field(default_factory=list)
+    table: list[tuple[float, float, float, str]] = field(default_factory=list)
+    kind: str = "stream"       # the correction: "stream" (StreamGP) or "projected" (ProjectedGP)
+
+    def gp(self, grid):
+        """The chosen correction's prior on ``grid``."""
+        return make_gp(grid, self.kind, self.length_m, self.sigma_mps)
+
+
+CORRECTIONS = ("stream", "projected")
+
+
+def make_gp(grid, kind: str, length_m: float, sigma_mps: float):
+    """The correction prior of ``kind`` (services.flow_fit.residual): the divergence-free
+    stream-function GP, or the coast-projected component GP with a regional mean part of
+    the same spread."""
+    if kind == "stream":
+        return StreamGP(grid, length_m, sigma_mps)
+    if kind == "projected":
+        return ProjectedGP(grid, length_m, sigma_mps, sigma_mps)
+    raise ValueError(f"unknown correction {kind!r}")
 
 
 def _bvls(G: np.ndarray, r0: np.ndarray, lam: float, rows: np.ndarray, lo, hi) -> np.ndarray:
@@ -444,8 +465,8 @@ def noise_var(s: DrifterSamples) -> np.ndarray:
 
 
 def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBDAS_MPS,
-              lengths=LENGTHS_M) -> CvChoice:
-    """Leave-one-drifter-out cross-validation over (lambda, length) of the estimate
+              lengths=LENGTHS_M, kinds=CORRECTIONS) -> CvChoice:
+    """Leave-one-drifter-out cross-validation over (lambda, correction kind, length) of the estimate
     "linearised surrogate fitted without drifter i + correction of its residuals",
     scored at drifter i. The linear model: w(z) - w_meas = G z + r0 (rows u then v).
     The correction's prior spread for each lambda is the surrogate's own held-out RMS
@@ -464,19 +485,20 @@ def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBD
         e_sur = np.array([[held[i, i], held[i, n + i]] for i in range(n)])
         sigma = max(float(np.sqrt(np.mean(e_sur ** 2))), SIGMA_FLOOR_MPS)
         sig_of[lam] = sigma
-        for L in lengths:
-            gp = StreamGP(grid, L, sigma)
-            err = np.empty(n)
-            for i in range(n):
-                keep = np.flatnonzero(np.arange(n) != i)
-                post = gp.condition(s.x_m[keep], s.y_m[keep], held[i, keep], held[i, n + keep], nv[keep])
-                cu, cv = post.mean(s.x_m[i:i + 1], s.y_m[i:i + 1])
-                err[i] = (held[i, i] - cu[0]) ** 2 + (held[i, n + i] - cv[0]) ** 2
-            table.append((float(lam), float(L), float(np.sqrt(err.mean()))))
+        for kind in kinds:
+            for L in lengths:
+                gp = make_gp(grid, kind, L, sigma)
+                err = np.empty(n)
+                for i in range(n):
+                    keep = np.flatnonzero(np.arange(n) != i)
+                    post = gp.condition(s.x_m[keep], s.y_m[keep], held[i, keep], held[i, n + keep], nv[keep])
+                    cu, cv = post.mean(s.x_m[i:i + 1], s.y_m[i:i + 1])
+                    err[i] = (held[i, i] - cu[0]) ** 2 + (held[i, n + i] - cv[0]) ** 2
+                table.append((float(lam), float(L), float(np.sqrt(err.mean())), kind))
     best = min(t[2] for t in table)
     ok = [t for t in table if t[2] <= 1.02 * best]
-    lam, L, score = max(ok, key=lambda t: (t[0], t[1]))
-    return CvChoice(lam, L, sig_of[lam], score, table)
+    lam, L, score, kind = max(ok, key=lambda t: (t[0], t[3] == "stream", t[1]))
+    return CvChoice(lam, L, sig_of[lam], score, table, kind)
 
 
 def _trust_region(model: FlowModel, fit_obj: "_Objective", lam: float, b_c, sols, deadline: float, delta: float,
@@ -571,7 +593,8 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
             lams = (float(fixed),)
         else:
             lams = LAMBDAS_MPS
-        return cv_choose(grid, G, r0, fit_s, lams, LENGTHS_M if residual else (LENGTHS_M[0],))
+        return cv_choose(grid, G, r0, fit_s, lams, LENGTHS_M if residual else (LENGTHS_M[0],),
+                         CORRECTIONS if residual else ("stream",))
 
     b_c, sols = _start(previous, model)
     evaluations = 1
@@ -598,7 +621,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     n = len(fit_s)
     w_fit = fit_obj.w(sols)
     r = fit_obj.w_meas - w_fit
-    gp = StreamGP(grid, cv.length_m, cv.sigma_mps)
+    gp = cv.gp(grid)
     post = gp.condition(fit_s.x_m, fit_s.y_m, r[:n], r[n:], noise_var(fit_s))
     cu, cv_ = post.grid_mean(grid)
     res.u_mps = np.where(grid.sea, res.u_mps + cu, 0.0)

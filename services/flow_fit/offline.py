@@ -38,7 +38,8 @@ from shared.messages import DrifterFix
 from shared.scenario import load_scenario
 
 from services.flow_fit.drift import diffusion_from_scenario, drift_error, endpoints
-from services.flow_fit.fit import METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec, sample_window_s
+from services.flow_fit.fit import (METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec,
+                                   sample_window_s)
 from services.flow_fit.uncertainty import diffusion_field
 from services.mission.fixes import parse_time, read_fixes
 
@@ -148,8 +149,9 @@ def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_
         "validation_error_mps": res.validation_error_mps, "S_m": S, "S_validation_m": S_val, "D_m2s": D,
         "D_estimator": fl.get("D_estimator", "paper"), "method": res.method,
         "E_d_surrogate_mps": res.E_d_surrogate_mps,
-        "cv": None if res.cv is None else {"lambda_mps": res.cv.lam_mps, "length_m": res.cv.length_m,
-                                           "sigma_mps": res.cv.sigma_mps, "score_mps": res.cv.score_mps},
+        "cv": None if res.cv is None else {"lambda_mps": res.cv.lam_mps, "kind": res.cv.kind,
+                                           "length_m": res.cv.length_m, "sigma_mps": res.cv.sigma_mps,
+                                           "score_mps": res.cv.score_mps},
         "D_res_m2s": D_res,
         "D_field_m2s": None if D_field is None else {
             "min": float(D_field[scenario.grid.sea].min()), "mean": float(D_field[scenario.grid.sea].mean()),

@@ -23,7 +23,6 @@ come from the same factorisation (``Posterior.loo``).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,6 +105,11 @@ class StreamGP:
         self.s2 = (self.sigma * self.L) ** 2
         self.taper = coast_taper(grid, self.L if coast_length_m is None else coast_length_m)
 
+    kind = "stream"
+
+    def ops(self, x, y) -> np.ndarray:
+        return _A(self.taper, np.asarray(x, float).ravel(), np.asarray(y, float).ravel())
+
     def cov(self, xa, ya, xb, yb, Aa: np.ndarray | None = None, Ab: np.ndarray | None = None) -> np.ndarray:
         """[2 na, 2 nb] covariance of (u_a..., v_a...) with (u_b..., v_b...)."""
         xa, ya, xb, yb = (np.asarray(v, float).ravel() for v in (xa, ya, xb, yb))
@@ -133,6 +137,65 @@ class StreamGP:
         return Posterior(self, x, y, cho, sla.cho_solve(cho, r), r)
 
 
+class ProjectedGP:
+    """The alternative correction: u and v independent Gaussian processes with the
+    squared-exponential kernel sigma^2 exp(-r^2 / (2 L^2)) plus a constant part sigma0^2
+    (a regional mean current, estimated with the rest), whose component normal to the
+    coast is removed near it: w -> M(x) w, M = I - (1 - c) n n^T, n the coast normal
+    (grad of the distance to coast), c = 1 - exp(-d / coast_length_m); 0 on land. No flow
+    through the coast and a free tangential flow along it; not exactly divergence-free
+    (the Navier-Stokes surrogate carries mass conservation, the correction the measured
+    detail)."""
+
+    kind = "projected"
+
+    def __init__(self, grid: SeaGrid, length_m: float, sigma_mps: float, sigma0_mps: float = 0.0,
+                 coast_length_m: float = 100.0) -> None:
+        self.grid, self.L, self.sigma, self.sigma0 = grid, float(length_m), float(sigma_mps), float(sigma0_mps)
+        key = (id(grid), "normal", float(coast_length_m))
+        if key not in _TAPERS:
+            d = grid.distance_to_coast_m
+            dy, dx = np.gradient(d, grid.cell_m)
+            nrm = np.hypot(dx, dy)
+            nrm = np.where(nrm > 0, nrm, 1.0)
+            c = np.where(grid.sea, 1.0 - np.exp(-d / float(coast_length_m)), 0.0)
+            _TAPERS[key] = CoastTaper(grid, float(coast_length_m), c, dx / nrm, dy / nrm)
+        self.taper = _TAPERS[key]
+
+    def ops(self, x, y) -> np.ndarray:
+        """[n, 2, 2] M(x) (0 on land)."""
+        x, y = np.asarray(x, float).ravel(), np.asarray(y, float).ravel()
+        g = self.grid
+        sea = (np.asarray(g.is_sea(x, y), bool) | ~np.asarray(g.inside(x, y), bool)).astype(float)
+        c, nx, ny = (g.bilinear(f, x, y) for f in (self.taper.c, self.taper.cx, self.taper.cy))
+        c = np.where(sea > 0, c, 0.0)
+        nn = np.hypot(nx, ny)
+        nn = np.where(nn > 0, nn, 1.0)
+        nx, ny = nx / nn, ny / nn
+        M = np.empty((len(x), 2, 2))
+        M[:, 0, 0] = 1 - (1 - c) * nx * nx
+        M[:, 1, 1] = 1 - (1 - c) * ny * ny
+        M[:, 0, 1] = M[:, 1, 0] = -(1 - c) * nx * ny
+        return M * sea[:, None, None]
+
+    def cov(self, xa, ya, xb, yb, Aa: np.ndarray | None = None, Ab: np.ndarray | None = None) -> np.ndarray:
+        xa, ya, xb, yb = (np.asarray(v, float).ravel() for v in (xa, ya, xb, yb))
+        Aa = self.ops(xa, ya) if Aa is None else Aa
+        Ab = self.ops(xb, yb) if Ab is None else Ab
+        dx = xa[:, None] - xb[None, :]
+        dy = ya[:, None] - yb[None, :]
+        k = self.sigma ** 2 * np.exp(-(dx * dx + dy * dy) / (2 * self.L * self.L)) + self.sigma0 ** 2
+        K = np.einsum("aip,ab,bjp->iajb", Aa, k, Ab, optimize=True)
+        return K.reshape(2 * len(xa), 2 * len(xb))
+
+    def prior_var(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        M = self.ops(x, y)
+        s2 = self.sigma ** 2 + self.sigma0 ** 2
+        return s2 * np.sum(M[:, 0, :] ** 2, axis=1), s2 * np.sum(M[:, 1, :] ** 2, axis=1)
+
+    condition = StreamGP.condition
+
+
 @dataclass
 class Posterior:
     gp: StreamGP
@@ -148,7 +211,7 @@ class Posterior:
 
     def _blocks(self, x, y):
         x, y = np.asarray(x, float).ravel(), np.asarray(y, float).ravel()
-        Ao = _A(self.gp.taper, self.x, self.y)
+        Ao = self.gp.ops(self.x, self.y)
         for k in range(0, len(x), CHUNK):
             xs, ys = x[k:k + CHUNK], y[k:k + CHUNK]
             yield k, xs, ys, self.gp.cov(xs, ys, self.x, self.y, Ab=Ao)

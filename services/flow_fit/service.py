@@ -45,7 +45,8 @@ from shared.messages import DrifterFix, FlowField, ServiceStatus
 from shared.scenario import load_scenario
 
 from services.flow_fit.drift import diffusion_from_scenario, drift_error, endpoints
-from services.flow_fit.fit import METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec, sample_window_s
+from services.flow_fit.fit import (METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec,
+                                   sample_window_s)
 from services.flow_fit.uncertainty import diffusion_field
 
 log = logging.getLogger("valun.flow-fit")
