@@ -19,8 +19,9 @@ error after 10 and 60 min (integrated from their true position at t through the 
 field, against the truth), the far-field error (RMS against the truth over the sea
 cells beyond 1 km from every fitting drifter), fit wall time; the calibration of the
 drifted point distributions (services.flow_fit.uncertainty) with the per-cell D of the
-default and with the paper's D = S^2/(4 T_u): the fraction of validation-drifter
-positions inside the 50 % and 90 % regions after 10 and 60 min. Then mean and spread
+default (also without the scenario's D_min floor) and with the paper's D = S^2/(4 T_u):
+the fraction of validation-drifter positions inside the 50 % and 90 % regions after
+10 and 60 min. Then mean and spread
 over the truths, the per-truth ratios to IDW and the issue's goals.
 """
 from __future__ import annotations
@@ -290,6 +291,8 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
         "S_m": S, "D_paper_m2s": D_paper, "D_res_m2s": D_res,
         "D_field_m2s": _stats(Dfield[grid.sea]), "spread_far_mps": far_std, "spread_near_drifters_mps": near_std,
         "default_field_D_field": calibration(r.u_mps, r.v_mps, Dfield),
+        "default_field_D_field_no_floor": calibration(
+            r.u_mps, r.v_mps, diffusion_field(grid, r.u_std_mps, r.v_std_mps, T_u, err, var0, 0.0, D_max)[0]),
         "default_field_D_paper": calibration(r.u_mps, r.v_mps, D_paper)}
     if not skip_paper:
         p = fit_plain_pso(sc, fit_fixes, budget_s=paper_budget_s, seed=seed)
@@ -352,7 +355,8 @@ def main(argv: list[str]) -> int:
             ratios[m][k] = {"ratio_of_means": (summary[m][k]["mean"] / summary["idw"][k]["mean"])
                             if summary["idw"][k]["mean"] else None, **_stats(rr)}
     calib = {}
-    for case in ("default_field_D_field", "default_field_D_paper", "paper_field_D_paper"):
+    for case in ("default_field_D_field", "default_field_D_field_no_floor", "default_field_D_paper",
+                 "paper_field_D_paper"):
         rows = [p["uncertainty"][case] for p in per if case in p["uncertainty"]]
         if not rows:
             continue
