@@ -1,12 +1,12 @@
-"""A small bounded Particle Swarm Optimiser (numpy).
+"""A small bounded Particle Swarm Optimiser (numpy), the optimiser of ``--method paper``
+(services.flow_fit.fit.fit_plain_pso; the default method is a trust-region least
+squares and uses no PSO).
 
 Why our own: the paper's optimiser is a plain global-best PSO; the well-kept Python PSO
 packages (pyswarms) are not installed here and add nothing for a 32-dimensional box-
-bounded problem, while the fit needs three things they make awkward: a wall-clock
-deadline checked between single evaluations (a full Navier-Stokes evaluation takes about
-a second), seeding particles with known-good points (the previous window's solution,
-the trust-region centre), and batched evaluation of a whole swarm at once on the cheap
-surrogate. Coefficients are Clerc & Kennedy's constriction values (inertia 0.7298,
+bounded problem, while the fit needs what they make awkward: a wall-clock deadline
+checked between single evaluations (a full Navier-Stokes evaluation takes about a
+second) and seeding particles with known-good points (the previous window's solution). Coefficients are Clerc & Kennedy's constriction values (inertia 0.7298,
 cognitive = social = 1.49618), velocities clamped to 20 % of the box.
 """
 from __future__ import annotations
