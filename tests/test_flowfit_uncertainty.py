@@ -192,3 +192,38 @@ def test_fixes_csv_ids_may_be_any_text(tmp_path, scenario):
     assert got.labels[ids[0]] == "Vela 1" and got.labels[7] == "7"
     assert got.fixes[2].role == "unknown" and math.isnan(got.fixes[2].sog_mps)
     assert math.isfinite(got.fixes[0].x_m)
+
+
+def test_station_takes_the_per_cell_D_of_a_flow_field_and_restores_it(tmp_path, scenario):
+    from services.gcs.checkpoint import resume, save_checkpoint
+    from services.gcs.hedac import HedacPotential
+    from services.gcs.station import Station, StationConfig
+    from shared.messages import GridSpec
+
+    potential = HedacPotential(scenario.grid, float(scenario.hedac.get("alpha", 5000.0)),
+                               float(scenario.hedac.get("beta", 0.1)))
+    st = Station(scenario, StationConfig(1, "hedac"), potential)
+    fg = scenario.flow_grid
+    X, _ = fg.meshgrid()
+    D = np.where(X > 0, 2.0, 0.1).astype(np.float32)       # on the flow grid: interpolated to the m grid
+    t0 = st.deployment.time_s
+    msg = FlowField(t0, GridSpec(fg.x0_m, fg.y0_m, fg.cell_m, fg.nx, fg.ny), np.zeros(fg.shape, np.float32),
+                    np.zeros(fg.shape, np.float32), D_m2s=0.3, D_field_m2s=D)
+    assert st.on_flow(msg)
+    g = scenario.grid
+    Dm = st.effective_D(t0 + 60.0)
+    assert np.shape(Dm) == g.shape
+    j, i = g.cell_index(np.array([-1500.0, 1500.0]), np.array([0.0, 0.0]))
+    assert Dm[j[0], i[0]] == pytest.approx(0.1, abs=1e-6) and Dm[j[1], i[1]] == pytest.approx(2.0, abs=1e-6)
+    assert np.allclose(st.effective_D(t0 + 1800.0)[g.sea], np.minimum(3 * Dm, scenario.flow["D_max_m2s"])[g.sea])
+    st.advance(t0 + 120.0)
+    save_checkpoint(tmp_path, *st.checkpoint_parts())
+    st2 = Station(scenario, StationConfig(1, "hedac"), potential)
+    resume(st2, tmp_path)
+    assert np.array_equal(st2.effective_D(t0 + 60.0), Dm)
+    st.advance(t0 + 240.0)
+    st2.advance(t0 + 240.0)
+    assert np.allclose(st2.field.m, st.field.m, atol=1e-15)
+    # a scalar-only message still gives the scalar D
+    assert st.on_flow(FlowField(t0 + 600.0, msg.grid, msg.u_mps, msg.v_mps, D_m2s=0.3, window=2))
+    assert st.effective_D(t0 + 700.0) == pytest.approx(0.3)
