@@ -408,7 +408,7 @@ def _finish(model: FlowModel, s: DrifterSamples, fit_obj: _Objective, val_obj: _
         history=history)
 
 
-LAMBDAS_MPS = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16, 0.32, 0.64, 1.28)   # candidate regularisation strengths
+LAMBDAS_MPS = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16, 0.32, 0.64)   # candidate regularisation strengths
 LENGTHS_M = (300.0, 600.0, 1200.0, 2400.0)                  # candidate correction lengths
 NUGGET_MPS = 0.003      # sample noise beyond the fixes' scatter (sub-grid flow, the trend's model error)
 SIGMA_FLOOR_MPS = 0.005  # smallest prior spread of the correction
