@@ -294,7 +294,7 @@ class FitResult:
     wall_s: float
     n_fit: int = 0
     n_validation: int = 0
-    surrogate_evaluations: int = 0    # PSO evaluations on the linearised model
+    surrogate_evaluations: int = 0    # cheap evaluations on the linearised model (0: neither method uses any now)
     status: str = "ok"
     detail: str = ""
     samples: DrifterSamples | None = None
