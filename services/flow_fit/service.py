@@ -46,7 +46,8 @@ from shared.messages import DrifterFix, FlowField, FlowStatus, ServiceState, Ser
 from shared.scenario import load_scenario
 
 from services.flow_fit.drift import drift_error, endpoints
-from services.flow_fit.fit import METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec, sample_window_s
+from services.flow_fit.fit import (METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec,
+                                   sample_window_s)
 from services.flow_fit.uncertainty import diffusion_field
 
 log = logging.getLogger("valun.flow-fit")
