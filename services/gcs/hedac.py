@@ -257,14 +257,15 @@ CLEARANCE_MARGIN_M = 15.0       # planned separation beyond min_clearance_m
 
 
 def clearance_guard(uavs: list[UavState], cmds: list[Command], cfg: GuidanceConfig, max_turn_deg) -> list[Command]:
-    """Keep every pair of flying UAVs at least ``min_clearance_m`` apart, whatever steered them.
+    """Keep every pair of flying UAVs at least ``min_clearance_m`` apart, whatever steered
+    them (HEDAC or a pattern controller).
 
-    Prioritised: UAVs in order of id keep their commanded turn when, flown for
-    CLEARANCE_HORIZON_STEPS control periods at a constant turn, it stays
-    min_clearance_m + CLEARANCE_MARGIN_M from the planned paths of the UAVs before them;
-    otherwise they take, of the turns {hard and half starboard, straight, half and hard
-    port}, the one whose path keeps the largest separation (ties: the nearest to the
-    command), an escape manoeuvre in the manner of Ivic, Sikirica, Crnkovic, EAAI 116
+    Prioritised: UAVs in order of id keep their command when, flown for
+    CLEARANCE_HORIZON_STEPS control periods at the command's (rate-limited) turn and
+    speed, it stays min_clearance_m + CLEARANCE_MARGIN_M from the planned paths of the UAVs
+    before them; otherwise they take, of the turns {hard and half starboard, straight, half
+    and hard port}, the one whose path keeps the largest separation (ties: the nearest to
+    the command), an escape manoeuvre in the manner of Ivic, Sikirica, Crnkovic, EAAI 116
     (2022) 105441 (collision avoidance with a minimum clearance for Dubins vehicles).
     Landing UAVs are left alone (they are leaving the air)."""
     by_id = {c.uav_id: c for c in cmds}
@@ -273,35 +274,37 @@ def clearance_guard(uavs: list[UavState], cmds: list[Command], cfg: GuidanceConf
     out: dict[int, Command] = {}
     for uav in sorted(uavs, key=lambda u: u.uav_id):
         c = by_id.get(uav.uav_id)
-        if c is None:
-            continue
-        if c.action == "land" or not planned:
-            out[c.uav_id] = c
-            if c.action != "land":
-                planned.append(_arc_path(uav.x_m, uav.y_m, uav.heading_deg, c.turn_deg, uav.speed_mps,
-                                         cfg.control_dt_s, CLEARANCE_HORIZON_STEPS))
+        if c is None or c.action == "land":
             continue
         mt = max_turn_deg(uav.speed_mps)
-        best = None
-        for turn in (c.turn_deg, mt, 0.5 * mt, 0.0, -0.5 * mt, -mt):
-            path = _arc_path(uav.x_m, uav.y_m, uav.heading_deg, turn, uav.speed_mps, cfg.control_dt_s,
+        cmd_turn = wrap_deg(limited_turn(uav.heading_deg, c.course_deg, mt) - uav.heading_deg)
+        speed = float(c.speed_mps)
+
+        def path(turn: float) -> np.ndarray:
+            return _arc_path(uav.x_m, uav.y_m, uav.heading_deg, turn, speed, cfg.control_dt_s,
                              CLEARANCE_HORIZON_STEPS)
-            dmin = min(float(np.min(np.hypot(*(path - p).T))) for p in planned)
-            if turn == c.turn_deg and dmin >= need:
-                best = (turn, path)
-                break
-            key = (min(dmin, need), -abs(wrap_deg(turn - c.turn_deg)))
-            if best is None or key > best[2]:
-                best = (turn, path, key)
-        turn, path = best[0], best[1]
-        if turn != c.turn_deg:
+
+        best = (cmd_turn, path(cmd_turn))
+        if planned and speed > 0:
+            best_key = None
+            for turn in (cmd_turn, mt, 0.5 * mt, 0.0, -0.5 * mt, -mt):
+                p = path(turn)
+                dmin = min(float(np.min(np.hypot(*(p - q).T))) for q in planned)
+                if turn == cmd_turn and dmin >= need:
+                    best = (turn, p)
+                    break
+                key = (min(dmin, need), -abs(wrap_deg(turn - cmd_turn)))
+                if best_key is None or key > best_key:
+                    best, best_key = (turn, p), key
+        turn, p = best
+        if turn != cmd_turn:
             heading = (uav.heading_deg + turn) % 360.0
             la = cfg.lookahead_s * uav.speed_mps
             wx, wy = ((c.waypoint_x_m, c.waypoint_y_m) if c.action == "return" else
                       (uav.x_m + la * math.sin(math.radians(heading)), uav.y_m + la * math.cos(math.radians(heading))))
             c = Command(c.uav_id, c.action, heading, c.speed_mps, c.altitude_m, wx, wy, turn)
         out[c.uav_id] = c
-        planned.append(path)
+        planned.append(p)
     return [out.get(c.uav_id, c) for c in cmds]
 
 

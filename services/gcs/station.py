@@ -48,7 +48,7 @@ import shapely
 
 from services.gcs.baselines import PATTERNS, PatternController, datum_drift
 from services.gcs.field import ProbabilityField, face_velocities, initial_uniform_disc, resample_cells, resample_flow
-from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, m_centroid
+from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, clearance_guard, m_centroid
 from services.gcs.sensing import Sensor, capture_footprint
 from services.gcs.timeline import CaptureEvent, FieldTimeline, FlowEpoch, LeewayEpoch
 from shared.drift import diffusion_from_scenario
@@ -419,7 +419,8 @@ class Station:
             elif self.pattern.follower is not None and newest != self.pattern_flow:
                 self.pattern.update_drift(datum_drift(self.field.m, self.grid, *self.drift_cells(t_s)), t_s)
                 self.pattern_flow = newest
-            cmds = self.pattern.commands(active, t_s, paused=self.paused)
+            cmds = clearance_guard(active, self.pattern.commands(active, t_s, paused=self.paused), self.guidance,
+                                   self.controller.max_turn_deg)
         else:
             if self.cfg.return_failed_cameras:
                 for uav in active:
