@@ -24,7 +24,9 @@ def test_camera_failing_nine_in_ten_changes_m_only_with_successful_captures(tmp_
         seen["gcs"] = ctx.rec.record.statuses.get("gcs")
         seen["snapshot"] = ctx.rec.record.last_snapshot
 
-    metrics = run_mission(short_mission(run, capture_fail={1: 0.9}, on_end=on_end))
+    # the failing UAV keeps searching (by default HEDAC sends a failing camera home)
+    metrics = run_mission(short_mission(run, capture_fail={1: 0.9}, on_end=on_end,
+                                        extra_args={"gcs": ["--keep-failed-cameras"]}))
     assert metrics["restarts"].get("gcs") == 0, metrics["restarts"]
     caps = list(CaptureJournal.read(run / "state" / "gcs"))
     by_id = {c.capture_id: c for c in caps}

@@ -200,8 +200,7 @@ def test_station_takes_the_per_cell_D_of_a_flow_field_and_restores_it(tmp_path, 
     from services.gcs.station import Station, StationConfig
     from shared.messages import GridSpec
 
-    potential = HedacPotential(scenario.grid, float(scenario.hedac.get("alpha", 5000.0)),
-                               float(scenario.hedac.get("beta", 0.1)))
+    potential = HedacPotential(scenario.grid, float(scenario.hedac.alpha), float(scenario.hedac.beta))
     st = Station(scenario, StationConfig(1, "hedac"), potential)
     fg = scenario.flow_grid
     X, _ = fg.meshgrid()

@@ -28,7 +28,7 @@ from shared.scenario import load_scenario  # noqa: E402
 from uav_support import clock_env, dist_m, udp_port  # noqa: E402
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
-pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(300),
+pytestmark = [pytest.mark.integration, pytest.mark.heavy, pytest.mark.timeout(300),
               pytest.mark.skipif(not MAVPROXY.exists(), reason="MAVProxy is not installed (pyproject `test` extra)")]
 
 SCALE = 5.0

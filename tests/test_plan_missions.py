@@ -151,7 +151,7 @@ def test_plan_waypoints_are_the_gcs_pattern(plans):
 
 
 @pytest.mark.integration
-@pytest.mark.slow
+@pytest.mark.heavy
 @pytest.mark.timeout(300)
 def test_mavproxy_loads_the_plan_and_the_simulator_flies_it(plans, tmp_path):
     from conftest import Proc
@@ -199,7 +199,7 @@ def test_mavproxy_loads_the_plan_and_the_simulator_flies_it(plans, tmp_path):
 
 
 @pytest.mark.integration
-@pytest.mark.slow
+@pytest.mark.heavy
 @pytest.mark.timeout(300)
 def test_agent_uploads_the_plan_and_flies_it_in_auto(plans, services, router, tmp_path):
     from uav_support import CommandStream, Gcs, start_pair

@@ -65,7 +65,8 @@ class GcsService:
         self.recall = sensing_recall(self.scenario, args.mission_id, args.image_width_px, args.recall)
         log.info("sensing recall r = %.3f (%s)", self.recall.r, self.recall.source)
         self.station = Station(self.scenario, StationConfig(args.mission_id, args.strategy, fixed or (0.0, 0.0),
-                                                            sensing_model=args.sensing, recall=self.recall.r))
+                                                            sensing_model=args.sensing, recall=self.recall.r,
+                                                            return_failed_cameras=not args.keep_failed_cameras))
         self.mission = self.station.mission
         # the leeway from the wind estimates on the bus (unless the operator fixed it)
         self.leeway = None if fixed is not None else LeewayFromWind(self.scenario, self.mission,
@@ -290,6 +291,9 @@ def main(argv: list[str] | None = None) -> int:
                          "E,N: a fixed leeway in m/s")
     ap.add_argument("--category", default=None,
                     help="leeway category of the search object (default [search] category; shared.leeway)")
+    ap.add_argument("--keep-failed-cameras", action="store_true",
+                    help="HEDAC: a UAV whose camera fails (under half of its last 20 captures) keeps searching "
+                         "instead of being sent home")
     ap.add_argument("--recall", type=float, default=None,
                     help="the sensing model's recall r, overriding the measured one (real imagery)")
     ap.add_argument("--image-width-px", type=int, default=None,

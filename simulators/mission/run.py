@@ -331,6 +331,9 @@ def prepare(scenario: Scenario, mission_id: int, flow: str = "auto", leeway: str
         p = _MEMO[key]
         if need_potential and p.potential is None:
             p.potential = _potential(scenario)
+        if cache_dir and not (cache_dir / f"presearch-{key}.pkl").exists():   # asked for on disk too
+            _write_cache(cache_dir / f"presearch-{key}.pkl",
+                         {"windows": p.windows, "label": p.flow_label, "winds": p.winds, "start": p.start})
         return p
     t0 = time.perf_counter()
     mission = scenario.mission(mission_id)
@@ -367,18 +370,22 @@ def prepare(scenario: Scenario, mission_id: int, flow: str = "auto", leeway: str
         got = {"windows": windows, "label": label, "winds": winds,
                "start": {"field": fld, "meta": meta, "arrays": arrays, "leeway": _leeway_state(lw)}}
         if path is not None:
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".{os.getpid()}.tmp")
-                with open(tmp, "wb") as f:
-                    pickle.dump(got, f, protocol=pickle.HIGHEST_PROTOCOL)
-                os.replace(tmp, path)
-            except OSError as exc:  # a read-only home: run without the disk cache
-                log.warning("presearch cache not written to %s: %s", path, exc)
+            _write_cache(path, got)
     p = Prepared(scenario, truth, mission, got["windows"], got["label"], got["winds"], got["start"],
                  pot if need_potential else None, time.perf_counter() - t0, key, leeway, sensing)
     _MEMO[key] = p
     return p
+
+
+def _write_cache(path: Path, got: dict) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump(got, f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, path)
+    except OSError as exc:  # a read-only home: run without the disk cache
+        log.warning("presearch cache not written to %s: %s", path, exc)
 
 
 def _timed_inputs(scenario: Scenario, windows: list[FlowWindow], label: str, winds: list[tuple],

@@ -50,7 +50,8 @@ def encode_position(mmsi: int, lat: float, lon: float, sog_mps: float, cog_deg: 
     navigational status 14 'AIS-SART/MOB active' as tracking beacons use). ``t_s`` is
     the fix's mission time (UTC Unix s): only its UTC second goes on the air."""
     sog_kn = min(max(sog_mps / KNOT_MPS, 0.0), 102.2) if math.isfinite(sog_mps) else 102.3
-    cog = cog_deg % 360.0 if math.isfinite(cog_deg) else 360.0
+    # 0.1 deg on the air: 359.96 rounds to 360.0, which AIS reserves for "not available"
+    cog = round(cog_deg % 360.0, 1) % 360.0 if math.isfinite(cog_deg) else 360.0
     data: dict[str, Any] = {
         "type": int(msg_type), "msg_type": int(msg_type), "mmsi": int(mmsi), "lat": float(lat), "lon": float(lon),
         "speed": round(sog_kn, 1), "course": round(cog, 1), "heading": 511,
