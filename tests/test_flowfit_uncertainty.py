@@ -214,7 +214,7 @@ def test_station_takes_the_per_cell_D_of_a_flow_field_and_restores_it(tmp_path, 
     assert np.shape(Dm) == g.shape
     j, i = g.cell_index(np.array([-1500.0, 1500.0]), np.array([0.0, 0.0]))
     assert Dm[j[0], i[0]] == pytest.approx(0.1, abs=1e-6) and Dm[j[1], i[1]] == pytest.approx(2.0, abs=1e-6)
-    assert np.allclose(st.effective_D(t0 + 1800.0)[g.sea], np.minimum(3 * Dm, scenario.flow["D_max_m2s"])[g.sea])
+    assert np.allclose(st.effective_D(t0 + 1800.0)[g.sea], np.minimum(3 * Dm, scenario.flow.D_max_m2s)[g.sea])
     st.advance(t0 + 120.0)
     save_checkpoint(tmp_path, *st.checkpoint_parts())
     st2 = Station(scenario, StationConfig(1, "hedac"), potential)
