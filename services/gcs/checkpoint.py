@@ -70,6 +70,22 @@ def load_checkpoint(state_dir: Path, grid: SeaGrid
         return None
 
 
+def read_json_lines(path: Path, parse) -> list:
+    """``parse`` of every JSON line of a journal; a torn last line after a crash, or
+    damage, is skipped and logged."""
+    out: list = []
+    if not path.exists():
+        return out
+    for n, line in enumerate(path.read_text(encoding="ascii", errors="replace").splitlines()):
+        if not line.strip():
+            continue
+        try:
+            out.append(parse(json.loads(line)))
+        except (ValueError, KeyError, TypeError, DecodeError) as exc:
+            log.warning("journal %s line %d unreadable: %s", path, n + 1, exc)
+    return out
+
+
 class MessageJournal:
     """Append-only log of one message type received (msgpack in base64, a JSON line each)."""
 
@@ -92,20 +108,8 @@ class MessageJournal:
 
     @classmethod
     def read(cls, state_dir: Path) -> list:
-        path = state_dir / cls.filename
-        out: list = []
-        if not path.exists():
-            return out
-        for n, line in enumerate(path.read_text(encoding="ascii", errors="replace").splitlines()):
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-                out.append(decode(base64.b64decode(rec["msg"]), cls.message_type))
-            except (ValueError, KeyError, TypeError, DecodeError) as exc:
-                # a torn last line after a crash, or damage: skip it
-                log.warning("journal %s line %d unreadable: %s", path, n + 1, exc)
-        return out
+        return read_json_lines(state_dir / cls.filename,
+                               lambda rec: decode(base64.b64decode(rec["msg"]), cls.message_type))
 
 
 class CaptureJournal(MessageJournal):
@@ -137,20 +141,9 @@ class LeewayJournal:
     @staticmethod
     def read(state_dir: Path) -> list[tuple[float, float, float, float, str]]:
         """(t_valid_s, east_mps, north_mps, D_add_m2s, detail) in the order given."""
-        path = state_dir / LEEWAY_JOURNAL
-        out: list[tuple[float, float, float, float, str]] = []
-        if not path.exists():
-            return out
-        for n, line in enumerate(path.read_text(encoding="ascii", errors="replace").splitlines()):
-            if not line.strip():
-                continue
-            try:
-                r = json.loads(line)
-                out.append((float(r["t_valid_s"]), float(r["east_mps"]), float(r["north_mps"]),
-                            float(r["D_add_m2s"]), str(r.get("detail", ""))))
-            except (ValueError, KeyError, TypeError) as exc:
-                log.warning("journal %s line %d unreadable: %s", path, n + 1, exc)
-        return out
+        return read_json_lines(state_dir / LEEWAY_JOURNAL,
+                               lambda r: (float(r["t_valid_s"]), float(r["east_mps"]), float(r["north_mps"]),
+                                          float(r["D_add_m2s"]), str(r.get("detail", ""))))
 
 
 def resume(station, state_dir: Path) -> dict[str, int]:
