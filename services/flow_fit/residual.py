@@ -3,7 +3,7 @@ Gaussian process on the velocity the Navier-Stokes surrogate leaves unexplained 
 drifters. Pure numerics, ENU metres, m/s.
 
 Model: the correction is the velocity of a stream function psi = c(d) g(x), u = dpsi/dy,
-v = -dpsi/dx (the sign convention of simulators.sea.truth), with
+v = -dpsi/dx (the sign convention the sea simulator uses), with
 - g a zero-mean Gaussian process with the squared-exponential kernel
   k(x, y) = s^2 exp(-|x - y|^2 / (2 L^2)), s = sigma_v L, so each velocity component of
   the uncorrected (c = 1) process has prior standard deviation sigma_v (m/s) and
