@@ -29,6 +29,17 @@ def eventually(pred, timeout_s: float = 10.0) -> bool:
     return bool(pred())
 
 
+def wait_for(cond, timeout_s: float = 20.0, step_s: float = 0.05):
+    """Poll ``cond`` until it returns something true (returned) or raise TimeoutError."""
+    t_end = time.time() + timeout_s
+    while time.time() < t_end:
+        v = cond()
+        if v:
+            return v
+        time.sleep(step_s)
+    raise TimeoutError("condition not met")
+
+
 def zenoh_refused(conf) -> bool:
     """True when the router refuses a Zenoh session opened with ``conf``."""
     import zenoh

@@ -17,20 +17,15 @@ from shared.clock import MissionClock
 from shared.keys import Keys
 from shared.leeway import LeewayFromWind
 from shared.messages import FlowField, GridSpec, ImageCapture, UavCommand, UavTelemetry, WindEstimate
+from conftest import wait_for
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 SCALE = 10.0
 
 
-def wait(cond, timeout=60.0, step=0.05):
-    t_end = time.time() + timeout
-    while time.time() < t_end:
-        v = cond()
-        if v:
-            return v
-        time.sleep(step)
-    raise TimeoutError("condition not met")
+def wait(cond, timeout_s: float = 60.0):
+    return wait_for(cond, timeout_s)
 
 
 class Uavs(threading.Thread):

@@ -15,6 +15,7 @@ from shared.keys import Keys
 from shared.messages import (ActionAck, FieldSnapshot, FlowField, GridSpec, ImageCapture, OperatorAction,
                              ServiceStatus, UavCommand, UavTelemetry)
 from shared.scenario import load_scenario
+from conftest import wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -26,14 +27,8 @@ def scenario():
     return load_scenario()
 
 
-def wait(cond, timeout=20.0, step=0.05):
-    t_end = time.time() + timeout
-    while time.time() < t_end:
-        v = cond()
-        if v:
-            return v
-        time.sleep(step)
-    raise TimeoutError("condition not met")
+def wait(cond, timeout_s: float = 20.0):
+    return wait_for(cond, timeout_s)
 
 
 class Telemetry(threading.Thread):

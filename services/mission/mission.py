@@ -15,6 +15,7 @@ services.mission.drifters writes its outputs (fixes, truth, track map) and summa
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import logging
@@ -26,7 +27,7 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from services.mission import drifters, report
 from services.mission.record import BusRecorder
@@ -200,6 +201,26 @@ def _progress_line(scenario: Scenario, clock: MissionClock, rec) -> str:
             f"captures {sum(c.success for c in caps)}/{len(caps)}  target detections {dets}")
 
 
+@contextlib.contextmanager
+def _recording(sup: ProcessSupervisor, net: Network, keys: Keys) -> Iterator[BusRecorder]:
+    """The supervisor's services started and a recorder of the whole key space on the bus;
+    all of it closed and stopped afterwards, whatever happened."""
+    from shared.bus import Bus
+
+    bus = rec = None
+    try:
+        sup.start()
+        bus = Bus(mode="client", connect=[net.router_connect])
+        rec = BusRecorder(bus, keys)
+        yield rec
+    finally:
+        if rec is not None:
+            rec.close()
+        if bus is not None:
+            bus.close()
+        sup.stop()
+
+
 def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> dict[str, Any]:
     """Run one mission end to end; returns the metrics (also in ``run_dir/metrics.json``)."""
     wall0 = time.time()
@@ -224,14 +245,8 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
           f"{scenario.unix_to_clock(mission.end_s)}), {len(mission.uavs)} UAV(s), strategy {opts.strategy}; "
           f"drift from {scenario.unix_to_clock(t0)} at x{opts.drift_scale:g}, search at x{opts.search_scale:g}; "
           f"-> {run_dir}", flush=True)
-    from shared.bus import Bus
-
-    bus = rec = None
     wall_search = [None, None]
-    try:
-        sup.start()
-        bus = Bus(mode="client", connect=[net.router_connect])
-        rec = BusRecorder(bus, keys)
+    with _recording(sup, net, keys) as rec:
         rec_t0 = time.time()
         rec.record.search_start_s = mission.start_s
         web = next((s for s in plan if s.name == "web"), None)
@@ -273,12 +288,6 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
         if opts.on_end is not None:
             opts.on_end(ctx)
         restarts = {c.spec.name: c.restarts for c in sup.children}
-    finally:
-        if rec is not None:
-            rec.close()
-        if bus is not None:
-            bus.close()
-        sup.stop()
     record = rec.record
     wall = time.time() - wall0
     rec_wall = max(1e-6, time.time() - rec_t0)
@@ -310,16 +319,10 @@ def _run_drifters(opts: MissionOptions, stop: threading.Event, wall0: float, run
                   t_start: float) -> dict[str, Any]:
     """``drifters_only``: record ``duration_s`` of the drifter pipeline from when every
     service is ready; returns the summary (also ``run_dir/summary.json``)."""
-    from shared.bus import Bus
-
     t_end = t_start + opts.duration_s
     log.info("demo: %s drifters from %s for %.0f s at %gx -> %s", scenario.name, scenario.unix_to_clock(t_start),
              opts.duration_s, opts.drift_scale, run_dir)
-    bus = rec = None
-    try:
-        sup.start()
-        bus = Bus(mode="client", connect=[net.router_connect])
-        rec = BusRecorder(bus, keys)
+    with _recording(sup, net, keys) as rec:
         ctx = MissionContext(sup, clock, rec, scenario, keys, run_dir)
         t_ready_end = time.monotonic() + opts.ready_timeout_s
         while not all(c.state == "ready" for c in sup.children):
@@ -354,12 +357,6 @@ def _run_drifters(opts: MissionOptions, stop: threading.Event, wall0: float, run
         if opts.on_end is not None:
             opts.on_end(ctx)
         restarts = {c.spec.name: c.restarts for c in sup.children}
-    finally:
-        if rec is not None:
-            rec.close()
-        if bus is not None:
-            bus.close()
-        sup.stop()
     t_end = min(t_end, clock.now())
     summary: dict[str, Any] = {
         "scenario": scenario.name, "mission_id": opts.mission_id, "start": scenario.unix_to_clock(t_start),
