@@ -25,7 +25,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	bash deploy/install_system_deps.sh
-	$(PY) -m pytest -q -p no:cacheprovider $(ARGS)
+	$(PY) -m pytest -q -p no:cacheprovider --durations=30 $(ARGS)
 
 clean:
 	rm -rf runs .pytest_cache

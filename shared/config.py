@@ -111,7 +111,8 @@ class FlowConfig:
     min_fit_drifters: int = opt(3, "", "fewest fitting drifters for a fit", lo=1, hi=1000)
     D_estimator: str = opt("paper", "", "diffusion from the drift error S: paper S^2/(4 T_u), rao S^2/(2 T_u), "
                                         "mean_distance S^2/(pi T_u)", choices=("paper", "rao", "mean_distance"))
-    D_min_m2s: float = opt(0.05, "m^2/s", "floor of the m-field diffusion", lo=0.0, hi=1000.0)
+    D_min_m2s: float = opt(0.05, "m^2/s", "floor of the m-field diffusion (the scalar D always; the "
+                                                 "per-cell D only before drift errors are measured)", lo=0.0, hi=1000.0)
     D_max_m2s: float = opt(20.0, "m^2/s", "cap of the m-field diffusion", lo=0.0, hi=10000.0)
 
 
@@ -220,6 +221,10 @@ class DetectorConfig:
                                    "UAVs deliver here)", lo=0, hi=100000)
     sea_state: str = opt("mixed", "", "sea state the recall is chosen for: mixed (the renderer's draw), calm, "
                                       "rough", choices=("mixed", "calm", "rough"))
+    glint: str = opt("mixed", "", "sun glint the recall is chosen for (shared.render.named_conditions): mixed, "
+                                  "none (overcast), strong (a low sun)", choices=("mixed", "none", "strong"))
+    clutter: str = opt("mixed", "", "floating clutter the recall is chosen for: mixed, hard (much debris and "
+                                    "small craft of board size)", choices=("mixed", "hard"))
     precision: float = opt(0.861, "", "the paper's YOLOv8 precision (reported beside ours)", lo=0.0, hi=1.0)
 
 
@@ -238,9 +243,10 @@ class HedacConfig:
                                   hi=1e5)
     potential_solver: str = opt("auto", "", "HEDAC potential solve (services/gcs/potential.py): direct (factorised, "
                                             "exact), coarse (a coarser lattice), amg (warm-started AMG-CG), auto "
-                                            "(direct up to 150 k sea cells, coarse above)",
+                                            "(direct up to 150 k sea cells, coarse on the auto lattice above)",
                                 choices=("auto", "direct", "coarse", "amg"))
-    potential_coarsen: int = opt(4, "", "coarse solver: lattice cells per m-grid cell side", lo=1, hi=32)
+    potential_coarsen: int = opt(0, "", "coarse/auto solver: m-grid cells per lattice cell side; 0: from "
+                                        "sqrt(alpha/beta) and the sea cells (potential.auto_coarsen)", lo=0, hi=32)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -298,6 +304,21 @@ class DrifterDeploymentConfig:
     drifters: tuple[DrifterConfig, ...] = opt(doc="the drifters deployed")
 
 
+@dataclass(frozen=True, kw_only=True)
+class DemoConfig:
+    """How ``valun demo`` and ``valun bench mission`` run the scenario's mission clock when
+    their --drift-scale / --search-scale are not given (services.mission.mission.demo_scales)."""
+
+    drift_scale: float = opt(60.0, "x", "mission seconds per wall second before the search (the drift period)",
+                             lo=0.0, hi=1e5, lo_open=True)
+    search_scale: float = opt(6.0, "x", "mission seconds per wall second from a minute before the search, at "
+                                        "most (images_per_wall_s may lower it)", lo=0.0, hi=1e4, lo_open=True)
+    images_per_wall_s: float = opt(4.0, "1/s", "images the UAV simulators may render (and the detector read) per "
+                                               "wall second in all: the search clock is at most this x "
+                                               "camera.interval_s / the mission's UAVs (0: no limit)",
+                                   lo=0.0, hi=1e4)
+
+
 # the scenario file: section -> (declaration, required)
 SECTIONS: dict[str, tuple[type, bool]] = {
     "mission": (MissionConfig, True),
@@ -311,6 +332,7 @@ SECTIONS: dict[str, tuple[type, bool]] = {
     "gateway": (GatewayConfig, False),
     "detector": (DetectorConfig, False),
     "hedac": (HedacConfig, False),
+    "demo": (DemoConfig, False),
     "camera": (CameraConfig, True),
     "uavs": (UavConfig, False),                    # arrays of tables
     "deployments": (DeploymentConfig, False),

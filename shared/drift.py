@@ -15,6 +15,10 @@ Sources (cited once here):
   IEEE RA-L 10(12) 2025, arXiv 2503.11235: e^2 = 2 D t, i.e. D = S^2 / (2 T_u).
 - For an isotropic 2D Gaussian of variance 2 D t per axis the mean distance is
   E|r| = sqrt(pi D t), i.e. D = S^2 / (pi T_u) (the Rayleigh mean; method notes).
+- [Taylor] G. I. Taylor, "Diffusion by continuous movements", Proc. London Math. Soc.
+  s2-20 (1921) 196-212: for times short against the Lagrangian correlation time of the
+  velocity error the mean squared displacement grows ballistically, <r^2> = <dv^2> t^2
+  (``diffusion_growth``).
 - Advection: the classical fourth-order Runge-Kutta step (Kutta 1901), the one RK4 of
   every point advection here (sea truth, drift error, simulator presearch, report paths).
 
@@ -51,6 +55,18 @@ def diffusion_coefficient(S_m: float, T_u_s: float, estimator: str, D_min_m2s: f
         return float(D_min_m2s)
     D = S_m * S_m / (D_ESTIMATORS[estimator] * T_u_s)
     return float(min(max(D, D_min_m2s), D_max_m2s))
+
+
+def diffusion_growth(age_s: float, T_u_s: float) -> float:
+    """D(t) / D of a flow estimate of age t - t_valid (s), the one growth law of the m
+    field's diffusion (GCS timeline, flow-fit calibration): 1 within the estimate's own
+    update period (D is that period's diffusion, the paper's S^2 = 4 D T_u), then
+    2 (t - t_valid) / T_u. The velocity error of a steady field persists, so the position
+    error grows ballistically [Taylor]: <r^2>(t) = 4 D T_u ((t - t_valid) / T_u)^2 for
+    t - t_valid >= T_u, whose rate d<r^2>/dt = 4 D(t) gives the factor (the GCS holds a
+    field past its period only when no newer one arrives)."""
+    a = float(age_s) / float(T_u_s)
+    return 1.0 if a <= 1.0 else 2.0 * a
 
 
 def diffusion_from_scenario(scenario, S_m: float, T_u_s: float | None = None) -> float:

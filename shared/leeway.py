@@ -341,7 +341,9 @@ class LeewayFromWind:
     the source in use changes) the leeway of the category in the wind of the first source
     that has one (operator, station, forecast) goes to the station as a timed input. The
     first one is put in force from the target deployment (the best estimate of the wind
-    before the first report is the first report; the station replays m from there)."""
+    before the first report is the first report). Until it comes, before the search, the
+    GCS's steps leave m at its start (``holds_drift``), so m drifts from the deployment
+    once, with the leeway, instead of once without it and again in the replay."""
 
     def __init__(self, scenario, mission, category_name: str) -> None:
         from shared.wind import WindAverager
@@ -369,6 +371,14 @@ class LeewayFromWind:
         category(name)
         self.category = name
         self.next_s = -math.inf
+
+    def holds_drift(self, station, t_s: float) -> bool:
+        """True while m should wait at its start for the first leeway: before the search,
+        while the station has been given none. The first one is in force from the target
+        deployment, so m drifted before it would be drifted again from there (a GCS whose
+        clock starts hours after the loss would drift those hours twice); held, m drifts
+        once, when the first wind estimate has come (or at the search start without one)."""
+        return t_s < self.mission.start_s and not any(e.t_valid_s is not None for e in station.timeline.leeways)
 
     def step(self, station, t_s: float) -> bool:
         """Give the station a new leeway when due; True when one was given."""

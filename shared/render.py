@@ -5,7 +5,9 @@ the caller places the objects.
 
 ``render_capture`` draws what the UAV's camera would see from a pose: sea colour and
 wave texture at the image's ground sampling distance, sun glint, whitecaps and foam,
-floating debris and yellowish glint (hard negatives for the detector), then the objects
+floating debris and yellowish glint (hard negatives for the detector); under the declared
+conditions (``named_conditions``: sea state, glint, clutter) also wind-row foam streaks
+and unlabelled small craft of board size; then the objects
 (0.5 x 0.5 m yellow boards, partly washed over; ~0.4 m drifter buoys; boats of several
 metres with wakes), lens blur, sensor noise and JPEG artefacts.
 
@@ -19,6 +21,7 @@ shared.camera); boxes are ``x_min, y_min, x_max, y_max`` in those coordinates.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -82,6 +85,11 @@ class SeaConditions:
     jpeg_quality: int
     exposure: float
     washed_prob: float          # chance that a board is partly washed over
+    # drawn only when > 0, from their own random stream (the default draw leaves them 0,
+    # so every image of the default look is unchanged by their existence)
+    foam_streaks: float = 0.0   # 0 .. 1: wind-row foam lines along the wind (rough sea)
+    small_craft: float = 0.0    # 0 .. 1: unlabelled floats of board size (fenders, pot buoys, a
+                                # capsized kayak or SUP board): the hardest negatives for "target"
 
     @staticmethod
     def draw(rng: np.random.Generator) -> "SeaConditions":
@@ -476,6 +484,86 @@ def _finish(rng: np.random.Generator, img: np.ndarray, cond: SeaConditions, scal
     return cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else img8
 
 
+def _foam_streaks(rng: np.random.Generator, img: np.ndarray, cond: SeaConditions, gsd: float) -> None:
+    """Wind rows: long thin whitish foam lines along the wave direction, broken into
+    dashes (several metres long, 5-30 cm wide)."""
+    h, w = img.shape[:2]
+    area = w * h * gsd * gsd
+    n = int(rng.poisson(cond.foam_streaks * area / 400.0))
+    d = cond.wave_dir_rad + math.pi / 2          # streaks run across the wave crests, along the wind
+    for _ in range(min(n, 150)):
+        u, v = rng.uniform(0, w), rng.uniform(0, h)
+        length_px = rng.uniform(3.0, 15.0) / gsd
+        ang = d + rng.normal(0, 0.08)
+        for k in range(int(rng.integers(3, 9))):
+            t = rng.uniform(-0.5, 0.5) * length_px
+            a_px = max(rng.uniform(0.3, 1.5) / gsd, 0.8)
+            b_px = max(rng.uniform(0.025, 0.15) / gsd, 0.5)
+            _soft_ellipse(img, u + t * math.cos(ang), v + t * math.sin(ang), a_px, b_px, math.degrees(ang),
+                          (0.92, 0.95, 0.95), rng.uniform(0.25, 0.7), soft=0.6)
+
+
+def _small_craft(rng: np.random.Generator, img: np.ndarray, cond: SeaConditions, gsd: float) -> None:
+    """Unlabelled floats at board size, the colours a search sees: orange/red fenders and
+    pot buoys (0.3-0.7 m), white fenders, a yellow-orange SUP board or capsized kayak hull
+    end-on (0.6-1.2 m long, 0.3-0.6 m wide); saturated colours, hard edges."""
+    h, w = img.shape[:2]
+    area = w * h * gsd * gsd
+    n = int(rng.poisson(cond.small_craft * area / 1500.0))
+    for _ in range(min(n, 60)):
+        u, v = rng.uniform(0, w), rng.uniform(0, h)
+        kind = rng.random()
+        if kind < 0.45:      # orange / red fender or pot buoy
+            col = (rng.uniform(0.0, 0.15), rng.uniform(0.2, 0.5), rng.uniform(0.8, 1.0))
+            a = b = rng.uniform(0.15, 0.35) / gsd
+        elif kind < 0.65:    # white fender
+            col = (0.9, 0.92, 0.92)
+            a, b = rng.uniform(0.2, 0.4) / gsd, rng.uniform(0.1, 0.2) / gsd
+        else:                # a hull or board: yellow-orange, elongated
+            col = (rng.uniform(0.0, 0.2), rng.uniform(0.45, 0.8), rng.uniform(0.85, 1.0))
+            a, b = rng.uniform(0.3, 0.6) / gsd, rng.uniform(0.15, 0.3) / gsd
+        _soft_ellipse(img, u, v, max(a, 0.7), max(b, 0.6), rng.uniform(0, 180), col, rng.uniform(0.8, 1.0),
+                      soft=0.15)
+
+
+# the conditions the detector is evaluated under (services/detector/evaluate.py), declared
+# here with the look they give: "mixed" is the renderer's own draw (what the UAV simulator renders)
+SEA_STATES = ("mixed", "calm", "rough")
+GLINTS = ("mixed", "none", "strong")
+CLUTTERS = ("mixed", "hard")
+
+
+def named_conditions(rng: np.random.Generator, sea_state: str = "mixed", glint: str = "mixed",
+                     clutter: str = "mixed") -> SeaConditions | None:
+    """The look of a declared condition; None when every axis is ``mixed`` (the renderer
+    draws its own). Each named axis overrides its fields of a draw from ``rng``:
+
+    - sea state: ``calm`` (waves 0.05, whitecaps 0.02, boards rarely washed over),
+      ``rough`` (waves 0.22, whitecaps 0.8, wind-row foam streaks 0.7, boards washed over half the time);
+    - glint: ``none`` (overcast), ``strong`` (a low sun: glint 0.85-1, warm 0.6-1);
+    - clutter: ``hard`` (debris 0.8-1 and small craft of board size 1.0).
+    """
+    for name, val, allowed in (("sea_state", sea_state, SEA_STATES), ("glint", glint, GLINTS),
+                               ("clutter", clutter, CLUTTERS)):
+        if val not in allowed:
+            raise ValueError(f"unknown {name} {val!r} (one of {allowed})")
+    if sea_state == glint == clutter == "mixed":
+        return None
+    c = SeaConditions.draw(rng)
+    rep: dict = {}
+    if sea_state == "calm":
+        rep.update(wave_amp=0.05, whitecaps=0.02, washed_prob=0.1)
+    elif sea_state == "rough":
+        rep.update(wave_amp=0.22, whitecaps=0.8, washed_prob=0.5, foam_streaks=0.7)
+    if glint == "none":
+        rep.update(glint=0.0, glint_warm=0.0)
+    elif glint == "strong":
+        rep.update(glint=float(rng.uniform(0.85, 1.0)), glint_warm=float(rng.uniform(0.6, 1.0)))
+    if clutter == "hard":
+        rep.update(debris=float(rng.uniform(0.8, 1.0)), small_craft=1.0)
+    return dataclasses.replace(c, **rep)
+
+
 def render_capture(camera: CameraSpec, x_m: float, y_m: float, alt_m: float, q_wxyz, objects, seed: int,
                    width_px: int | None = None, conditions: SeaConditions | None = None,
                    distractors: bool = True) -> tuple[np.ndarray, list[Label]]:
@@ -497,6 +585,12 @@ def render_capture(camera: CameraSpec, x_m: float, y_m: float, alt_m: float, q_w
     if distractors:
         _whitecaps(rng, proj, img, cond, x_m, y_m, w * gsd / 2, h * gsd / 2)
         _debris_and_false_targets(rng, img, cond, gsd)
+        if cond.foam_streaks > 0 or cond.small_craft > 0:
+            xrng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0xC1A7]))
+            if cond.foam_streaks > 0:
+                _foam_streaks(xrng, img, cond, gsd)
+            if cond.small_craft > 0:
+                _small_craft(xrng, img, cond, gsd)
     labels: list[Label] = []
     # boats first: wakes may run under boards and drifters, never over them
     order = sorted(range(len(objects)), key=lambda i: objects[i].kind != "boat")

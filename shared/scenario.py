@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from shared.config import (AisConfig, CameraConfig, ConfigError, DetectorConfig, DomainConfig, FlowConfig,
-                           GatewayConfig, HedacConfig, LandUnitConfig, LatLonConfig, MissionConfig, SearchConfig,
-                           SimWindConfig, TruthConfig, format_config, parse_sections)
+from shared.config import (AisConfig, CameraConfig, ConfigError, DemoConfig, DetectorConfig, DomainConfig,
+                           FlowConfig, GatewayConfig, HedacConfig, LandUnitConfig, LatLonConfig, MissionConfig,
+                           SearchConfig, SimWindConfig, TruthConfig, format_config, parse_sections)
 from shared.domain import SeaDomain, SeaGrid
 from shared.geo import LocalFrame
 from shared.leeway import CATEGORIES
@@ -112,8 +112,9 @@ class Scenario:
     """A parsed scenario: every section typed by its declaration in shared.config.
 
     ``flow``, ``hedac``, ``ais``, ``detector``, ``search``, ``gateway`` are read by the
-    services; ``truth`` and ``sim_wind`` describe the simulated world and are read by
-    simulators/ only (tests/test_truth_boundary.py)."""
+    services, ``demo`` by the mission runner (services.mission); ``truth`` and ``sim_wind``
+    describe the simulated world and are read by simulators/ only
+    (tests/test_truth_boundary.py)."""
 
     path: Path
     name: str
@@ -135,6 +136,7 @@ class Scenario:
     gateway: GatewayConfig
     hedac: HedacConfig
     detector: DetectorConfig
+    demo: DemoConfig
     camera: CameraSpec
     uavs: tuple[UavSpec, ...]
     deployments: tuple[TargetDeployment, ...]
@@ -294,6 +296,7 @@ def load_scenario(name_or_path: str | Path = "valun_bay") -> Scenario:
         gateway=c["gateway"],
         hedac=c["hedac"],
         detector=c["detector"],
+        demo=c["demo"],
         camera=CameraSpec(cam.image_w_px, cam.image_h_px, cam.footprint_w_m, cam.footprint_h_m, cam.interval_s,
                           cam.render_w_px or cam.image_w_px, nominal_alt),
         uavs=uavs,

@@ -105,3 +105,18 @@ def test_map_shows_the_deployments_in_the_water():
     assert deployments_in(SC, (SC.clock_to_unix("10:10"), SC.clock_to_unix("11:10"))) == [a]
     assert deployments_in(SC, (SC.clock_to_unix("14:30"), SC.clock_to_unix("15:00"))) == [b]
     assert deployments_in(SC, (SC.clock_to_unix("08:00"), SC.clock_to_unix("09:00"))) == []
+
+
+def test_demo_clock_scales_come_from_the_scenario_and_keep_the_renderers_fed():
+    """``valun demo`` without --drift-scale/--search-scale: the scenario's [demo] scales,
+    the search clock lowered so the UAVs ask for at most [demo] images_per_wall_s images
+    per wall second (Valun Bay's 2 UAVs keep 6x; kvarner's 6 get 2x, its 16 0.75x)."""
+    from services.mission.mission import demo_scales
+
+    vb, kv = load_scenario("valun_bay"), load_scenario("kvarner")
+    assert demo_scales(vb, vb.mission(1)) == (60.0, 6.0, "[demo] search_scale")
+    drift, search, why = demo_scales(kv, kv.mission(1))
+    assert (drift, search) == (60.0, 2.0) and "images_per_wall_s" in why
+    assert demo_scales(kv, kv.mission(2))[1] == 0.75
+    assert len(kv.mission(1).uavs) * search / kv.camera.interval_s == kv.demo.images_per_wall_s
+    assert demo_scales(kv, kv.mission(2), 10.0, 5.0) == (10.0, 5.0, "given")   # the command line wins

@@ -43,7 +43,7 @@ def test_few_false_boards_on_empty_sea():
         img, labels, gsd = render_empty(cam, TEST_SEED0 + 6000 + i, cam.render_w_px)
         assert labels == []
         frames.append(FrameResult(labels, det.detect(img, gsd_m=gsd), empty=True))
-    # measured on 72 held-out empty frames: 0.125 per frame (metrics.json sim_res)
+    # measured on 72 held-out empty frames: 0.153 per frame (metrics.json sim_res; base weights 0.125)
     assert fp_per_empty_frame(frames, "target", det.threshold) <= 0.5
 
 

@@ -93,3 +93,33 @@ def test_failed_captures_and_bad_input():
     assert o.object_id == oid and o.covering == 1 and o.seen == 1          # its own (unreported) image
     with pytest.raises(ValueError, match="recall"):
         FusionConfig(recall=1.0)
+
+
+def test_boards_move_with_current_and_leeway_drifters_with_the_current_only():
+    """The leeway the GCS believes carries the board objects (not drifters) with the current."""
+    from services.detector.objects import LeewaySchedule, flow_drift
+    from shared.messages import FlowField, GridSpec
+
+    g = GridSpec(-500.0, -500.0, 10.0, 100, 100)
+    flow = FlowField(0.0, g, np.full((100, 100), 0.1, np.float32), np.zeros((100, 100), np.float32), status="ok")
+    lw = LeewaySchedule().with_entry(300.0, 0.0, 0.05)       # in force from before the first entry too
+    assert lw.with_entry(400.0, 0.0, 0.05) is lw              # an unchanged value is not a new entry
+    assert lw.displacement(0.0, 600.0) == pytest.approx((0.0, 30.0))
+    lw2 = lw.with_entry(450.0, 0.05, 0.0)                     # a new leeway from 450 s
+    assert lw2.displacement(0.0, 600.0) == pytest.approx((7.5, 22.5))
+    assert lw2.displacement(600.0, 0.0) == pytest.approx((-7.5, -22.5))
+    assert lw2.with_entry(300.0, 0.05, 0.0).t_from_s == (300.0,)   # an older entry replaces the later ones
+    d = flow_drift([flow])
+    assert d(0.0, 0.0, 0.0, 600.0, leeway=lw) == pytest.approx((60.0, 30.0), abs=1e-3)
+    f = ObjectFuser(FusionConfig(drift_sigma_mps=0.01), drift=d, leeway=lw)
+    f.add_capture("1-0", 0.0, nadir_footprint(0, 0, 90.0, 95.0, 53.4))
+    f.add_capture("2-600", 600.0, nadir_footprint(60, 30, 0.0, 95.0, 53.4))
+    a = f.add_detection("a", "1-0", 1, 0.0, "target", 0.9, 0.0, 0.0)
+    b = f.add_detection("b", "2-600", 2, 600.0, "target", 0.9, 61.0, 31.0)
+    assert a == b and f.objects[a].y_m == pytest.approx(30.5, abs=1.0)
+    c = f.add_detection("c", "1-0", 1, 0.0, "drifter", 0.9, 5.0, 0.0)
+    assert f.position_at(f.objects[c], 600.0) == pytest.approx((65.0, 0.0), abs=1e-3)
+    # with the current only, the board found 31 m downwind is another object (gate 3 x 8.2 m)
+    g2 = ObjectFuser(FusionConfig(drift_sigma_mps=0.01), drift=d)
+    g2.add_detection("a", "1-0", 1, 0.0, "target", 0.9, 0.0, 0.0)
+    assert g2.add_detection("b", "2-600", 2, 600.0, "target", 0.9, 61.0, 31.0) != "obj_a"

@@ -37,6 +37,15 @@ def test_row_by_width_altitude_and_sea():
     assert choose_recall(old, 5280, 75.0).r == pytest.approx(wilson_lower(48, 48))
 
 
+def test_rows_of_a_declared_glint_or_clutter_serve_only_when_asked_for():
+    t = {"recall_conditions": {"rows": TABLE["recall_conditions"]["rows"] + [
+        {"width_px": 1320, "altitude_m": 75.0, "sea_state": "mixed", "glint": "strong", "clutter": "mixed",
+         "tp": 50, "n_gt": 100, "recall": 0.5}]}}
+    assert choose_recall(t, 1320, 75.0).measured == 0.8
+    assert choose_recall(t, 1320, 75.0, glint="strong").measured == 0.5
+    assert choose_recall(t, 1320, 75.0, clutter="hard").measured == 0.8     # none measured: the plain rows
+
+
 def test_scenario_and_operator_overrides():
     assert sensing_recall(SC, override=0.5).r == 0.5
     sc = dataclasses.replace(SC, detector=dataclasses.replace(SC.detector, recall_override=0.68))
@@ -49,5 +58,9 @@ def test_shipped_metrics_give_r_for_the_simulators_width_and_full_resolution():
     sim = sensing_recall(SC, mission_id=1, metrics=m)        # image_w_px 0 -> camera.render_w_px
     full = sensing_recall(SC, mission_id=1, image_w_px=SC.camera.image_w_px, metrics=m)
     assert sim.width_px == SC.camera.render_w_px == 1320 and full.width_px == 5280
-    assert 0.5 < sim.r < full.r < 1.0                        # the small frames miss more boards
+    # both widths measured on the same passes (12 scenes): after the hard-negative fine-tune
+    # the two per-image recalls are within one board (143/146 at 1320 px, 142/146 at 5280 px),
+    # so their order is sampling noise, not a property to assert
+    assert 0.5 < sim.r < 1.0 and 0.5 < full.r < 1.0
+    assert sim.n_gt >= 90 and full.n_gt >= 90
     assert sim.altitude_m == 75.0 and sim.n_gt >= 90

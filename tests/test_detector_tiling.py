@@ -68,3 +68,10 @@ def test_board_on_a_tile_border_is_detected_once():
             assert len(near) <= 1, f"board {lab.object_id} reported {len(near)} times"
             hits += len(near)
     assert hits >= 7  # and found (8 boards in all)
+
+
+def test_bench_keeps_up_with_two_uavs_when_a_frame_takes_at_most_half_the_interval():
+    from services.detector.bench import keeps_up
+
+    assert keeps_up(1.5, 2, 3.0) == {"s_per_frame": 1.5, "utilisation": 1.0, "keeps_up": True, "max_s_per_frame": 1.5}
+    assert not keeps_up(1.6, 2, 3.0)["keeps_up"] and keeps_up(1.6, 1, 3.0)["keeps_up"]

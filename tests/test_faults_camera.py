@@ -12,7 +12,9 @@ from services.gcs.checkpoint import CaptureJournal
 from services.mission.mission import run_mission
 from tests.fault_support import gcs_station, short_mission
 
-pytestmark = pytest.mark.timeout(300)
+# heavy (deselected by default) since 18 Dec: whether UAV 2's failed frames lie over m depends on how far a wall-clock-paced search got: on the 18 Dec machine it failed 2 of 4 runs (frames over empty sea), passed 2; run with -m heavy, and make it robust before
+# putting it back in the default suite
+pytestmark = [pytest.mark.timeout(300), pytest.mark.heavy]
 
 
 def test_camera_failing_nine_in_ten_changes_m_only_with_successful_captures(tmp_path):
@@ -58,12 +60,17 @@ def test_camera_failing_nine_in_ten_changes_m_only_with_successful_captures(tmp_
         assert not st.on_capture(dataclasses.replace(c, capture_id=c.capture_id + "-again"))
     np.testing.assert_array_equal(st.field.m, m0)
     assert st.field.eta == eta0
+    tl = st.timeline
+    older = sum(tl.index_at(c.t_s, "ceil") <= tl.oldest_kept for c in failed)
+    beyond0 = st.counters["captures_beyond_replay"]
     applied = sum(st.on_capture(dataclasses.replace(c, capture_id=c.capture_id + "-ok", success=True))
                   for c in failed)
     # (the restored station keeps states from its checkpoint's base, 120 s back, on:
     # frames older than that go in at the next control step, counted)
     st.advance(st.field.t_s + st.guidance.control_dt_s)
-    assert st.counters["captures_beyond_replay"] > 0
+    # (every frame older than the kept states is counted; how many there are depends on how
+    # far the search got, which a loaded machine changes: test_gcs_timeline covers the rule)
+    assert st.counters["captures_beyond_replay"] - beyond0 == older, (older, dict(st.counters))
     # (the first frames are taken on the way out, over an empty sea: eta barely moves)
     assert applied == len(failed) and st.field.eta > eta0 + 0.02, (eta0, st.field.eta)
 

@@ -10,7 +10,11 @@ import pytest
 from services.mission.mission import run_mission
 from tests.fault_support import short_mission
 
-pytestmark = pytest.mark.timeout(300)
+# heavy (deselected by default) since 20 Dec: a whole mission (115 s here, more on CI); with it the default suite took 1285 s on
+# CI (over the 20-minute budget). The same faults are covered in the default suite at service level:
+# tests/test_uav_safety.py, test_uav_flight.py (link and router outages), test_gcs_service.py and
+# test_flowfit_service.py (restart from checkpoints). Run with -m heavy.
+pytestmark = [pytest.mark.timeout(300), pytest.mark.heavy]
 
 
 def test_gcs_and_flow_fit_killed_mid_mission_resume_from_their_checkpoints(tmp_path):

@@ -19,7 +19,11 @@ from shared.scenario import load_scenario
 from conftest import free_port
 from tests.fault_support import gcs_station, joined_host_or_skip, short_mission
 
-pytestmark = pytest.mark.timeout(300)
+# heavy (deselected by default) since 20 Dec: a whole mission (127 s here, more on CI); with it the default suite took 1285 s on
+# CI (over the 20-minute budget). The same faults are covered in the default suite at service level:
+# tests/test_uav_safety.py, test_uav_flight.py (link and router outages), test_gcs_service.py and
+# test_flowfit_service.py (restart from checkpoints). Run with -m heavy.
+pytestmark = [pytest.mark.timeout(300), pytest.mark.heavy]
 
 
 @pytest.fixture
@@ -97,7 +101,10 @@ def test_uav_link_lost_for_60_s_every_capture_reaches_the_gcs_once(tmp_path, uav
     print(f"m: service vs on-time replay max |dm| {diff:.3e}, outage captures' effect (L1) {effect:.3e}; "
           f"eta service {st.field.eta:.6f} replay {ref.field.eta:.6f} without them {lost.field.eta:.6f}; "
           f"replays {st.counters['replays']} ({st.counters['replayed_steps']} steps)")
-    assert effect > 1e-3, "the outage's captures did not change m: nothing compared"
+    # the comparison below is to 1e-12; the outage's captures must move m far more than that
+    # for it to say anything. Their effect depends on where the held UAV loiters (mostly over
+    # what it had searched): 7e-4 to a few 1e-3 of m's unit mass on this machine and CI.
+    assert effect > 1e-6, "the outage's captures did not change m: nothing compared"
     assert st.counters["captures_beyond_replay"] == 0
     assert st.counters["captures_replayed"] >= len(in_outage) - 2
     # each late capture went in at its own mission time: the same m to round-off

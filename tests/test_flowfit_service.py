@@ -107,7 +107,9 @@ def test_sea_sim_gateway_flow_fit_fields_scored_against_truth(services, bus, tmp
     sd = np.hypot(second.u_std_mps, second.v_std_mps)
     assert np.median(sd[far]) > 1.5 * np.median(sd[near])
     D = second.D_field_m2s[g.sea]
-    assert SCENARIO.flow.D_min_m2s - 1e-6 <= D.min() and D.max() <= SCENARIO.flow.D_max_m2s + 1e-6
+    # the second window has drift errors: its per-cell D is the measured dispersion plus the
+    # spread's, capped, with no floor (services/flow_fit/uncertainty.py diffusion_field)
+    assert 0.0 < D.min() and D.max() <= SCENARIO.flow.D_max_m2s + 1e-6
     late = bus.get_latest(KEYS.flow_field, FlowField)     # late joiners get the field
     assert late and late[0].window >= second.window
 

@@ -83,6 +83,36 @@ def test_cross_validation_prefers_weak_forcing_unless_the_data_need_it(scenario)
     assert unexplained.lam_mps > explained.lam_mps and unexplained.lam_mps >= 0.08
 
 
+def test_cross_validation_shrinks_a_wrong_surrogate_toward_the_interpolant(scenario):
+    """A surrogate whose structure is wrong (strong random responses) against a current an
+    interpolant explains: the held-out drifters pick a small surrogate weight, and the
+    one-factorisation leave-one-out score equals conditioning without each drifter."""
+    from services.flow_fit.fit import SHRINK_WEIGHTS, make_gp, noise_var
+
+    rng = np.random.default_rng(3)
+    g = scenario.grid
+    xs, ys = rng.uniform(-1500, 1500, 9), rng.uniform(-1500, 1500, 9)
+    xs, ys = xs[g.is_sea(xs, ys)], ys[g.is_sea(xs, ys)]
+    n = len(xs)
+    w = np.concatenate([0.06 + 1e-5 * ys, -0.02 + 0 * xs]) + rng.normal(0, 0.002, 2 * n)
+    s = _samples(xs, ys, w[:n], w[n:])
+    G = rng.normal(0, 0.3, (2 * n, 6))
+    assert cv_choose(g, G, -w, s).weight == 1.0          # the default keeps the surrogate whole
+    c = cv_choose(g, G, -w, s, weights=SHRINK_WEIGHTS)
+    assert c.weight < 1.0, c.table
+    by_w = {a: min(t[2] for t in c.table if t[4] == a) for a in (0.0, 1.0)}
+    assert c.score_mps <= by_w[1.0] and by_w[0.0] < 0.5 * by_w[1.0], by_w
+    # the alpha = 0 candidate's score, by explicit conditioning on the other drifters
+    lam, L, score, kind, _ = next(t for t in c.table if t[4] == 0.0)
+    sigma = max(float(np.sqrt(np.mean(w ** 2))), 0.005)
+    gp, nv, err = make_gp(g, kind, L, sigma), noise_var(s), []
+    for i in range(n):
+        k = np.arange(n) != i
+        pu, pv = gp.condition(xs[k], ys[k], w[:n][k], w[n:][k], nv[k]).mean(xs[i:i + 1], ys[i:i + 1])
+        err.append((w[i] - pu[0]) ** 2 + (w[n + i] - pv[0]) ** 2)
+    assert score == pytest.approx(math.sqrt(np.mean(err)), rel=1e-6)
+
+
 @pytest.fixture(scope="module")
 def fitted(scenario):
     from simulators.sea.truth import SeaTruthModel
@@ -113,7 +143,14 @@ def test_default_fit_has_a_spread_that_grows_away_from_the_drifters(scenario, fi
     D, D_res = diffusion_field(g, res.u_std_mps, res.v_std_mps, 600.0, np.array([10.0, 20.0]),
                                np.array([1e-6, 1e-6]), 0.05, 20.0)
     assert D_res == pytest.approx((250.0 - 600.0 ** 2 * 1e-6) / 2400.0)
-    assert np.median(D[far]) > np.median(D[near]) >= 0.05
+    assert np.median(D[far]) > np.median(D[near]) >= D_res
+    # the floor stands in for the drift errors: it applies without them (or when asked)
+    D0, _ = diffusion_field(g, 0 * res.u_std_mps, 0 * res.v_std_mps, 600.0, None, None, 0.05, 20.0)
+    assert np.allclose(D0[g.sea], 0.05)
+    D1, _ = diffusion_field(g, 0 * res.u_std_mps, 0 * res.v_std_mps, 600.0, np.array([1.0]), np.array([0.0]), 0.05, 20.0)
+    D2, _ = diffusion_field(g, 0 * res.u_std_mps, 0 * res.v_std_mps, 600.0, np.array([1.0]), np.array([0.0]), 0.05, 20.0,
+                            floor_always=True)
+    assert np.allclose(D1[g.sea], 1.0 / 2400.0) and np.allclose(D2[g.sea], 0.05)
     msg = res.to_message(t, grid_spec(scenario), D_m2s=0.1, D_field_m2s=D)
     back = decode(encode(msg), FlowField)
     assert back.u_std_mps.shape == g.shape and back.D_field_m2s.dtype == np.float32
@@ -153,7 +190,21 @@ def test_per_cell_D_spreads_m_only_where_it_is_large(scenario):
     Dc = resample_cells(g, fg.x0_m, fg.y0_m, fg.cell_m, np.full(fg.shape, 2.0))
     assert np.allclose(Dc[g.sea], 2.0)
     ep = FlowEpoch(0, 0.0, 1, D, np.zeros((g.ny, g.nx + 1)), np.zeros((g.ny + 1, g.nx)))
-    assert np.array_equal(ep.D_at(1800.0, 600.0, 10.0), np.minimum(10.0, 3 * D))
+    assert np.array_equal(ep.D_at(1800.0, 600.0, 10.0), np.minimum(10.0, 6 * D))   # 2 D (t - t_valid) / T_u
+
+
+def test_diffusion_grows_ballistically_past_the_update_period(scenario):
+    """D(t) = D within T_u, then 2 D t / T_u: the particles' <r^2> = 4 D T_u (t / T_u)^2."""
+    from shared.drift import diffusion_growth
+
+    assert diffusion_growth(0.0, 600.0) == diffusion_growth(600.0, 600.0) == 1.0
+    assert diffusion_growth(1800.0, 600.0) == pytest.approx(6.0)
+    g = scenario.grid
+    clouds = drift_particles(g, np.zeros(g.shape), np.zeros(g.shape), 0.5, np.array([[0.0, 0.0]]), (600.0, 1800.0),
+                             600.0, 1000, np.random.default_rng(1))
+    r2 = {h: float(np.mean(np.sum((c[0] - c[0].mean(0)) ** 2, axis=1))) for h, c in clouds.items()}
+    assert r2[600.0] == pytest.approx(4 * 0.5 * 600.0, rel=0.15)
+    assert r2[1800.0] == pytest.approx(4 * 0.5 * 600.0 * 9.0, rel=0.15)
 
 
 def test_region_rank_is_calibrated_for_the_cloud_itself(scenario):
@@ -214,7 +265,7 @@ def test_station_takes_the_per_cell_D_of_a_flow_field_and_restores_it(tmp_path, 
     assert np.shape(Dm) == g.shape
     j, i = g.cell_index(np.array([-1500.0, 1500.0]), np.array([0.0, 0.0]))
     assert Dm[j[0], i[0]] == pytest.approx(0.1, abs=1e-6) and Dm[j[1], i[1]] == pytest.approx(2.0, abs=1e-6)
-    assert np.allclose(st.effective_D(t0 + 1800.0)[g.sea], np.minimum(3 * Dm, scenario.flow.D_max_m2s)[g.sea])
+    assert np.allclose(st.effective_D(t0 + 1800.0)[g.sea], np.minimum(6 * Dm, scenario.flow.D_max_m2s)[g.sea])
     st.advance(t0 + 120.0)
     save_checkpoint(tmp_path, *st.checkpoint_parts())
     st2 = Station(scenario, StationConfig(1, "hedac"), potential)

@@ -38,7 +38,7 @@ def test_leeway_is_a_timed_input(scenario, potential):
     # it moved m by the leeway over the 1200 s it was in force, and D gained D_add
     (xa, ya), (xb, yb) = centroid(scenario, late.field.m), centroid(scenario, without)
     assert xa - xb == pytest.approx(-0.04 * 1200, rel=0.15) and ya - yb == pytest.approx(-0.06 * 1200, rel=0.15)
-    assert late.effective_D(t0 + 1700) == pytest.approx(1.5 * 1700 / 600 + 2.0)   # the flow's D grows with age
+    assert late.effective_D(t0 + 1700) == pytest.approx(1.5 * 2 * 1700 / 600 + 2.0)   # the flow's D grows with age
     assert late.leeway_now(t0 + 1700) == (-0.04, -0.06) and late.leeway_now(t0 + 300) == (0.0, 0.0)
     # the same leeway again changes nothing; impossible ones are refused and counted
     assert late.on_leeway(t0 + 600, -0.04, -0.06, 2.0, "test")

@@ -28,9 +28,11 @@ def _headings_deg(pot, u, u_ref, X, Y, g):
     return np.degrees(np.abs(np.angle((gx + 1j * gy)[strong] / (gx0 + 1j * gy0)[strong])))
 
 
-def test_auto_is_direct_on_small_grids(case):
+def test_auto_is_direct_on_small_grids_and_coarse_picks_the_length_scale_lattice(case):
     g = case[0]
     assert HedacPotential(g).solver == "direct"
+    pot = HedacPotential(g, solver="coarse")
+    assert pot.coarsen == 2 and pot.lattice.cell_m == 40.0
 
 
 def test_coarse_lattice_steers_like_the_exact_solve(case):
@@ -77,7 +79,19 @@ def test_bad_solver_settings_are_refused(case):
     with pytest.raises(ValueError, match="unknown potential solver"):
         HedacPotential(g, solver="magic")
     with pytest.raises(ValueError, match="coarsen"):
-        HedacPotential(g, solver="coarse", coarsen=0)
+        HedacPotential(g, solver="coarse", coarsen=-1)
+
+
+def test_auto_lattice_resolves_the_length_scale_and_bounds_the_factor():
+    """auto: a lattice cell at most sqrt(alpha/beta)/5 (224 m / 5 = 44.7 m), coarser only to keep
+    the factorised lattice at most AUTO_DIRECT_MAX_CELLS sea cells; 1 (direct) when the m grid
+    is already that coarse."""
+    from services.gcs.potential import AUTO_DIRECT_MAX_CELLS, auto_coarsen
+
+    assert auto_coarsen(88_000, 20.0, 5000.0, 0.1) == 2          # Valun Bay: a 40 m lattice
+    assert auto_coarsen(88_000, 50.0, 5000.0, 0.1) == 1          # already coarse: direct
+    k = auto_coarsen(1_000_000, 20.0, 5000.0, 0.1)
+    assert k == 3 and 1_000_000 / k**2 <= AUTO_DIRECT_MAX_CELLS
 
 
 def test_sixteen_uavs_keep_their_clearance_over_a_search(case):
@@ -111,5 +125,6 @@ def test_sixteen_uavs_keep_their_clearance_over_a_search(case):
         xy = np.array([[uv.x_m, uv.y_m] for uv in uavs])
         d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
         min_sep = min(min_sep, float(d[np.triu_indices(16, 1)].min()))
+    print(f"16 UAVs head-on: least separation {min_sep:.1f} m (clearance {cfg.min_clearance_m} m), eta {fld.eta:.3f}")
     assert min_sep >= cfg.min_clearance_m, min_sep
     assert fld.eta > 0.3                                   # and they searched

@@ -103,7 +103,10 @@ def test_gcs_service_end_to_end(services, bus, scenario, tmp_path):
         bus.publish(k.uav_capture(1), ImageCapture(1, "1-2", 2, clock.now(), lat, lon, 75.0,
                                                    nadir_quaternion(90.0), 90.0, False))  # failed: no change
         bus.put_raw(k.uav_capture(1), b"\x00not msgpack")
-        snap = wait(lambda: [s for s in bus.get_latest(k.field_snapshot, FieldSnapshot) if s.captures_applied == 1])[0]
+        # the capture is counted on receipt and enters m at its lattice step (the next one when
+        # it is stamped after the head): under load a snapshot can fall in between
+        snap = wait(lambda: [s for s in bus.get_latest(k.field_snapshot, FieldSnapshot)
+                             if s.captures_applied == 1 and s.eta > 0.01])[0]
         assert snap.eta > 0.01
         eta1 = snap.eta
 

@@ -95,7 +95,7 @@ def test_stale_flow_grows_D(scenario, potential):
     t0 = scenario.mission(1).start_s
     st.on_flow(flow_msg(scenario, t0, D=1.0))
     assert st.effective_D(t0 + 300) == pytest.approx(1.0)
-    assert st.effective_D(t0 + 1800) == pytest.approx(3.0)
+    assert st.effective_D(t0 + 1800) == pytest.approx(6.0)   # 2 D (t - t_valid) / T_u past T_u
     assert st.effective_D(t0 + 1e6) == pytest.approx(scenario.flow.D_max_m2s)
 
 

@@ -115,6 +115,33 @@ def test_leeway_from_wind_sources_precedence_and_cadence():
     assert not lw.add(WindEstimate(t0, "rumour", 3.0, 0.0))
 
 
+def test_m_waits_for_the_first_leeway_and_drifts_once():
+    """A GCS whose clock starts long after the loss, before the first wind estimate: its
+    steps hold m at the deployment (the first leeway is in force from there, a drift
+    before it would be replayed), then m drifts once, to the m of a leeway on time."""
+    from services.gcs.inputs import apply_input
+
+    mis = SC.mission(1)
+    dep = SC.deployment(mis.deployment)
+    t_start = dep.time_s + 1800                      # the clock starts 30 min after the loss
+    st, lw = Station(SC, StationConfig(1, "hedac")), LeewayFromWind(SC, mis, "FV-DEBRIS")
+    assert lw.holds_drift(st, t_start)
+    for t in (t_start, t_start + 3, t_start + 6):    # no wind yet: m waits at the deployment
+        assert apply_input(st, "step", None, t, lw) == []
+    assert st.timeline.k == 0 and st.counters["steps_awaiting_leeway"] == 3
+    apply_input(st, "wind", WindEstimate(t_start + 8, "station", 3.6, 33.7), t_start + 8, lw)
+    apply_input(st, "step", None, t_start + 9, lw)
+    assert not lw.holds_drift(st, t_start + 9) and st.counters["replays"] == 0
+    assert st.timeline.k == st.timeline.index_at(t_start + 9)
+    on_time = Station(SC, StationConfig(1, "hedac"))
+    on_time.on_leeway(*lw.last_given)
+    on_time.advance(t_start + 9)
+    assert np.array_equal(st.field.m, on_time.field.m)
+    # without any wind the hold ends at the search start
+    bare, lw2 = Station(SC, StationConfig(1, "hedac")), LeewayFromWind(SC, mis, "FV-DEBRIS")
+    assert lw2.holds_drift(bare, mis.start_s - 3) and not lw2.holds_drift(bare, mis.start_s)
+
+
 def test_leeways_are_journalled_and_taken_again_after_a_restart(tmp_path):
     from services.gcs.checkpoint import LeewayJournal, resume, save_checkpoint
 

@@ -270,3 +270,15 @@ def test_detections_fuse_into_objects_decided_once(scenario, pic):
     dets = {d["id"]: d for d in pic.section("detections")}
     assert dets[d1]["decision"] == dets[d2]["decision"] == "confirmed" and dets[glint]["decision"] == ""
     assert next(o for o in pic.section("objects") if o["id"] == board["id"])["decision"] == "confirmed"
+
+
+def test_the_gcs_leeway_carries_the_board_objects(pic):
+    """The leeway in the GCS's status (from the wind estimate) moves the boards' objects."""
+    pic.on_status(ServiceStatus("gcs", "1", 100.0, "running", {}, {"leeway_east_mps": 0.0, "leeway_north_mps": 0.04}),
+                  1.0)
+    lw = pic.fuser.leeway
+    assert lw is not None and lw.at(0.0) == (0.0, 0.04)
+    pic.on_status(ServiceStatus("gcs", "1", 200.0, "running", {}, {"leeway_east_mps": 0.0, "leeway_north_mps": 0.04}),
+                  2.0)
+    assert pic.fuser.leeway is lw                        # unchanged: no new entry
+    assert lw.displacement(0.0, 100.0) == (0.0, 4.0)

@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "detector": ("services.detector.cli:main", "detector: train | eval | serve"),
     "detect": ("services.detector.offline:main", "offline detection over a folder of images"),
     "web": ("services.web.server:main", "live GCS map in the browser"),
-    "demo": ("services.mission.demo:main", "run the Valun Bay search mission end to end"),
+    "demo": ("services.mission.demo:main", "run a scenario's search mission end to end (default Valun Bay)"),
     "scenario": ("services.scenario_tool:main", "scenario tools: show S (resolved configuration with units) | check S | new NAME"),
     "wind": ("services.wind:main", "wind estimates for the GCS: wind set --from-deg D --speed-mps S | forecast FILE"),
     "bench": ("valun.bench:main", "benchmarks printing JSON: flowfit | solver | field | scale | strategies | detector | mission"),

@@ -39,25 +39,32 @@ def _train(argv: list[str]) -> int:
     ap.add_argument("--yolo-fraction", type=float, default=d.yolo_fraction)
     ap.add_argument("--device", default="", help="cpu | cuda (default: cuda when present)")
     ap.add_argument("--threads", type=int, default=d.threads)
+    ap.add_argument("--hard-fraction", type=float, default=d.hard_fraction,
+                    help="share of the tiles rendered as hard negatives under named looks (strong glint, rough sea, "
+                         "hard clutter and combinations: services.detector.data.HARD_LOOKS), seeds data.HARD_SEED0 + i")
+    ap.add_argument("--init", default="", metavar="WEIGHTS",
+                    help="fine-tune: start from these weights (use a lower --lr and fewer --steps); their "
+                         "thresholds are kept until an eval chooses new ones")
     ap.add_argument("--no-eval", action="store_true", help="skip threshold choice and held-out metrics")
     ap.add_argument("--eval-frames", type=int, default=evaluate.DEFAULT_FRAMES)
     a = ap.parse_args(argv)
     sc = load_scenario(a.scenario)
     cfg = TrainConfig(n_tiles=a.tiles, steps=a.steps, batch=a.batch, lr=a.lr, time_budget_s=a.time_budget_s,
-                      seed=a.seed, yolo_dir=a.yolo, yolo_fraction=a.yolo_fraction, device=a.device, threads=a.threads)
+                      seed=a.seed, yolo_dir=a.yolo, yolo_fraction=a.yolo_fraction, device=a.device, threads=a.threads,
+                      hard_fraction=a.hard_fraction, init=a.init)
 
     def progress(step, total, loss, parts, wall):
         print(f"step {step + 1}/{total} loss {loss:.3f} (hm {parts['hm']:.3f} size {parts['size']:.3f} "
               f"off {parts['off']:.3f}) {wall:.0f}s", flush=True)
 
-    model, losses = train(sc.camera, cfg, out_path=a.out, progress=progress)
+    command = "valun detector train " + " ".join(argv)
+    model, losses = train(sc.camera, cfg, out_path=a.out, progress=progress, meta_extra={"command": command})
     print(f"weights written to {a.out}", flush=True)
     if a.no_eval:
         return 0
     metrics = evaluate.measure(sc.camera, model, n_frames=a.eval_frames, progress=print)
     import torch
     meta = dict(torch.load(a.out, map_location="cpu", weights_only=False).get("meta", {}))
-    meta["command"] = "valun detector train " + " ".join(argv)
     metrics["training"] = meta
     save(model, a.out, meta, thresholds=metrics["thresholds"])
     out_metrics = Path(a.out).with_name(METRICS_PATH.name)
@@ -86,10 +93,17 @@ def _eval(argv: list[str]) -> int:
     ap.add_argument("--write-metrics", action="store_true", help=f"write {METRICS_PATH.name} beside the weights")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--conditions", default="",
-                    help="only the recall table per flight condition: WIDTH:ALT:SEA,... (e.g. 1320:75:mixed,"
-                         "5280:75:mixed; SEA mixed|calm|rough); with --write-metrics merged into metrics.json "
+                    help="only the table per flight condition: WIDTH:ALT[:SEA[:GLINT[:CLUTTER]]],... (e.g. "
+                         "1320:75:mixed,1320:75:mixed:strong,1320:75:mixed:mixed:hard; SEA mixed|calm|rough, "
+                         "GLINT mixed|none|strong, CLUTTER mixed|hard: shared.render.named_conditions); with --write-metrics merged into metrics.json "
                          "as recall_conditions (the GCS chooses r from it: services.detector.recall)")
-    ap.add_argument("--condition-frames", type=int, default=16, help="populated frames per condition")
+    ap.add_argument("--condition-frames", type=int, default=16, help="populated passes (scenes) per condition")
+    ap.add_argument("--condition-empty", type=int, default=-1,
+                    help="empty-sea passes per condition (default: half --condition-frames)")
+    ap.add_argument("--keep-rows", default="",
+                    help="with --write-metrics: keep the existing mixed-sea recall_conditions rows of these "
+                         "widths (e.g. 5280: measured before, too slow to repeat; the default look is unchanged) "
+                         "beside the new ones")
     a = ap.parse_args(argv)
     import torch
     torch.set_num_threads(a.threads)
@@ -97,21 +111,31 @@ def _eval(argv: list[str]) -> int:
     model, ck = load_model(a.weights)
     if a.conditions:
         from services.detector.tiling import thresholds_from
-        conds = []
-        for item in a.conditions.split(","):
-            w, alt, sea = item.split(":")
-            conds.append((int(w), float(alt), sea))
+        conds = [evaluate.Condition.parse(item) for item in a.conditions.split(",")]
         thr = thresholds_from(ck)
-        rows = evaluate.measure_conditions(sc.camera, model, thr, conds, a.condition_frames, progress=print)
+        n_empty = a.condition_frames // 2 if a.condition_empty < 0 else a.condition_empty
+        rows = evaluate.measure_conditions(sc.camera, model, thr, conds, a.condition_frames, progress=print,
+                                           n_empty=n_empty)
+        e0 = evaluate.CONDITIONS_SEED0 + evaluate.CONDITIONS_EMPTY_OFF
         table = {"rows": rows, "threshold": round(thr["target"], 4),
-                 "set": f"{a.condition_frames} populated held-out frames per condition, seeds "
+                 "set": f"passes of 3 images {evaluate.PASS_SPACING_M:g} m apart along track: "
+                        f"{a.condition_frames} populated scenes per condition, seeds "
                         f"{evaluate.CONDITIONS_SEED0}..{evaluate.CONDITIONS_SEED0 + a.condition_frames - 1} "
-                        "(the same scenes in every condition)",
+                        f"(the same scenes in every condition), and {n_empty} empty-sea passes, seeds "
+                        f"{e0}..{e0 + n_empty - 1}",
                  "command": "valun detector eval " + " ".join(argv)}
         print(json.dumps(table, indent=2))
         if a.write_metrics:
             mp = Path(a.weights).with_name(METRICS_PATH.name)
             metrics = json.loads(mp.read_text()) if mp.exists() else {}
+            keep = {int(w) for w in a.keep_rows.split(",") if w.strip()}
+            prev = metrics.get("recall_conditions") or {}
+            old = [dict(r, set=r.get("set", prev.get("set", "")), command=r.get("command", prev.get("command", "")))
+                   for r in prev.get("rows", [])
+                   if int(r["width_px"]) in keep and r.get("sea_state") == "mixed"
+                   and r.get("glint", "mixed") == r.get("clutter", "mixed") == "mixed"]
+            new_keys = {(r["width_px"], r["altitude_m"], r["sea_state"]) for r in rows}
+            table["rows"] = rows + [r for r in old if (r["width_px"], r["altitude_m"], r["sea_state"]) not in new_keys]
             metrics["recall_conditions"] = table
             mp.write_text(json.dumps(metrics, indent=2) + "\n")
         return 0

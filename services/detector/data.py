@@ -12,6 +12,12 @@ real one (shared.camera), only the footprint is smaller. Two GSD bands are used:
 7.2 cm/px the UAV simulator renders at (boards ~7 px, boats 50-140 px), which is also the
 scale of the detector's coarse pass for boats on full-resolution frames.
 
+Hard negatives (issue 15): a declared fraction of the pool (``train.pool_seeds``,
+``--hard-fraction``) is rendered by ``render_hard_tile`` under the renderer's named hard
+looks (``HARD_LOOKS``: strong glint, rough sea with foam streaks, hard clutter with
+unlabelled small craft and debris of board size, and their combinations), at the same
+two GSD bands (the paper's 60-100 m at either image width), seeds ``HARD_SEED0 + i``.
+
 YOLO format: ``images/<name>.<jpg|png>`` and ``labels/<name>.txt`` with one line per
 object ``class_id cx cy w h`` (normalised to the image size); class ids index
 ``model.CLASSES``.
@@ -19,6 +25,7 @@ The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from 
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -30,7 +37,7 @@ import numpy as np
 from services.detector.model import CLASSES
 from shared.camera import nadir_quaternion
 from shared.scenario import CameraSpec
-from shared.render import SceneObject, render_capture
+from shared.render import SceneObject, named_conditions, render_capture
 
 log = logging.getLogger("valun.detector.data")
 
@@ -38,6 +45,29 @@ FINE_GSD_M = (0.014, 0.024)
 COARSE_GSD_M = (0.055, 0.09)
 CLASS_ID = {c: i for i, c in enumerate(CLASSES)}
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
+
+# Hard-negative tiles (issue 15): rendered under the renderer's declared hard looks
+# (shared.render.named_conditions) instead of its own random draw. Seeds HARD_SEED0 + i,
+# a range no evaluation renders from (evaluate: validation 10 M, test 20 M, conditions
+# 30 M and its pass neighbours 37 M / 51 M); the image seed of a hard tile is its tile
+# seed, so the range is the whole of what it renders.
+HARD_SEED0 = 60_000_000
+# expected unlabelled small craft per hard-clutter tile: the named density (one per
+# 1500 m², about 3.4 in a 1320 px frame from 75 m) would put 0.4 in a coarse 448 px tile and
+# 0.02 in a fine one, too few to learn from; hard-clutter tiles raise it to this many
+HARD_CRAFT_PER_TILE = 3.0
+# (sea state, glint, clutter) and weight: hard clutter (unlabelled small craft and debris of
+# board size: the worst false objects) most often, then strong glint and rough sea with
+# foam streaks, and their combinations
+HARD_LOOKS: tuple[tuple[tuple[str, str, str], float], ...] = (
+    (("mixed", "mixed", "hard"), 3.0),
+    (("mixed", "strong", "mixed"), 2.0),
+    (("rough", "mixed", "mixed"), 2.0),
+    (("mixed", "strong", "hard"), 1.0),
+    (("rough", "mixed", "hard"), 1.0),
+    (("rough", "strong", "mixed"), 1.0),
+    (("rough", "strong", "hard"), 1.0),
+)
 
 
 @dataclass
@@ -47,6 +77,7 @@ class Sample:
     classes: np.ndarray    # int64 [n]
     ignore: np.ndarray     # bool [n]
     name: str = ""
+    render_seed: int = -1  # the image seed render_capture got (-1: not rendered here)
 
 
 def altitude_for_gsd(camera: CameraSpec, gsd_m: float, width_px: int) -> float:
@@ -56,9 +87,11 @@ def altitude_for_gsd(camera: CameraSpec, gsd_m: float, width_px: int) -> float:
     return gsd_m * focal
 
 
-def render_tile(camera: CameraSpec, seed: int, width_px: int = 448, gsd_m: float | None = None,
-                coarse: bool | None = None) -> Sample:
-    """One procedural training tile. ``seed`` fixes everything (scene and image)."""
+def tile_scene(camera: CameraSpec, seed: int, width_px: int = 448, gsd_m: float | None = None,
+               coarse: bool | None = None, look: tuple[str, str, str] | None = None):
+    """What ``render_tile`` renders, without rendering: (altitude m, attitude, objects,
+    coarse, image seed). The image seed is the tile's own draw, or ``seed`` under a
+    named ``look``."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xDE7]))
     if coarse is None:
         coarse = bool(rng.random() < 0.45)
@@ -93,11 +126,52 @@ def render_tile(camera: CameraSpec, seed: int, width_px: int = 448, gsd_m: float
             a = rng.uniform(0, 2 * math.pi)
             objs.append(SceneObject("target", o.x_m + d * math.cos(a), o.y_m + d * math.sin(a),
                                     float(rng.uniform(0, 360)), len(objs)))
-    img, labels = render_capture(camera, 0.0, 0.0, alt, q, objs, seed=int(rng.integers(2**31)), width_px=width_px)
+    img_seed = int(rng.integers(2**31))
+    return alt, q, objs, coarse, (img_seed if look is None else int(seed))
+
+
+def render_tile(camera: CameraSpec, seed: int, width_px: int = 448, gsd_m: float | None = None,
+                coarse: bool | None = None, look: tuple[str, str, str] | None = None) -> Sample:
+    """One procedural training tile. ``seed`` fixes everything (scene and image).
+
+    ``look``: (sea state, glint, clutter) of ``shared.render.named_conditions`` to render
+    under instead of the renderer's own draw (then the image seed is ``seed`` itself);
+    None (the default) is the tile exactly as before hard negatives existed."""
+    alt, q, objs, coarse, img_seed = tile_scene(camera, seed, width_px, gsd_m, coarse, look)
+    cond = None
+    if look is not None:
+        cond = named_conditions(np.random.default_rng(np.random.SeedSequence([seed, 0x4A7D])), *look)
+        if cond is not None and cond.small_craft > 0:
+            gsd = alt / (camera.focal_px * width_px / camera.image_w_px)
+            area = width_px * (width_px * camera.image_h_px / camera.image_w_px) * gsd * gsd
+            cond = dataclasses.replace(cond, small_craft=max(cond.small_craft, HARD_CRAFT_PER_TILE * 1500.0 / area))
+    img, labels = render_capture(camera, 0.0, 0.0, alt, q, objs, seed=img_seed, width_px=width_px, conditions=cond)
     boxes = np.array([l.box for l in labels], np.float32).reshape(-1, 4)
     classes = np.array([CLASS_ID[l.cls] for l in labels], np.int64)
     ignore = np.array([l.visible_frac < 0.5 or (l.cls == "boat" and not coarse) for l in labels], bool)
-    return Sample(img, boxes, classes, ignore, name=f"synthetic-{seed}")
+    name = f"synthetic-{seed}" if look is None else f"hard-{seed}-{'-'.join(look)}"
+    return Sample(img, boxes, classes, ignore, name=name, render_seed=img_seed)
+
+
+def hard_look(seed: int) -> tuple[str, str, str]:
+    """The declared hard look of hard-negative tile ``seed`` (HARD_LOOKS by weight)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x4A7E]))
+    w = np.array([x[1] for x in HARD_LOOKS], float)
+    return HARD_LOOKS[int(rng.choice(len(HARD_LOOKS), p=w / w.sum()))][0]
+
+
+def render_hard_tile(camera: CameraSpec, seed: int, width_px: int = 448) -> Sample:
+    """A hard-negative tile: ``render_tile`` (same scales, 60-100 m equivalent GSD bands,
+    same object densities, so most hold boards too) under ``hard_look(seed)``."""
+    return render_tile(camera, seed, width_px=width_px, look=hard_look(seed))
+
+
+def is_hard_tile(i: int, fraction: float) -> bool:
+    """Whether pool tile ``i`` is a hard-negative one: exactly floor(n * fraction) of the
+    first n tiles are, spread evenly (deterministic, no draw)."""
+    if fraction <= 0:
+        return False
+    return math.floor((i + 1) * fraction + 1e-9) > math.floor(i * fraction + 1e-9)
 
 
 # --------------------------------------------------------------------------------------

@@ -33,7 +33,8 @@ from services.detector.model import CLASSES
 from services.detector.tiling import Detector, iou
 from shared.camera import ground_sampling_distance_m, image_size_px, nadir_quaternion, pixel_to_ground_enu
 from shared.scenario import CameraSpec
-from shared.render import Label, SceneObject, SeaConditions, render_capture
+from shared.render import SEA_STATES as RENDER_SEA_STATES
+from shared.render import Label, SceneObject, SeaConditions, named_conditions, render_capture
 
 VAL_SEED0 = 10_000_000
 TEST_SEED0 = 20_000_000
@@ -329,53 +330,229 @@ def evaluate_yolo(model, root: str, thresholds: dict[str, float]) -> dict:
     return {"images": len(frames), "per_class": summarize(match(frames), thresholds)}
 
 
-# --- recall per flight condition (the sensing model's r; services.detector.recall) --------
+# --- figures per flight condition (the sensing model's r; services.detector.recall) ------
 CONDITIONS_SEED0 = 30_000_000   # a third held-out range: neither training, validation nor test
-SEA_STATES = ("mixed", "calm", "rough")
+CONDITIONS_EMPTY_OFF = 5000     # empty-sea passes: CONDITIONS_SEED0 + 5000 + i
+SEA_STATES = RENDER_SEA_STATES
+PASS_SPACING_M = 24.0           # between images along track (8 m/s, one image per 3 s: the paper's camera)
 
 
 def sea_conditions(state: str, rng: np.random.Generator) -> SeaConditions | None:
-    """The renderer's look for a named sea state: ``mixed`` is the renderer's own draw
-    (what the UAV simulator renders), ``calm`` few waves and whitecaps, ``rough`` many
-    whitecaps, high waves and boards often washed over."""
-    if state == "mixed":
-        return None
-    c = SeaConditions.draw(rng)
-    if state == "calm":
-        return dataclasses.replace(c, wave_amp=0.05, whitecaps=0.02, washed_prob=0.1)
-    if state == "rough":
-        return dataclasses.replace(c, wave_amp=0.22, whitecaps=0.8, washed_prob=0.5)
-    raise ValueError(f"unknown sea state {state!r} (one of {SEA_STATES})")
+    """The renderer's look for a named sea state (shared.render.named_conditions)."""
+    return named_conditions(rng, sea_state=state)
 
 
-def measure_conditions(camera: CameraSpec, model, thresholds: dict[str, float],
-                       conditions: list[tuple[int, float, str]], n_frames: int, progress=None) -> list[dict]:
-    """Board recall for each (render width px, altitude m, sea state) on ``n_frames``
-    populated held-out frames each (seeds CONDITIONS_SEED0 + i, the same scenes for every
-    condition: a paired comparison), at the shipped operating threshold. Each row carries
-    tp, n_gt, the recall and the lower end of its 95 % Wilson interval."""
+@dataclass(frozen=True)
+class Condition:
+    """A flight condition: render width (px), altitude (m), and the renderer's declared
+    sea state, glint and clutter (shared.render.named_conditions)."""
+
+    width_px: int
+    altitude_m: float
+    sea_state: str = "mixed"
+    glint: str = "mixed"
+    clutter: str = "mixed"
+
+    @staticmethod
+    def parse(text: str) -> "Condition":
+        """``WIDTH:ALT[:SEA[:GLINT[:CLUTTER]]]``, e.g. ``1320:75``, ``1320:75:rough``, ``1320:75:mixed:strong:hard``."""
+        p = text.strip().split(":")
+        if not 2 <= len(p) <= 5:
+            raise ValueError(f"condition {text!r}: WIDTH:ALT[:SEA[:GLINT[:CLUTTER]]]")
+        c = Condition(int(p[0]), float(p[1]), *p[2:])
+        named_conditions(np.random.default_rng(0), c.sea_state, c.glint, c.clutter)   # validates the names
+        return c
+
+
+@dataclass
+class PassFrame:
+    """One image of a pass: its pose (ENU m, m, attitude), width, labels and detections."""
+
+    x_m: float
+    y_m: float
+    alt_m: float
+    q_wxyz: np.ndarray
+    width_px: int
+    labels: list[Label]
+    dets: list
+
+
+def _matched_ids(fr: PassFrame, cls: str, threshold: float) -> tuple[set[int], list]:
+    """Greedy IoU >= 0.5 matching (as ``match``): the object ids found and the false detections."""
+    gts = [l for l in fr.labels if l.cls == cls]
+    ds = sorted((d for d in fr.dets if d.cls == cls and d.score >= threshold), key=lambda d: -d.score)
+    found, false = set(), []
+    if not ds:
+        return found, false
+    ious = iou(np.array([d.box for d in ds]), np.array([l.box for l in gts]).reshape(-1, 4)) if gts else None
+    used = np.zeros(len(gts), bool)
+    for i, d in enumerate(ds):
+        if gts:
+            cand = np.where(~used, ious[i], -1.0)
+            j = int(np.argmax(cand))
+            if cand[j] >= IOU_MIN:
+                used[j] = True
+                if gts[j].visible_frac >= 0.5:
+                    found.add(gts[j].object_id)
+                continue            # a match on a don't-care object counts for nothing
+        false.append(d)
+    return found, false
+
+
+def score_pass(camera: CameraSpec, frames: list[PassFrame], threshold: float, recall: float,
+               cls: str = "target") -> dict:
+    """Per-image and per-object figures of one pass of images over a scene (pure).
+
+    The middle frame is the one scored per object: its boards (fully inside it) are
+    covered by it and by the neighbours that overlap it, as in a pass (about 2.2 images
+    per point at 24 m spacing and 53.4 m along track). Per image: every frame's boards
+    (box >= 50 % inside) and its false detections. Per object: a board is found when
+    any frame detected it; the false detections of all frames, georeferenced with the
+    exact pose, are fused into objects (``ObjectFuser`` with the per-image ``recall``)
+    and those lying inside the middle frame's footprint counted, with their state.
+    Returns counts; ``area_m2`` is the middle footprint's area."""
+    from services.detector.objects import FusionConfig, ObjectFuser, _inside_convex
+    from shared.camera import footprint_enu
+
+    mid = frames[len(frames) // 2]
+    fuser = ObjectFuser(FusionConfig(recall=min(max(recall, 0.01), 0.99)))
+    n_gt_img = tp_img = fp_img = 0
+    found_any: set[int] = set()
+    for k, fr in enumerate(frames):
+        cid = f"f{k}"
+        fuser.add_capture(cid, float(k), footprint_enu(camera, fr.x_m, fr.y_m, fr.alt_m, fr.q_wxyz))
+        found, false = _matched_ids(fr, cls, threshold)
+        n_gt_img += sum(1 for l in fr.labels if l.cls == cls and l.visible_frac >= 0.5)
+        tp_img += len(found)
+        fp_img += len(false)
+        found_any |= found
+        for j, d in enumerate(false):
+            u, v = d.center
+            gx, gy = pixel_to_ground_enu(camera, u, v, fr.x_m, fr.y_m, fr.alt_m, fr.q_wxyz, image_w_px=fr.width_px)
+            fuser.add_detection(f"{cid}-{j}", cid, 1, float(k), cls, float(d.score), float(gx), float(gy))
+    objects = [l.object_id for l in mid.labels if l.cls == cls and l.visible_frac >= 1.0]
+    mid_fp = footprint_enu(camera, mid.x_m, mid.y_m, mid.alt_m, mid.q_wxyz)
+    false_obj = [o for o in fuser.scored() if _inside_convex(mid_fp, o.x_m, o.y_m, 0.0)]
+    x, y = mid_fp[:, 0], mid_fp[:, 1]
+    area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+    return {"images": len(frames), "n_gt_image": n_gt_img, "tp_image": tp_img, "fp_image": fp_img,
+            "n_objects": len(objects), "objects_found": sum(1 for i in objects if i in found_any),
+            "false_objects": len(false_obj),
+            "false_objects_not_suspicious": sum(1 for o in false_obj if o.state != "suspicious"),
+            "area_m2": area}
+
+
+def condition_render_seeds(n_frames: int, n_empty: int, n_images: int = 3) -> set[int]:
+    """Every seed ``measure_conditions`` renders from (scene, look and image seeds of all
+    images of every pass), to check against the training tiles' (issue 15)."""
+    out: set[int] = set()
+    for i in range(n_frames + n_empty):
+        seed = CONDITIONS_SEED0 + (CONDITIONS_EMPTY_OFF + i - n_frames if i >= n_frames else i)
+        out |= {seed if k == n_images // 2 else seed + 7_000_000 * (k + 1) for k in range(n_images)}
+    return out
+
+
+def heldout_render_seeds(n_frames: int = DEFAULT_FRAMES, empty_per_full: int = EMPTY_PER_FULL,
+                         empty_per_sim: int = EMPTY_PER_SIM, sim_per_full: int = SIM_FRAMES_PER_FULL) -> set[int]:
+    """Every seed of the validation and test splits of ``measure`` (and the accuracy
+    test's TEST_SEED0 + 5000 / + 6000 frames, up to 1000 each)."""
+    n_sim = sim_per_full * n_frames
+    out: set[int] = set()
+    for s0 in (VAL_SEED0, TEST_SEED0):
+        for off, n in ((FULL_OFF, n_frames), (SIM_OFF, n_sim), (FULL_EMPTY_OFF, empty_per_full * n_frames),
+                       (SIM_EMPTY_OFF, empty_per_sim * n_sim)):
+            out |= set(range(s0 + off, s0 + off + n))
+    out |= set(range(TEST_SEED0 + 5000, TEST_SEED0 + 7000))
+    return out
+
+
+def _pass_poses(heading_deg: float, n: int = 3) -> list[tuple[float, float]]:
+    """Camera positions (ENU m) of n images PASS_SPACING_M apart along track (the heading), centred on (0, 0)."""
+    h = math.radians(heading_deg)
+    return [((k - n // 2) * PASS_SPACING_M * math.sin(h), (k - n // 2) * PASS_SPACING_M * math.cos(h))
+            for k in range(n)]
+
+
+def measure_conditions(camera: CameraSpec, model, thresholds: dict[str, float], conditions: list,
+                       n_frames: int, progress=None, n_empty: int | None = None) -> list[dict]:
+    """Figures per ``Condition`` (or a (width, altitude, sea) tuple) on passes of three
+    images at ``PASS_SPACING_M`` (``score_pass``): ``n_frames`` populated scenes (seeds
+    CONDITIONS_SEED0 + i: the same scenes in every condition, a paired comparison; the
+    middle image is the frame of ``heldout_scene``) and ``n_empty`` empty-sea passes
+    (CONDITIONS_SEED0 + CONDITIONS_EMPTY_OFF + i; default n_frames / 2), at the shipped
+    operating threshold. Each row: per-image board recall (tp / n_gt, its 95 % Wilson
+    lower bound: the GCS's r), per-object recall, precision per image, false detections
+    per 100 images and per km² of image area, false objects (all, and not marked
+    suspicious) per 100 images and per km² of sea searched (the middle footprints).
+    Per-object rates count the middle image's footprint as the footprint_h / spacing
+    images of new sea a pass adds there."""
     from shared.scenario import wilson_lower
 
     det = Detector.from_model(model)
     say = progress or (lambda *_: None)
+    thr = thresholds["target"]
+    n_empty = n_frames // 2 if n_empty is None else n_empty
     rows = []
-    for width, alt, sea in conditions:
+    for cond in conditions:
+        c = cond if isinstance(cond, Condition) else Condition(*cond)
         t0 = time.perf_counter()
-        frames = []
-        for i in range(n_frames):
-            seed = CONDITIONS_SEED0 + i
-            objs, q, _ = heldout_scene(camera, seed, alt, width)
-            cond = sea_conditions(sea, np.random.default_rng(np.random.SeedSequence([seed, 0x5EA])))
-            img, labels = render_capture(camera, 0.0, 0.0, alt, q, objs, seed=seed, width_px=width, conditions=cond)
-            gsd = ground_sampling_distance_m(camera, alt, width)
-            frames.append(FrameResult(labels, det.detect(img, gsd_m=gsd, score_min=0.05)))
-        st = match(frames)["target"]
-        _, r, tp, fp = pr_at(st, thresholds["target"])
-        row = {"width_px": int(width), "altitude_m": float(alt), "sea_state": sea, "n_frames": n_frames,
-               "n_gt": st.n_gt, "tp": tp, "fp": fp, "recall": round(r, 4) if math.isfinite(r) else None,
-               "recall_wilson_lower": round(wilson_lower(tp, st.n_gt), 4) if st.n_gt else None,
-               "wall_s": round(time.perf_counter() - t0, 1)}
-        say(f"  {width} px, {alt:.0f} m, {sea}: recall {row['recall']} ({tp}/{st.n_gt}), "
-            f"Wilson lower {row['recall_wilson_lower']} ({row['wall_s']} s)")
+        passes = []        # (empty, frames): scored once the condition's per-image recall is known
+        for i in range(n_frames + n_empty):
+            empty = i >= n_frames
+            seed = CONDITIONS_SEED0 + (CONDITIONS_EMPTY_OFF + i - n_frames if empty else i)
+            objs, q, heading = heldout_scene(camera, seed, c.altitude_m, c.width_px)
+            if empty:
+                objs = []
+            look = named_conditions(np.random.default_rng(np.random.SeedSequence([seed, 0x5EA])),
+                                    c.sea_state, c.glint, c.clutter)
+            gsd = ground_sampling_distance_m(camera, c.altitude_m, c.width_px)
+            frames = []
+            for k, (px, py) in enumerate(_pass_poses(heading)):
+                img, labels = render_capture(camera, px, py, c.altitude_m, q, objs, seed=seed if k == 1 else
+                                             seed + 7_000_000 * (k + 1), width_px=c.width_px, conditions=look)
+                frames.append(PassFrame(px, py, c.altitude_m, q, c.width_px, labels,
+                                        det.detect(img, gsd_m=gsd, score_min=0.05)))
+            passes.append((empty, frames))
+        # the per-image recall first (the fuser's r is the GCS's: its Wilson lower bound)
+        n_gt = sum(score_pass(camera, f, thr, 0.5)["n_gt_image"] for e, f in passes if not e)
+        tp = sum(score_pass(camera, f, thr, 0.5)["tp_image"] for e, f in passes if not e)
+        r_low = wilson_lower(tp, n_gt) if n_gt else 0.5
+        tot = {"pop": {}, "empty": {}}
+        for e, f in passes:
+            sp = score_pass(camera, f, thr, r_low)
+            d = tot["empty" if e else "pop"]
+            for k, v in sp.items():
+                d[k] = d.get(k, 0) + v
+        a, b = tot["pop"], tot["empty"]
+        images = a.get("images", 0) + b.get("images", 0)
+        fp_img = a.get("fp_image", 0) + b.get("fp_image", 0)
+        area_km2 = (a.get("area_m2", 0) + b.get("area_m2", 0)) / 1e6
+        per_pass_images = camera.footprint_h_m * c.altitude_m / camera.nominal_altitude_m / PASS_SPACING_M
+        new_images = (n_frames + n_empty) * per_pass_images        # images' worth of new sea in the scored footprints
+        f_obj = a.get("false_objects", 0) + b.get("false_objects", 0)
+        f_ns = a.get("false_objects_not_suspicious", 0) + b.get("false_objects_not_suspicious", 0)
+        r = lambda x: round(x, 4) if x is not None and math.isfinite(x) else None  # noqa: E731
+        row = {"width_px": c.width_px, "altitude_m": c.altitude_m, "sea_state": c.sea_state, "glint": c.glint,
+               "clutter": c.clutter, "n_frames": n_frames, "n_empty_passes": n_empty, "images": images,
+               "n_gt": n_gt, "tp": tp, "fp": fp_img,
+               "recall": r(tp / n_gt) if n_gt else None,
+               "recall_wilson_lower": r(wilson_lower(tp, n_gt)) if n_gt else None,
+               "precision": r(tp / (tp + a.get("fp_image", 0))) if tp + a.get("fp_image", 0) else None,
+               "false_per_100_images": r(100.0 * fp_img / images),
+               # per km² of image area (each image's footprint counted: the images overlap)
+               "false_per_km2": r(fp_img / (area_km2 * images / (n_frames + n_empty))) if area_km2 else None,
+               "objects": a.get("n_objects", 0), "objects_found": a.get("objects_found", 0),
+               "recall_per_object": r(a["objects_found"] / a["n_objects"]) if a.get("n_objects") else None,
+               "recall_per_object_wilson_lower": r(wilson_lower(a["objects_found"], a["n_objects"]))
+               if a.get("n_objects") else None,
+               "false_objects": f_obj, "false_objects_not_suspicious": f_ns,
+               "false_objects_per_100_images": r(100.0 * f_obj / new_images),
+               "false_objects_not_suspicious_per_100_images": r(100.0 * f_ns / new_images),
+               "false_objects_per_km2": r(f_obj / area_km2) if area_km2 else None,
+               "area_km2": r(area_km2), "wall_s": round(time.perf_counter() - t0, 1)}
+        say(f"  {c}: recall/image {row['recall']} ({tp}/{n_gt}), /object {row['recall_per_object']} "
+            f"({row['objects_found']}/{row['objects']}), false/100 images {row['false_per_100_images']}, "
+            f"false objects/100 images {row['false_objects_per_100_images']} "
+            f"(not suspicious {row['false_objects_not_suspicious_per_100_images']}) ({row['wall_s']} s)")
         rows.append(row)
     return rows

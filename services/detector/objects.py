@@ -15,7 +15,12 @@ where n is the object's number of views, dt the time since its last view and
 errors: about 1 m per degree of heading at the image corners from 75 m, plus GPS).
 The predicted position is the views' mean carried by the water: each view is moved from
 its time to the asked time by ``drift(x, y, t0, t1)`` (the flow estimate; identity when
-none), and ``drift_sigma_mps`` is how fast that prediction loses accuracy.
+none), and ``drift_sigma_mps`` is how fast that prediction loses accuracy. Objects of the
+search-object classes (``leeway_classes``: the boards, ``target``) also move with the
+leeway, the wind's drift relative to the water: the ``LeewaySchedule`` the GCS believes
+(from the wind estimate it is given, shared/leeway.py; never the simulator's truth),
+integrated with the current in one RK4 (``flow_drift``). Drifters follow the water and
+boats their own way, so they get the current only.
 
 Evidence from the overlap. Every successful image whose footprint contained the object's
 predicted position (at least ``edge_margin_m`` inside) had a chance to see it. With the
@@ -47,12 +52,66 @@ from shared.drift import gridded_velocity, rk4_step
 from shared.domain import SeaGrid
 from shared.messages import FlowField
 
-Drift = Callable[[float, float, float, float], tuple[float, float]]
+Drift = Callable[..., tuple[float, float]]   # (x_m, y_m, t0_s, t1_s[, leeway=LeewaySchedule]) -> (x_m, y_m)
+
+
+@dataclass(frozen=True)
+class LeewaySchedule:
+    """The leeway (ENU m/s, relative to the water) believed over time: piecewise constant,
+    entry k in force from ``t_from_s[k]`` (mission s); before the first entry the first
+    one (the GCS puts its first leeway in force from the target deployment). Pure."""
+
+    t_from_s: tuple[float, ...] = ()
+    east_mps: tuple[float, ...] = ()
+    north_mps: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        n = len(self.t_from_s)
+        if len(self.east_mps) != n or len(self.north_mps) != n:
+            raise ValueError("LeewaySchedule: t_from_s, east_mps and north_mps must have one length")
+        if any(b < a for a, b in zip(self.t_from_s, self.t_from_s[1:])):
+            raise ValueError("LeewaySchedule: t_from_s must be non-decreasing")
+
+    def with_entry(self, t_s: float, east_mps: float, north_mps: float) -> "LeewaySchedule":
+        """The schedule with a leeway in force from t_s (kept only when it changes the value;
+        an entry older than the last replaces the ones after it)."""
+        if not (math.isfinite(t_s) and math.isfinite(east_mps) and math.isfinite(north_mps)):
+            return self
+        keep = [k for k, t in enumerate(self.t_from_s) if t < t_s]
+        same = bool(keep) and (self.east_mps[keep[-1]], self.north_mps[keep[-1]]) == (float(east_mps), float(north_mps))
+        if same and len(keep) == len(self.t_from_s):
+            return self
+        add = () if same else (float(t_s),)
+        return LeewaySchedule(tuple(self.t_from_s[k] for k in keep) + add,
+                              tuple(self.east_mps[k] for k in keep) + ((float(east_mps),) if add else ()),
+                              tuple(self.north_mps[k] for k in keep) + ((float(north_mps),) if add else ()))
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        """The leeway in force at t_s (m/s ENU); (0, 0) for an empty schedule."""
+        if not self.t_from_s:
+            return 0.0, 0.0
+        k = max(0, int(np.searchsorted(self.t_from_s, t_s, side="right")) - 1)
+        return self.east_mps[k], self.north_mps[k]
+
+    def displacement(self, t0_s: float, t1_s: float) -> tuple[float, float]:
+        """The integral of the leeway from t0_s to t1_s (m; negative time reverses it)."""
+        if not self.t_from_s or t0_s == t1_s:
+            return 0.0, 0.0
+        sign, a, b = (1.0, t0_s, t1_s) if t1_s > t0_s else (-1.0, t1_s, t0_s)
+        edges = [a] + [t for t in self.t_from_s if a < t < b] + [b]
+        dx = dy = 0.0
+        for lo, hi in zip(edges, edges[1:]):
+            e, n = self.at(0.5 * (lo + hi))
+            dx += e * (hi - lo)
+            dy += n * (hi - lo)
+        return sign * dx, sign * dy
 
 
 def flow_drift(flows: list[FlowField], max_step_s: float = 60.0) -> Drift:
     """The drift of a point by the fitted flows, each steady from its t_valid_s (RK4 steps
-    of at most ``max_step_s``, forward or backward in time); identity before the first."""
+    of at most ``max_step_s``, forward or backward in time); identity before the first.
+    ``leeway`` (a LeewaySchedule) adds the object's leeway to the current inside the RK4
+    (ENU m/s); before the first flow the point moves with the leeway alone."""
     ok = sorted((f for f in flows if f.status == "ok"), key=lambda f: f.t_valid_s)
     t_valid = np.array([f.t_valid_s for f in ok])
     vel = [gridded_velocity(SeaGrid(f.grid.x0_m, f.grid.y0_m, f.grid.cell_m, f.grid.nx, f.grid.ny,
@@ -60,16 +119,28 @@ def flow_drift(flows: list[FlowField], max_step_s: float = 60.0) -> Drift:
                             np.nan_to_num(np.asarray(f.u_mps, float)), np.nan_to_num(np.asarray(f.v_mps, float)))
            for f in ok]
 
-    def drift(x: float, y: float, t0: float, t1: float) -> tuple[float, float]:
-        k = int(np.searchsorted(t_valid, min(t0, t1), side="right")) - 1
-        if k < 0 or t0 == t1:
+    def drift(x: float, y: float, t0: float, t1: float, leeway: LeewaySchedule | None = None) -> tuple[float, float]:
+        if t0 == t1:
             return x, y
-        fn = vel[k]
+        k = int(np.searchsorted(t_valid, min(t0, t1), side="right")) - 1
+        if k < 0:
+            if leeway is None:
+                return x, y
+            dx, dy = leeway.displacement(t0, t1)
+            return x + dx, y + dy
+        cur = vel[k]
+        if leeway is None:
+            fn = cur
+        else:
+            def fn(p: np.ndarray, t_s: float) -> np.ndarray:
+                return cur(p) + np.asarray(leeway.at(float(t_s)), float)
         n = max(1, int(math.ceil(abs(t1 - t0) / max_step_s)))
+        h = (t1 - t0) / n
         xy = np.array([[x, y]], float)
-        for _ in range(n):
-            xy = rk4_step(fn, xy, (t1 - t0) / n)
+        for i in range(n):
+            xy = rk4_step(fn, xy, h, t0 + i * h)
         return float(xy[0, 0]), float(xy[0, 1])
+    drift.takes_leeway = True   # type: ignore[attr-defined]
     return drift
 
 
@@ -169,9 +240,12 @@ def _inside_convex(poly: np.ndarray, x: float, y: float, margin: float) -> bool:
 class ObjectFuser:
     """Fuses detections into objects and scores them with the images that covered them."""
 
-    def __init__(self, cfg: FusionConfig | None = None, drift: Drift | None = None) -> None:
+    def __init__(self, cfg: FusionConfig | None = None, drift: Drift | None = None,
+                 leeway: LeewaySchedule | None = None, leeway_classes: tuple[str, ...] = ("target",)) -> None:
         self.cfg = cfg or FusionConfig()
-        self.drift = drift
+        self.drift = drift                 # the current (flow estimate)
+        self.leeway = leeway               # the leeway believed, for the classes in leeway_classes
+        self.leeway_classes = tuple(leeway_classes)
         self.objects: dict[str, FusedObject] = {}
         self._captures: dict[str, _Capture] = {}
         self._det_object: dict[str, str] = {}
@@ -217,19 +291,39 @@ class ObjectFuser:
         return best.object_id
 
     # -- geometry -----------------------------------------------------------------------
-    def _move(self, x: float, y: float, t0: float, t1: float) -> tuple[float, float]:
-        if self.drift is None or t0 == t1:
+    def _move(self, x: float, y: float, t0: float, t1: float, cls: str = "") -> tuple[float, float]:
+        """(x, y) at t0 carried to t1 by the current, plus the leeway for the leeway classes."""
+        if t0 == t1:
             return x, y
-        return self.drift(x, y, t0, t1)
+        lw = self.leeway if (self.leeway is not None and self.leeway.t_from_s and cls in self.leeway_classes) else None
+        if self.drift is None:
+            if lw is None:
+                return x, y
+            dx, dy = lw.displacement(t0, t1)
+            return x + dx, y + dy
+        if lw is None:
+            return self.drift(x, y, t0, t1)
+        if getattr(self.drift, "takes_leeway", False):
+            return self.drift(x, y, t0, t1, leeway=lw)
+        x1, y1 = self.drift(x, y, t0, t1)          # a plain current drift: the leeway added beside it
+        dx, dy = lw.displacement(t0, t1)
+        return x1 + dx, y1 + dy
 
     def _refit(self, o: FusedObject) -> None:
         t = o.views[-1].t_s
-        pts = np.array([self._move(w.x_m, w.y_m, w.t_s, t) for w in o.views])
+        pts = np.array([self._move(w.x_m, w.y_m, w.t_s, t, o.cls) for w in o.views])
         o.x_m, o.y_m, o.t_s = float(pts[:, 0].mean()), float(pts[:, 1].mean()), t
+
+    def set_leeway(self, leeway: LeewaySchedule | None) -> None:
+        """A new leeway belief: the fused positions of the leeway classes are recomputed."""
+        self.leeway = leeway
+        for o in self.objects.values():
+            if o.cls in self.leeway_classes:
+                self._refit(o)
 
     def position_at(self, o: FusedObject, t_s: float) -> tuple[float, float]:
         """The object's predicted position at t_s (ENU m)."""
-        return self._move(o.x_m, o.y_m, o.t_s, t_s)
+        return self._move(o.x_m, o.y_m, o.t_s, t_s, o.cls)
 
     # -- evidence -----------------------------------------------------------------------
     def score(self, o: FusedObject) -> FusedObject:

@@ -3,7 +3,8 @@
 The shipped detector's measured figures travel with its weights
 (services/detector/weights/metrics.json, written by ``valun detector eval``):
 ``recall_conditions`` is a table of board recall per flight condition (render width px,
-altitude m, sea state), ``boards`` (full resolution) and ``boards_sim`` (the simulator's
+altitude m, sea state; rows measured under a declared glint or clutter, shared.render.named_conditions,
+are chosen only when asked for: ``choose_recall(..., glint=, clutter=)``), ``boards`` (full resolution) and ``boards_sim`` (the simulator's
 width) the test split at 75 m. ``choose_recall`` (pure) picks the row for the images the
 detector is given and returns the lower end of its 95 % Wilson score interval (E. B. Wilson, J. Am. Stat.
 Assoc. 22, 1927, 209-212), so a small set
@@ -59,12 +60,17 @@ def _rows(metrics: dict[str, Any]) -> list[dict]:
 
 
 def choose_recall(metrics: dict[str, Any], width_px: int, altitude_m: float, sea_state: str = "mixed",
-                  fallback: float = 0.68) -> RecallChoice:
+                  fallback: float = 0.68, glint: str = "mixed", clutter: str = "mixed") -> RecallChoice:
     """The recall row for images ``width_px`` wide taken from ``altitude_m`` in ``sea_state``
-    (see the module doc); ``fallback`` when the metrics hold no usable row. Pure."""
+    (see the module doc); ``fallback`` when the metrics hold no usable row. Rows measured
+    under a declared glint or clutter (shared.render.named_conditions) serve only when
+    asked for (``glint``, ``clutter``; rows without the field are ``mixed``). Pure."""
     rows = _rows(metrics)
     if not rows:
         return RecallChoice(float(fallback), "configured [detector] recall (no measured table)")
+    look = [r for r in rows if r.get("glint", "mixed") == glint and r.get("clutter", "mixed") == clutter]
+    rows = look or [r for r in rows if r.get("glint", "mixed") == "mixed" and r.get("clutter", "mixed") == "mixed"] \
+        or rows
     dw = {id(r): abs(math.log(r["width_px"] / width_px)) for r in rows}
     best_w = min(dw.values())
     rows = [r for r in rows if dw[id(r)] <= best_w + 1e-9]
@@ -113,4 +119,5 @@ def sensing_recall(scenario: Scenario, mission_id: int | None = None, image_w_px
         return RecallChoice(det.recall_override, "scenario [detector] recall_override")
     w = int(image_w_px or det.image_w_px or scenario.camera.render_w_px)
     m = load_metrics(scenario) if metrics is None else metrics
-    return choose_recall(m, w, flown_altitude_m(scenario, mission_id), det.sea_state, det.recall)
+    return choose_recall(m, w, flown_altitude_m(scenario, mission_id), det.sea_state, det.recall,
+                         glint=det.glint, clutter=det.clutter)

@@ -5,12 +5,13 @@ Seeds: training tiles use seeds ``TRAIN_SEED0 + i``; the validation split (opera
 threshold) and the held-out test set (reported accuracy) use the disjoint ranges in
 services.detector.evaluate, never seen in training.
 
-The shipped weights were produced by (see services/detector/README.md)::
-
-    valun detector train --out services/detector/weights/detector.pt
+The shipped weights: the base run ``valun detector train``, fine-tuned from it with hard
+negatives (``--init services/detector/weights/detector.pt --hard-fraction 0.5 --lr 1e-3
+...``: the exact commands are in services/detector/README.md).
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from services.detector.data import Sample, random_crop, read_yolo, render_tile
+from services.detector.data import HARD_SEED0, Sample, is_hard_tile, random_crop, read_yolo, render_hard_tile, render_tile
 from services.detector.model import CLASSES, STRIDE, CenterNetSmall, model_from_checkpoint, n_parameters
 
 log = logging.getLogger("valun.detector.train")
@@ -45,6 +46,8 @@ class TrainConfig:
     device: str = ""
     threads: int = 1               # one thread: on a shared 2-core machine two threads run 5-10x slower
     bf16: bool = False             # bfloat16 autocast (on CPU its backward pass is slower than fp32)
+    hard_fraction: float = 0.0     # share of the pool rendered under named hard looks (data.HARD_LOOKS)
+    init: str = ""                 # start from these weights (fine-tuning) instead of a fresh model
 
 
 def gaussian_sigma(w_px: float, h_px: float) -> float:
@@ -115,14 +118,26 @@ def _fit_tile(s: Sample) -> Sample:
         return s
     img = cv2.copyMakeBorder(s.image, 0, max(TILE_H - h, 0), 0, max(TILE_W - w, 0), cv2.BORDER_REFLECT)
     img = np.ascontiguousarray(img[:TILE_H, :TILE_W])
-    return random_crop(Sample(img, s.boxes, s.classes, s.ignore, s.name), np.random.default_rng(0), TILE_W, TILE_H)
+    out = random_crop(Sample(img, s.boxes, s.classes, s.ignore, s.name), np.random.default_rng(0), TILE_W, TILE_H)
+    return dataclasses.replace(out, render_seed=s.render_seed)
 
 
-def build_pool(camera, n: int, seed0: int = TRAIN_SEED0, log_every: int = 400) -> list[Sample]:
+def pool_seeds(n: int, seed0: int = TRAIN_SEED0, hard_fraction: float = 0.0,
+               hard_seed0: int = HARD_SEED0) -> list[tuple[int, bool]]:
+    """(tile seed, hard) of each pool tile: tile i is ``seed0 + i`` under the renderer's
+    own look, or, for the floor(n * hard_fraction) tiles ``data.is_hard_tile`` picks
+    (evenly spread), the hard-negative tile ``hard_seed0 + i``."""
+    return [(hard_seed0 + i, True) if is_hard_tile(i, hard_fraction) else (seed0 + i, False) for i in range(n)]
+
+
+def build_pool(camera, n: int, seed0: int = TRAIN_SEED0, log_every: int = 400, hard_fraction: float = 0.0,
+               hard_seed0: int = HARD_SEED0) -> list[Sample]:
+    """The procedural training pool (``pool_seeds``); hard_fraction 0 is the original pool."""
     pool = []
     t0 = time.perf_counter()
-    for i in range(n):
-        pool.append(_fit_tile(render_tile(camera, seed0 + i, width_px=TILE_W)))
+    for i, (seed, hard) in enumerate(pool_seeds(n, seed0, hard_fraction, hard_seed0)):
+        tile = render_hard_tile(camera, seed, width_px=TILE_W) if hard else render_tile(camera, seed, width_px=TILE_W)
+        pool.append(_fit_tile(tile))
         if log_every and (i + 1) % log_every == 0:
             log.info("rendered %d/%d tiles (%.1f s)", i + 1, n, time.perf_counter() - t0)
     return pool
@@ -154,8 +169,10 @@ def make_batch(samples: list[Sample], device: torch.device) -> tuple[torch.Tenso
 
 
 def train(camera, cfg: TrainConfig, out_path: str | Path | None = None, model: CenterNetSmall | None = None,
-          pool: list[Sample] | None = None, progress=None) -> tuple[CenterNetSmall, list[float]]:
-    """Train (or continue training) a model; returns it and the per-step losses."""
+          pool: list[Sample] | None = None, progress=None,
+          meta_extra: dict | None = None) -> tuple[CenterNetSmall, list[float]]:
+    """Train (or continue training) a model; returns it and the per-step losses.
+    ``meta_extra``: further entries of the saved checkpoint's meta (the CLI's command)."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -163,10 +180,14 @@ def train(camera, cfg: TrainConfig, out_path: str | Path | None = None, model: C
     rng = np.random.default_rng(cfg.seed)
     t_start = time.perf_counter()
     if pool is None:
-        pool = build_pool(camera, cfg.n_tiles)
+        pool = build_pool(camera, cfg.n_tiles, hard_fraction=cfg.hard_fraction)
     user = read_yolo(cfg.yolo_dir) if cfg.yolo_dir else []
     if cfg.yolo_dir:
         log.info("%d user images from %s", len(user), cfg.yolo_dir)
+    init_ck: dict = {}
+    if model is None and cfg.init:
+        model, init_ck = load_model(cfg.init)
+        log.info("fine-tuning from %s", cfg.init)
     model = model or CenterNetSmall()
     model.to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -205,8 +226,18 @@ def train(camera, cfg: TrainConfig, out_path: str | Path | None = None, model: C
             progress(step, cfg.steps, float(np.mean(losses[-50:])), parts, time.perf_counter() - t_train)
     model.eval()
     if out_path:
-        save(model, out_path, {"train": asdict(cfg), "steps_done": len(losses), "final_loss": float(np.mean(losses[-50:])),
-                               "wall_s": time.perf_counter() - t_start})
+        meta = {"train": asdict(cfg), "steps_done": len(losses), "final_loss": float(np.mean(losses[-50:])),
+                "wall_s": time.perf_counter() - t_start, **(meta_extra or {})}
+        thresholds = None
+        if init_ck:
+            # a fine-tuned model keeps its parent's operating thresholds until
+            # ``valun detector eval --write-metrics`` chooses its own
+            meta["init_meta"] = init_ck.get("meta", {})
+            if init_ck.get("thresholds") or "threshold" in init_ck:
+                from services.detector.tiling import thresholds_from
+                thresholds = thresholds_from(init_ck)
+                meta["thresholds_from"] = cfg.init
+        save(model, out_path, meta, thresholds=thresholds)
     return model, losses
 
 

@@ -19,7 +19,7 @@ error after 10 and 60 min (integrated from their true position at t through the 
 field, against the truth), the far-field error (RMS against the truth over the sea
 cells beyond 1 km from every fitting drifter), fit wall time; the calibration of the
 drifted point distributions (services.flow_fit.uncertainty) with the per-cell D of the
-default (also without the scenario's D_min floor) and with the paper's D = S^2/(4 T_u):
+default (also with the scenario's D_min floor always applied) and with the paper's D = S^2/(4 T_u):
 the fraction of validation-drifter positions inside the 50 % and 90 % regions after
 10 and 60 min. Then mean and spread
 over the truths, the per-truth ratios to IDW and the issue's goals.
@@ -278,7 +278,7 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     d = score(r.u_mps, r.v_mps)
     d.update(wall_s=r.wall_s, evaluations=r.evaluations, E_d_mps=r.E_d_mps, E_d_surrogate_mps=r.E_d_surrogate_mps,
              cv_lambda_mps=r.cv.lam_mps, cv_length_m=r.cv.length_m, cv_sigma_mps=r.cv.sigma_mps, cv_kind=r.cv.kind,
-             cv_score_mps=r.cv.score_mps)
+             cv_weight=r.cv.weight, cv_score_mps=r.cv.score_mps)
     methods["default"] = d
     eu, ev = r.u_mps + r.ens_mean_du_mps, r.v_mps + r.ens_mean_dv_mps
     methods["ensemble_mean"] = {**score(np.where(grid.sea, eu, 0.0), np.where(grid.sea, ev, 0.0)),
@@ -296,8 +296,9 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
         "S_m": S, "D_paper_m2s": D_paper, "D_res_m2s": D_res,
         "D_field_m2s": _stats(Dfield[grid.sea]), "spread_far_mps": far_std, "spread_near_drifters_mps": near_std,
         "default_field_D_field": calibration(r.u_mps, r.v_mps, Dfield),
-        "default_field_D_field_no_floor": calibration(
-            r.u_mps, r.v_mps, diffusion_field(grid, r.u_std_mps, r.v_std_mps, T_u, err, var0, 0.0, D_max)[0]),
+        "default_field_D_field_floored": calibration(
+            r.u_mps, r.v_mps, diffusion_field(grid, r.u_std_mps, r.v_std_mps, T_u, err, var0, D_min, D_max,
+                                              floor_always=True)[0]),
         "default_field_D_paper": calibration(r.u_mps, r.v_mps, D_paper)}
     if not skip_paper:
         p = fit_plain_pso(sc, fit_fixes, budget_s=paper_budget_s, seed=seed)
@@ -360,7 +361,7 @@ def main(argv: list[str]) -> int:
             ratios[m][k] = {"ratio_of_means": (summary[m][k]["mean"] / summary["idw"][k]["mean"])
                             if summary["idw"][k]["mean"] else None, **_stats(rr)}
     calib = {}
-    for case in ("default_field_D_field", "default_field_D_field_no_floor", "default_field_D_paper",
+    for case in ("default_field_D_field", "default_field_D_field_floored", "default_field_D_paper",
                  "paper_field_D_paper"):
         rows = [p["uncertainty"][case] for p in per if case in p["uncertainty"]]
         if not rows:

@@ -15,14 +15,16 @@ explains the data), E_d(b) = sqrt(mean_i |w_measured,i - w_s(b; z_i)|^2):
      lsq_linear, bounded-variable least squares) is the candidate;
   3. a true solve at the candidate decides: accepted if the true objective fell; the
      region grows or shrinks with the ratio of actual to predicted improvement.
-lambda, the correction's kind and length scale are chosen per window by leave-one-drifter-out
-cross-validation of the whole estimate (surrogate + correction) over the fitting
-drifters on the linearised surrogate (``cv_choose``), before the trust region and again
-at its end. The surrogate's residual at the drifters is then interpolated by the
+lambda, the correction's kind and length scale are chosen per window by
+leave-one-drifter-out cross-validation of the whole estimate (surrogate + correction)
+over the fitting drifters on the linearised surrogate (``cv_choose``; it can also choose
+a weight alpha < 1 of the surrogate, ``SHRINK_WEIGHTS``, not the default: measured worse
+on the bench), before the trust region and again at its end. The residual of alpha x
+the surrogate (alpha = 1 by default) at the drifters is then interpolated by the
 divergence-free, coast-consistent Gaussian process of services.flow_fit.residual (or
 its coast-projected component variant, whichever the cross-validation prefers) and
-added to the surrogate: close to an interpolant near the drifters, the Navier-Stokes
-field far from them. The spread of a bootstrap over the fitting drifters (on the
+added to alpha x the surrogate: close to an interpolant near the drifters, the
+(weighted) Navier-Stokes field far from them. The spread of a bootstrap over the fitting drifters (on the
 linearised surrogate) plus the correction's posterior variance is the published
 uncertainty (services.flow_fit.uncertainty).
 
@@ -40,6 +42,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.optimize import lsq_linear
 
@@ -412,6 +415,11 @@ def _finish(model: FlowModel, s: DrifterSamples, fit_obj: _Objective, val_obj: _
 
 LAMBDAS_MPS = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16, 0.32, 0.64)   # candidate regularisation strengths
 LENGTHS_M = (300.0, 600.0, 1200.0, 2400.0)                  # candidate correction lengths
+# candidate surrogate weights alpha (0: the correction alone interpolates the drifters); the
+# default keeps the surrogate whole: choosing alpha from {0, 0.5, 1} by the same
+# cross-validation made the validation drifters' errors worse on the bench (docs/flowfit.md)
+WEIGHTS = (1.0,)
+SHRINK_WEIGHTS = (0.0, 0.5, 1.0)
 NUGGET_MPS = 0.003      # sample noise beyond the fixes' scatter (sub-grid flow, the trend's model error)
 SIGMA_FLOOR_MPS = 0.005  # smallest prior spread of the correction
 
@@ -419,15 +427,16 @@ SIGMA_FLOOR_MPS = 0.005  # smallest prior spread of the correction
 @dataclass
 class CvChoice:
     """Leave-one-drifter-out choice: lambda (m/s), the correction's length (m) and prior
-    spread (m/s), the RMS held-out vector error (m/s) of the chosen estimate and of every
-    candidate [(lambda, length, score)]."""
+    spread (m/s), the surrogate's weight, the RMS held-out vector error (m/s) of the
+    chosen estimate and of every candidate [(lambda, length, score, kind, weight)]."""
 
     lam_mps: float
     length_m: float
     sigma_mps: float
     score_mps: float
-    table: list[tuple[float, float, float, str]] = field(default_factory=list)
+    table: list[tuple[float, float, float, str, float]] = field(default_factory=list)
     kind: str = "stream"       # the correction: "stream" (StreamGP) or "projected" (ProjectedGP)
+    weight: float = 1.0        # the surrogate's weight alpha in the estimate alpha w_s + correction
 
     def gp(self, grid):
         """The chosen correction's prior on ``grid``."""
@@ -467,40 +476,74 @@ def noise_var(s: DrifterSamples) -> np.ndarray:
 
 
 def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBDAS_MPS,
-              lengths=LENGTHS_M, kinds=CORRECTIONS) -> CvChoice:
-    """Leave-one-drifter-out cross-validation over (lambda, correction kind, length) of the estimate
-    "linearised surrogate fitted without drifter i + correction of its residuals",
+              lengths=LENGTHS_M, kinds=CORRECTIONS, weights=WEIGHTS) -> CvChoice:
+    """Leave-one-drifter-out cross-validation over (lambda, surrogate weight alpha,
+    correction kind, length) of the estimate "alpha x the linearised surrogate fitted
+    without drifter i + the correction of the measured velocities' residuals under it",
     scored at drifter i. The linear model: w(z) - w_meas = G z + r0 (rows u then v).
-    The correction's prior spread for each lambda is the surrogate's own held-out RMS
-    error per component. Among scores within 2 % of the best, the largest lambda and
-    then the longest length win (the smallest forcing, the smoothest correction)."""
+    alpha shrinks the surrogate toward the correction alone (alpha = 0: a Gaussian-process
+    interpolant of the drifters, with a regional mean for the projected kind): where the
+    surrogate's structure away from the drifters is wrong, the held-out drifters say so
+    and a small alpha wins, so the estimate does not do much worse than an interpolant.
+    ``weights`` defaults to (1,) (the surrogate whole); ``SHRINK_WEIGHTS`` adds 0 and 0.5.
+    The correction's prior spread for each (lambda, alpha) is the held-out RMS error per
+    component of alpha x surrogate. alpha: the largest whose best score is within one
+    standard error of the best of all (the one-standard-error rule); then, for that alpha,
+    among scores within 2 % of its best, the largest lambda, then the stream kind and the
+    longest length win (the smallest forcing, the smoothest correction)."""
     n = len(s)
     nv = noise_var(s)
+    w_meas = np.concatenate([np.asarray(s.ve_mps, float), np.asarray(s.vn_mps, float)])
     table = []
+    sq_err: dict[int, np.ndarray] = {}     # per-drifter squared held-out error of each candidate
     sig_of = {}
+    done_zero = False
+    # unit-spread prior covariances at the drifters (each prior scales with sigma^2)
+    K1 = {(kind, L): make_gp(grid, kind, L, 1.0).cov(s.x_m, s.y_m, s.x_m, s.y_m) for kind in kinds for L in lengths}
+    N = np.diag(np.concatenate([nv, nv])) + 1e-12 * np.eye(2 * n)
     for lam in lams:
         held = np.empty((n, 2 * n))     # residual w_meas - w at every drifter, fitted without i
         for i in range(n):
             keep = np.flatnonzero(np.arange(n) != i)
             z = _bvls(G, r0, lam, _rows(keep, n), -1.0, 1.0)
             held[i] = -(G @ z + r0)
-        e_sur = np.array([[held[i, i], held[i, n + i]] for i in range(n)])
-        sigma = max(float(np.sqrt(np.mean(e_sur ** 2))), SIGMA_FLOOR_MPS)
-        sig_of[lam] = sigma
-        for kind in kinds:
-            for L in lengths:
-                gp = make_gp(grid, kind, L, sigma)
-                err = np.empty(n)
-                for i in range(n):
-                    keep = np.flatnonzero(np.arange(n) != i)
-                    post = gp.condition(s.x_m[keep], s.y_m[keep], held[i, keep], held[i, n + keep], nv[keep])
-                    cu, cv = post.mean(s.x_m[i:i + 1], s.y_m[i:i + 1])
-                    err[i] = (held[i, i] - cu[0]) ** 2 + (held[i, n + i] - cv[0]) ** 2
-                table.append((float(lam), float(L), float(np.sqrt(err.mean())), kind))
-    best = min(t[2] for t in table)
-    ok = [t for t in table if t[2] <= 1.02 * best]
-    lam, L, score, kind = max(ok, key=lambda t: (t[0], t[3] == "stream", t[1]))
-    return CvChoice(lam, L, sig_of[lam], score, table, kind)
+        for alpha in weights:
+            if alpha == 0.0 and done_zero:
+                continue        # no surrogate: the same for every lambda
+            done_zero = done_zero or alpha == 0.0
+            held_a = alpha * held + (1.0 - alpha) * w_meas[None, :]
+            e_sur = np.array([[held_a[i, i], held_a[i, n + i]] for i in range(n)])
+            sigma = max(float(np.sqrt(np.mean(e_sur ** 2))), SIGMA_FLOOR_MPS)
+            lam_a = float(lam) if alpha > 0.0 else float(max(lams))
+            sig_of[(lam_a, float(alpha))] = sigma
+            for kind in kinds:
+                for L in lengths:
+                    # leave-one-out GP predictions from one factorisation: the prediction at i
+                    # from the others is r_i - B_i^-1 [K^-1 r]_i, B_i the 2 x 2 block of K^-1
+                    # at i (Rasmussen & Williams 2006, eq. 5.12), for r = held_a[i]
+                    Kinv = sla.cho_solve(sla.cho_factor(sigma * sigma * K1[(kind, L)] + N, lower=True),
+                                         np.eye(2 * n))
+                    KR = Kinv @ held_a.T
+                    err = np.empty(n)
+                    for i in range(n):
+                        idx = [i, n + i]
+                        d = np.linalg.solve(Kinv[np.ix_(idx, idx)], KR[idx, i])
+                        err[i] = float(d @ d)
+                    table.append((lam_a, float(L), float(np.sqrt(err.mean())), kind, float(alpha)))
+                    sq_err[len(table) - 1] = err
+    # the weight: the largest alpha whose best mean squared held-out error is within one
+    # standard error of the overall best (the one-standard-error rule, Hastie, Tibshirani
+    # & Friedman 2009, sec. 7.10): the surrogate is shrunk only when the held-out drifters
+    # say so beyond their own scatter
+    k_best = min(range(len(table)), key=lambda k: table[k][2])
+    e_best = sq_err[k_best]
+    limit = float(e_best.mean() + e_best.std(ddof=1) / math.sqrt(n)) if n > 1 else float(e_best.mean())
+    alpha = max(t[4] for t in table if t[2] ** 2 <= limit)
+    rows = [t for t in table if t[4] == alpha]
+    best = min(t[2] for t in rows)
+    ok = [t for t in rows if t[2] <= 1.02 * best]
+    lam, L, score, kind, alpha = max(ok, key=lambda t: (t[0], t[3] == "stream", t[1]))
+    return CvChoice(lam, L, sig_of[(lam, alpha)], score, table, kind, alpha)
 
 
 def _trust_region(model: FlowModel, fit_obj: "_Objective", lam: float, b_c, sols, deadline: float, delta: float,
@@ -596,7 +639,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
         else:
             lams = LAMBDAS_MPS
         return cv_choose(grid, G, r0, fit_s, lams, LENGTHS_M if residual else (LENGTHS_M[0],),
-                         CORRECTIONS if residual else ("stream",))
+                         CORRECTIONS if residual else ("stream",), WEIGHTS if residual else (1.0,))
 
     b_c, sols = _start(previous, model)
     evaluations = 1
@@ -619,18 +662,19 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     res.E_d_surrogate_mps = res.E_d_mps
     if not residual:
         return res
-    # correction: the surrogate's residual at the fitting drifters
+    # correction: the residual of alpha x the surrogate at the fitting drifters
     n = len(fit_s)
+    alpha = float(cv.weight)
     w_fit = fit_obj.w(sols)
-    r = fit_obj.w_meas - w_fit
+    r = fit_obj.w_meas - alpha * w_fit
     gp = cv.gp(grid)
     post = gp.condition(fit_s.x_m, fit_s.y_m, r[:n], r[n:], noise_var(fit_s))
     cu, cv_ = post.grid_mean(grid)
-    res.u_mps = np.where(grid.sea, res.u_mps + cu, 0.0)
-    res.v_mps = np.where(grid.sea, res.v_mps + cv_, 0.0)
+    res.u_mps = np.where(grid.sea, alpha * res.u_mps + cu, 0.0)
+    res.v_mps = np.where(grid.sea, alpha * res.v_mps + cv_, 0.0)
     su, sv = post.mean(s.x_m, s.y_m)
-    res.fitted_ve_mps = res.fitted_ve_mps + su
-    res.fitted_vn_mps = res.fitted_vn_mps + sv
+    res.fitted_ve_mps = alpha * res.fitted_ve_mps + su
+    res.fitted_vn_mps = alpha * res.fitted_vn_mps + sv
     fit_sel, val_sel = s.roles == "fit", s.roles == "validation"
     res.E_d_mps = _rms(np.concatenate([res.fitted_ve_mps[fit_sel] - s.ve_mps[fit_sel],
                                        res.fitted_vn_mps[fit_sel] - s.vn_mps[fit_sel]]))
@@ -642,7 +686,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
         r0 = w_fit - G @ (b_c / scale) - fit_obj.w_meas
         sp_ = bootstrap_spread(scenario, post, G, r0, b_c / scale, cv.lam_mps, model.coarse_tangent(sols, scale),
                                model.coarse_points(), fit_s, noise_var(fit_s), n_members,
-                               np.random.default_rng(seed), _bvls)
+                               np.random.default_rng(seed), _bvls, weight=alpha, w_meas=fit_obj.w_meas)
         res.u_std_mps, res.v_std_mps = sp_.u_std_mps, sp_.v_std_mps
         res.ens_mean_du_mps, res.ens_mean_dv_mps = sp_.mean_du_mps, sp_.mean_dv_mps
         res.var_at_samples = grid.bilinear(sp_.u_std_mps ** 2 + sp_.v_std_mps ** 2, s.x_m, s.y_m)

@@ -153,7 +153,8 @@ def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_
         "E_d_surrogate_mps": res.E_d_surrogate_mps,
         "cv": None if res.cv is None else {"lambda_mps": res.cv.lam_mps, "kind": res.cv.kind,
                                            "length_m": res.cv.length_m, "sigma_mps": res.cv.sigma_mps,
-                                           "score_mps": res.cv.score_mps},
+                                           "score_mps": res.cv.score_mps,
+                                           "surrogate_weight": res.cv.weight},
         "D_res_m2s": D_res,
         "D_field_m2s": None if D_field is None else {
             "min": float(D_field[scenario.grid.sea].min()), "mean": float(D_field[scenario.grid.sea].mean()),

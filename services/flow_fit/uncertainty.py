@@ -20,13 +20,16 @@ T_u moves a particle by |dv| T_u; a 2D diffusion gives a mean squared displaceme
 D_flow(x) = (var_u + var_v)(x) T_u / 4, and what the drift error S_i of the drifters
 over T_u shows beyond what the spread at their start points predicts is a uniform
 remainder D_res = max(0, mean_i S_i^2 - T_u^2 mean_i var(x_i)) / (4 T_u) (unresolved
-time dependence, sub-grid motion). D(x) = clip(D_res + D_flow(x), D_min, D_max).
+time dependence, sub-grid motion). D(x) = clip(D_res + D_flow(x), D_lo, D_max), D_lo the
+scenario's floor D_min only without drift errors (the first window): D_res measures the
+dispersion the floor stands in for. Beyond T_u the GCS grows D ballistically
+(shared.drift.diffusion_growth).
 
 Calibration (``drift_particles``, ``region_rank``): particles from a start point drift
 through the steady field with the random walk of the m field's diffusion
 (dX = w dt + grad D dt + sqrt(2 D) dW: the Ito form of dm/dt = div(D grad m) - div(w m)
 that services.gcs.field solves), D growing after T_u as the GCS grows it
-(D(t) = D max(1, t / T_u)). A true position is inside the cloud's q-region when the
+(shared.drift.diffusion_growth: D(t) = D for t <= T_u, 2 D t / T_u beyond). A true position is inside the cloud's q-region when the
 fraction of particles nearer to the cloud's mean (Mahalanobis distance in the cloud's
 covariance) is at most q.
 """
@@ -40,7 +43,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from shared.domain import SeaGrid
-from shared.drift import gridded_velocity, rk4_step
+from shared.drift import diffusion_growth, gridded_velocity, rk4_step
 
 
 @dataclass
@@ -59,10 +62,15 @@ def _to_grid(src: SeaGrid, vals: np.ndarray, grid: SeaGrid) -> np.ndarray:
 
 def bootstrap_spread(scenario, post, G: np.ndarray, r0: np.ndarray, z_hat: np.ndarray, lam: float,
                      T_coarse: np.ndarray, coarse_xy: tuple[np.ndarray, np.ndarray], fit_s, noise_var: np.ndarray,
-                     n_members: int, rng: np.random.Generator, bvls: Callable) -> Spread:
+                     n_members: int, rng: np.random.Generator, bvls: Callable, weight: float = 1.0,
+                     w_meas: np.ndarray | None = None) -> Spread:
     """See module docstring. ``post``: the correction's posterior given all fitting
     drifters; G, r0: the linearised surrogate at the drifters (w - w_meas = G z + r0);
-    T_coarse: [2 Nc, n_b] its tangent at the flow grid's cell centres ``coarse_xy``."""
+    T_coarse: [2 Nc, n_b] its tangent at the flow grid's cell centres ``coarse_xy``;
+    ``weight`` the surrogate's weight alpha in the estimate (alpha w_s + correction of
+    w_meas - alpha w_s; ``w_meas`` [2 n] needed when alpha != 1)."""
+    if weight != 1.0 and w_meas is None:
+        raise ValueError("w_meas is required when the surrogate's weight is not 1")
     n = len(fit_s)
     xc, yc = coarse_xy
     nc = len(xc)
@@ -75,7 +83,9 @@ def bootstrap_spread(scenario, post, G: np.ndarray, r0: np.ndarray, z_hat: np.nd
                 break
         z_k = bvls(G, r0, lam, np.concatenate([idx, n + idx]), -1.0, 1.0)
         r_k = -(G @ z_k + r0)                          # every drifter's residual under member k's surrogate
-        devs[k] = T_coarse @ (z_k - z_hat) + Kco @ sla.cho_solve(post.cho, r_k - post.r)
+        if weight != 1.0:
+            r_k = weight * r_k + (1.0 - weight) * w_meas
+        devs[k] = weight * (T_coarse @ (z_k - z_hat)) + Kco @ sla.cho_solve(post.cho, r_k - post.r)
     grid = scenario.grid
     src = scenario.flow_grid
     mean = devs.mean(axis=0)
@@ -90,16 +100,21 @@ def bootstrap_spread(scenario, post, G: np.ndarray, r0: np.ndarray, z_hat: np.nd
 
 def diffusion_field(grid: SeaGrid, u_std_mps: np.ndarray, v_std_mps: np.ndarray, T_u_s: float,
                     drift_errors_m=None, var_at_starts=None, D_min_m2s: float = 0.0,
-                    D_max_m2s: float = math.inf) -> tuple[np.ndarray, float]:
+                    D_max_m2s: float = math.inf, floor_always: bool = False) -> tuple[np.ndarray, float]:
     """(D [ny, nx] m^2/s, D_res m^2/s) from the spread and the drifters' drift errors
-    (module docstring); without drift errors D_res = 0. 0 on land."""
+    (module docstring); without drift errors D_res = 0. 0 on land. The floor D_min
+    applies only without drift errors (or with ``floor_always``): D_res is the measured
+    dispersion the floor stands in for, and a floor on top of it widens the cloud where
+    the flow is known (the bench's calibration, docs/flowfit.md)."""
     var = np.asarray(u_std_mps, float) ** 2 + np.asarray(v_std_mps, float) ** 2
     D_res = 0.0
-    if drift_errors_m is not None and len(drift_errors_m):
+    evidence = drift_errors_m is not None and len(drift_errors_m) > 0
+    if evidence:
         e2 = float(np.mean(np.asarray(drift_errors_m, float) ** 2))
         v0 = float(np.mean(var_at_starts)) if var_at_starts is not None and len(var_at_starts) else 0.0
         D_res = max(0.0, e2 - T_u_s * T_u_s * v0) / (4.0 * T_u_s)
-    D = np.clip(D_res + var * T_u_s / 4.0, D_min_m2s, D_max_m2s)
+    D_lo = D_min_m2s if (floor_always or not evidence) else 0.0
+    D = np.clip(D_res + var * T_u_s / 4.0, D_lo, D_max_m2s)
     return np.where(grid.sea, D, 0.0), D_res
 
 
@@ -120,7 +135,7 @@ def drift_particles(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, D_m2s, 
     for h in horizons:
         while t < h - 1e-9:
             step = min(dt_s, h - t)
-            grow = max(1.0, (t + 0.5 * step) / T_u_s)
+            grow = diffusion_growth(t + 0.5 * step, T_u_s)
             x, y = p[:, 0], p[:, 1]
             Dp = np.maximum(grid.bilinear(D, x, y), 0.0) * grow
             drift = np.stack([grid.bilinear(Dx, x, y), grid.bilinear(Dy, x, y)], axis=1) * grow

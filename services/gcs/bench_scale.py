@@ -11,12 +11,14 @@ thread of this machine:
   steers by the gradient (u above the controller's far fraction of its maximum);
 - the m field step over one control period (advection-diffusion of the active window)
   and the sensing of one image per UAV;
-- the guidance of 2 to 16 UAVs (``--uavs``).
+- the guidance of 2 to 16 UAVs (``--uavs``);
+- with ``--drift-hours H``, a mission's drift period on each synthetic box (``bench_drift``).
 
 The m of the synthetic boxes is a wide search's: a Gaussian of standard deviation a
 sixth of the box side (kilometres), drifting in a uniform 0.15 m/s current with D = 5
 m^2/s. ``direct`` is skipped above ``--direct-max`` sea cells (its factor needs
-gigabytes). Prints one JSON document; ``--plot FILE`` writes the log-log plot (PNG).
+gigabytes). Prints one JSON document; ``--plot FILE`` writes the log-log plot (PNG);
+``--clock cpu`` times by this process's CPU time instead of the wall clock (a shared machine).
 """
 from __future__ import annotations
 
@@ -47,12 +49,18 @@ def synthetic_grid(sea_cells: int, cell_m: float = 20.0, seed: int = 0) -> SeaGr
     return SeaGrid(-half, -half, cell_m, side, side, ~land)
 
 
+_CLOCK = {"wall": time.perf_counter, "cpu": time.process_time}
+_clock = time.perf_counter
+
+
 def _median_ms(fn, n: int) -> float:
+    """Median ms of ``fn`` over ``n`` calls on the chosen clock (``--clock``: wall, or this
+    process's CPU time, which a loaded machine inflates far less)."""
     ts = []
     for _ in range(n):
-        t = time.perf_counter()
+        t = _clock()
         fn()
-        ts.append((time.perf_counter() - t) * 1e3)
+        ts.append((_clock() - t) * 1e3)
     return float(np.median(ts))
 
 
@@ -88,6 +96,9 @@ def bench_grid(name: str, g: SeaGrid, m0: np.ndarray, uv: tuple[np.ndarray, np.n
     rho = fld.density()
     # the field step and the sensing, independent of the solver
     work = fld.copy()
+    work.step(dt)                                          # the first call loads the compiled kernel
+    j0, j1, i0, i1 = work._window(1)
+    out["field_window_cells"] = (j1 - j0) * (i1 - i0)
     out["field_step_ms"] = _median_ms(lambda: work.step(dt), repeats)
     X, Y = g.meshgrid()
     cen = m_centroid(fld.m, g)
@@ -96,15 +107,16 @@ def bench_grid(name: str, g: SeaGrid, m0: np.ndarray, uv: tuple[np.ndarray, np.n
     out["sensing_ms_per_image"] = _median_ms(
         lambda: sensor.apply(work, 1, capture_footprint(camera, cen[0] + rng.normal(0, 300), cen[1] + rng.normal(0, 300),
                                                         75.0, float(rng.uniform(0, 360)))), repeats)
+    out.update(_persistence(g, work, uv))
     solved: dict[str, np.ndarray] = {}
     out["solvers"] = {}
     for s in solvers:
         if s == "direct" and sea_cells > direct_max:
             out["solvers"][s] = {"skipped": f"more than --direct-max {direct_max} sea cells"}
             continue
-        t = time.perf_counter()
+        t = _clock()
         pot = HedacPotential(g, alpha, beta, solver=s, coarsen=coarsen)
-        setup_s = time.perf_counter() - t
+        setup_s = _clock() - t
         u = pot.solve(rho)                                    # warm start for amg, caches
         k = [0]
 
@@ -139,17 +151,93 @@ def bench_grid(name: str, g: SeaGrid, m0: np.ndarray, uv: tuple[np.ndarray, np.n
     return out
 
 
+def _persistence(g: SeaGrid, fld, uv: tuple[np.ndarray, np.ndarray]) -> dict:
+    """What the GCS writes and sends besides the step: its checkpoint (services.gcs.checkpoint,
+    as ``Station.checkpoint_parts`` fills it: m and its field state, the newest flow's
+    cell velocities and one further flow epoch's face velocities) and one m snapshot
+    (``station.snapshot_blocks``, encoded as the bus carries it, at most 1 per wall second)."""
+    import tempfile
+    from pathlib import Path
+
+    from services.gcs.checkpoint import save_checkpoint
+    from services.gcs.field import face_velocities
+    from services.gcs.station import StationConfig, snapshot_blocks
+    from shared.messages import FieldSnapshot, encode
+
+    uf, vf = face_velocities(g, *uv)
+    arrays = {"flow_cells_u": uv[0], "flow_cells_v": uv[1], "flow1_uf": uf, "flow1_vf": vf}
+    with tempfile.TemporaryDirectory() as d:
+        t = _clock()
+        path = save_checkpoint(Path(d), fld, {"bench": True}, arrays)
+        save_ms = (_clock() - t) * 1e3
+        size = path.stat().st_size
+    cfg = StationConfig()
+    spec, blocks = snapshot_blocks(fld.m, g, cfg.snapshot_factor, cfg.snapshot_max_cells)
+    snap = encode(FieldSnapshot(0.0, spec, blocks, 0.5, 0.0, 0.5, 1.0, 0))
+    return {"checkpoint_mb": size / 1e6, "checkpoint_save_ms": save_ms,
+            "snapshot_kb": len(snap) / 1e3, "snapshot_blocks": [spec.ny, spec.nx],
+            "snapshot_block_m": spec.cell_m}
+
+
+def bench_drift(g: SeaGrid, hours: float, full_check: bool, repeats: int) -> dict:
+    """A mission's drift period on ``g``: a 300 m deployment disc near the box centre
+    drifting ``hours`` in a 0.15-0.2 m/s meandering current with a per-cell D of 8-12 m^2/s,
+    3 s lattice steps. Reports the time of the whole drift (what preparing a mission
+    costs besides the potential's set-up), the active window at its end and a step then;
+    with ``full_check`` the same drift with the window off (window_tol 0) and the
+    difference of the two m (what the window's closed edges held back)."""
+    from services.gcs.field import ProbabilityField, initial_uniform_disc
+
+    X, Y = g.meshgrid()
+    sea_xy = np.column_stack([X[g.sea], Y[g.sea]])
+    cx, cy = sea_xy[np.argmin(np.hypot(sea_xy[:, 0] - (X.min() + X.max()) / 2, sea_xy[:, 1] - (Y.min() + Y.max()) / 2))]
+    m0 = initial_uniform_disc(g, float(cx), float(cy), 300.0)
+    ii, jj = np.arange(g.nx)[None, :], np.arange(g.ny)[:, None]
+    u = 0.15 + 0.05 * np.sin(ii / 40.0) * np.ones((g.ny, 1))
+    v = 0.05 * np.cos(jj / 55.0) * np.ones((1, g.nx))
+    D = np.where(g.sea, 8.0 * (1 + 0.5 * np.random.default_rng(0).random(g.shape)), 0.0)
+    n_steps = int(round(hours * 3600 / 3.0))
+    out: dict = {"hours": hours, "steps": n_steps}
+    runs = [("window", 1e-12)] + ([("full", 0.0)] if full_check else [])
+    fields = {}
+    for tag, tol in runs:
+        f = ProbabilityField(g, m0.copy(), window_tol=tol)
+        f.set_flow(u, v)
+        f.set_diffusion(D)
+        t = _clock()
+        for _ in range(n_steps):
+            f.step(3.0)
+        out[f"{tag}_drift_s"] = _clock() - t
+        j0, j1, i0, i1 = f._window(1)
+        out[f"{tag}_window_cells_at_end"] = (j1 - j0) * (i1 - i0)
+        out[f"{tag}_step_ms_at_end"] = _median_ms(lambda: f.step(3.0), repeats)
+        fields[tag] = f
+    if full_check:
+        a, b = fields["window"], fields["full"]
+        out["window_vs_full_max_diff_rel_peak"] = float(np.abs(a.m - b.m).max() / b.m.max())
+        out["window_vs_full_mass_diff"] = float(abs(a.total - b.total))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="valun bench scale")
     ap.add_argument("--scenario", default="valun_bay", help="the real-coast case (its own grid)")
     ap.add_argument("--cells", default="250000,500000,1000000,2000000", help="synthetic boxes' sea cells")
     ap.add_argument("--uavs", default="2,4,8,16")
     ap.add_argument("--solvers", default="direct,coarse,amg")
-    ap.add_argument("--coarsen", type=int, default=4)
+    ap.add_argument("--coarsen", type=int, default=0, help="lattice factor of coarse/auto (0: potential.auto_coarsen)")
     ap.add_argument("--direct-max", type=int, default=1_200_000)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--plot", default=None, help="write the log-log plot here (PNG)")
+    ap.add_argument("--clock", choices=sorted(_CLOCK), default="wall",
+                    help="time parts by wall clock or by this process's CPU time (a shared, loaded machine)")
+    ap.add_argument("--drift-hours", type=float, default=0.0,
+                    help="also time a mission's drift period of this many hours on each synthetic box (0: no)")
+    ap.add_argument("--drift-full-check", action="store_true",
+                    help="with --drift-hours: the same drift on the full grid, and the two m compared")
     args = ap.parse_args(argv)
+    global _clock
+    _clock = _CLOCK[args.clock]
     from shared.scenario import load_scenario
 
     sc = load_scenario(args.scenario)
@@ -176,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
         del X, Y
         results.append(bench_grid(name, gg, m0, uv, 5.0, sc.camera, uav_counts, solvers, args.direct_max,
                                   args.repeats, alpha, beta, args.coarsen))
+        if args.drift_hours > 0 and name.startswith("synthetic"):
+            results[-1]["drift"] = bench_drift(gg, args.drift_hours, args.drift_full_check, args.repeats)
         print(json.dumps({"done": name, "sea_cells": results[-1]["sea_cells"]}), file=__import__("sys").stderr)
     for r in results:
         best = min((v["solve_ms"], s) for s, v in r["solvers"].items() if "solve_ms" in v)
@@ -184,6 +274,7 @@ def main(argv: list[str] | None = None) -> int:
                                 for s, v in r["solvers"].items() if "solve_ms" in v}
         r["fastest_solver"] = best[1]
     doc = {"bench": "scale", "cpu_count": os.cpu_count(), "threads": os.environ.get("OMP_NUM_THREADS"),
+           "load_average_1_5_15_min": list(os.getloadavg()), "clock": args.clock,
            "coarsen": args.coarsen, "target_step_ms_1M_16uavs": 50.0, "target_step_ms_valun_bay": 10.0,
            "cases": results}
     if args.plot:

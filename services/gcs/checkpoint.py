@@ -20,6 +20,7 @@ import base64
 import json
 import logging
 import os
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,69 @@ def save_checkpoint(state_dir: Path, fld: ProbabilityField, meta: dict[str, Any]
     np.savez(tmp, meta=np.asarray(json.dumps(meta)), **out)
     os.replace(tmp, path)
     return path
+
+
+class CheckpointWriter:
+    """Writes checkpoints off the control loop: ``submit`` takes the parts (fresh copies,
+    ``Station.checkpoint_parts``) and writes them on a background thread, so the loop
+    does not stall for the write (64 MB in about 0.1 s at 1 M sea cells; numpy's file
+    write and CRC release the GIL). One write at a time: a part submitted while the
+    previous write runs replaces any still waiting (the newest state is the one worth
+    having; the journals hold every input meanwhile). ``flush`` waits for the writes;
+    ``submit(..., wait=True)`` writes in the caller's thread (on exit). ``written`` and
+    ``errors`` count; an OSError is logged and counted, never raised."""
+
+    def __init__(self, state_dir: Path) -> None:
+        self.state_dir = Path(state_dir)
+        self.written = 0
+        self.errors = 0
+        self.superseded = 0
+        self._lock = threading.Lock()
+        self._pending: tuple | None = None
+        self._thread: threading.Thread | None = None
+
+    def submit(self, parts: tuple, wait: bool = False) -> None:
+        if wait:
+            self.flush()
+            self._write(parts)
+            return
+        with self._lock:
+            if self._pending is not None:
+                self.superseded += 1
+            self._pending = parts
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="gcs-checkpoint", daemon=True)
+                self._thread.start()
+
+    def flush(self) -> None:
+        while True:
+            with self._lock:
+                t = self._thread
+            if t is None or not t.is_alive():
+                with self._lock:
+                    if self._pending is None:
+                        return
+                    parts, self._pending = self._pending, None
+                self._write(parts)
+                continue
+            t.join()
+
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                parts, self._pending = self._pending, None
+                if parts is None:
+                    self._thread = None
+                    return
+            self._write(parts)
+
+    def _write(self, parts: tuple) -> None:
+        try:
+            save_checkpoint(self.state_dir, *parts)
+            self.written += 1
+        except OSError as exc:
+            self.errors += 1
+            log.error("checkpoint failed: %s", exc)
 
 
 def load_checkpoint(state_dir: Path, grid: SeaGrid

@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 import shapely
 
@@ -40,11 +41,48 @@ def cell_coverage(grid: SeaGrid, polygon: shapely.Geometry) -> tuple[np.ndarray,
     """Exact fractional coverage of grid cells by a polygon (ENU metres).
 
     Returns ``(j, i, frac)``: the cells whose box intersects the polygon (land included)
-    and the fraction 0..1 of each cell's area inside it (shapely's exact clipping,
-    vectorised over the candidate cells of the polygon's bounding box)."""
+    and the fraction 0..1 of each cell's area inside it, row-major over the candidate
+    cells of the polygon's bounding box (clipped to the grid; j outer), fractions above
+    1e-12 only. A single convex polygon without holes (an image footprint: a rotated
+    rectangle or the 4 corners of a tilted camera's footprint) goes through the compiled
+    clipping kernel (``convex_cell_coverage``); anything else (a MultiPolygon, holes, a
+    non-convex ring, e.g. the per_pass model's differences) through shapely's exact
+    clipping, vectorised over the candidate cells (``_cell_coverage_shapely``). Both are
+    exact; they agree to round-off (1e-12 of a cell)."""
     if polygon.is_empty:
-        z = np.zeros(0, int)
-        return z, z, np.zeros(0)
+        return _no_cells()
+    if shapely.get_type_id(polygon) == 3 and shapely.get_num_interior_rings(polygon) == 0:
+        xy_m = shapely.get_coordinates(polygon)
+        convex, j, i, frac = _convex_coverage_kernel(xy_m, float(grid.x0_m), float(grid.y0_m), float(grid.cell_m),
+                                                     int(grid.nx), int(grid.ny))
+        if convex:
+            return j, i, frac
+    return _cell_coverage_shapely(grid, polygon)
+
+
+def convex_cell_coverage(grid: SeaGrid, xy_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``cell_coverage`` of a convex polygon given by its vertices ``xy_m`` [n, 2] (ENU
+    metres; clockwise or counter-clockwise, the closing repeated vertex optional), by
+    the compiled clipping kernel. A polygon of zero area gives no cells; a ring that is
+    not convex (or has non-finite vertices) raises ValueError (use ``cell_coverage``)."""
+    xy_m = np.ascontiguousarray(np.asarray(xy_m, float).reshape(-1, 2))
+    convex, j, i, frac = _convex_coverage_kernel(xy_m, float(grid.x0_m), float(grid.y0_m), float(grid.cell_m),
+                                                 int(grid.nx), int(grid.ny))
+    if not convex:
+        raise ValueError("polygon is not convex (or has non-finite vertices)")
+    return j, i, frac
+
+
+def _no_cells() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    z = np.zeros(0, np.int64)
+    return z, z, np.zeros(0)
+
+
+def _cell_coverage_shapely(grid: SeaGrid, polygon: shapely.Geometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``cell_coverage`` by shapely: a box per candidate cell of the bounding box,
+    intersected with the polygon (any geometry)."""
+    if polygon.is_empty:
+        return _no_cells()
     x_min, y_min, x_max, y_max = polygon.bounds
     h = grid.cell_m
     i0 = max(int(math.floor((x_min - grid.x0_m) / h)), 0)
@@ -52,8 +90,7 @@ def cell_coverage(grid: SeaGrid, polygon: shapely.Geometry) -> tuple[np.ndarray,
     j0 = max(int(math.floor((y_min - grid.y0_m) / h)), 0)
     j1 = min(int(math.floor((y_max - grid.y0_m) / h)), grid.ny - 1)
     if i1 < i0 or j1 < j0:
-        z = np.zeros(0, int)
-        return z, z, np.zeros(0)
+        return _no_cells()
     jj, ii = np.meshgrid(np.arange(j0, j1 + 1), np.arange(i0, i1 + 1), indexing="ij")
     jj, ii = jj.ravel(), ii.ravel()
     xs = grid.x0_m + ii * h
@@ -62,6 +99,179 @@ def cell_coverage(grid: SeaGrid, polygon: shapely.Geometry) -> tuple[np.ndarray,
     frac = shapely.area(shapely.intersection(cells, polygon)) / (h * h)
     keep = frac > 1e-12
     return jj[keep], ii[keep], np.minimum(frac[keep], 1.0)
+
+
+# --- the convex coverage kernel (compiled) ----------------------------------------------
+# Each candidate cell's box clips the polygon by Sutherland-Hodgman (I. E. Sutherland and
+# G. W. Hodgman, "Reentrant polygon clipping", Commun. ACM 17(1) (1974) 32-42): the
+# polygon against the cell's four half-planes in turn, then the shoelace area of what is
+# left. The clip window (the cell) must be convex, the clipped polygon need not be: each
+# half-plane pass replaces the polygon's excursions outside by segments on the clip line,
+# which keeps its winding number inside, so the signed area is exact for any simple ring.
+# That is why a vertex taken as convex within the tolerance below (nearly collinear,
+# slightly reflex) does no harm. Work is in cell units relative to the bounding box's
+# lower-left cell (u = (x - x0) / h - i0), so a cell is [a, a+1] x [b, b+1] with small
+# integers a, b and the area is the covered fraction directly; each row's strip is
+# clipped once and then cut into the row's cells.
+
+_CONVEX_SIN_TOL = 1e-12      # |sin| of a vertex's turn below which the vertex is straight
+_TURN_TOL_RAD = 1e-6         # a convex ring turns by 2 pi in all, to this
+
+
+@numba.njit(inline="always", cache=True)
+def _clip_axis(sx: np.ndarray, sy: np.ndarray, n: int, dx: np.ndarray, dy: np.ndarray,
+               axis_y: bool, bound: float, keep_above: bool) -> int:
+    """One Sutherland-Hodgman pass: the ring ``(sx, sy)[:n]`` clipped to the half-plane
+    ``u >= bound`` / ``u <= bound`` (``v`` when ``axis_y``) into ``(dx, dy)``; returns the
+    new vertex count. Crossing points get the bound exactly as their clipped coordinate."""
+    m = 0
+    if n == 0:
+        return 0
+    px, py = sx[n - 1], sy[n - 1]
+    dp = (py if axis_y else px) - bound
+    if not keep_above:
+        dp = -dp
+    for k in range(n):
+        qx, qy = sx[k], sy[k]
+        dq = (qy if axis_y else qx) - bound
+        if not keep_above:
+            dq = -dq
+        if (dq >= 0) != (dp >= 0):
+            t = dp / (dp - dq)
+            if axis_y:
+                dx[m] = px + t * (qx - px)
+                dy[m] = bound
+            else:
+                dx[m] = bound
+                dy[m] = py + t * (qy - py)
+            m += 1
+        if dq >= 0:
+            dx[m] = qx
+            dy[m] = qy
+            m += 1
+        px, py, dp = qx, qy, dq
+    return m
+
+
+@numba.njit(cache=True)
+def _convex_coverage_kernel(xy_m: np.ndarray, x0_m: float, y0_m: float, h_m: float,
+                            nx: int, ny: int) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray]:
+    """Exact cell coverage of a convex ring ``xy_m`` [n, 2] (ENU metres, either
+    orientation, closing vertex optional) on the grid with lower-left corner
+    ``(x0_m, y0_m)``, ``h_m`` cells, ``nx`` x ``ny``. Returns ``(convex, j, i, frac)``:
+    ``convex`` False (and no cells) when the ring is not convex or not finite, for the
+    caller to take the general path; a convex ring of zero area gives no cells."""
+    n_in = xy_m.shape[0]
+    x_m = xy_m[:, 0]
+    y_m = xy_m[:, 1]
+    ej = np.zeros(0, np.int64)
+    ef = np.zeros(0)
+    # the ring in cell units (relative to its first vertex for now), repeated vertices dropped
+    u = np.empty(n_in)
+    v = np.empty(n_in)
+    n = 0
+    for k in range(n_in):
+        if not (math.isfinite(x_m[k]) and math.isfinite(y_m[k])):
+            return False, ej, ej, ef
+        a = (x_m[k] - x_m[0]) / h_m
+        b = (y_m[k] - y_m[0]) / h_m
+        if n > 0 and a == u[n - 1] and b == v[n - 1]:
+            continue
+        u[n] = a
+        v[n] = b
+        n += 1
+    while n > 1 and u[n - 1] == u[0] and v[n - 1] == v[0]:
+        n -= 1
+    if n < 3:
+        return True, ej, ej, ef
+    # convexity: every turn one way (straight ones aside, reversals not allowed), 2 pi in all
+    pos = False
+    neg = False
+    back = False
+    turn = 0.0
+    area2 = 0.0
+    for k in range(n):
+        kp = k - 1 if k > 0 else n - 1
+        kn = k + 1 if k < n - 1 else 0
+        e1x, e1y = u[k] - u[kp], v[k] - v[kp]
+        e2x, e2y = u[kn] - u[k], v[kn] - v[k]
+        cr = e1x * e2y - e1y * e2x
+        dt = e1x * e2x + e1y * e2y
+        tol = _CONVEX_SIN_TOL * math.sqrt((e1x * e1x + e1y * e1y) * (e2x * e2x + e2y * e2y))
+        if cr > tol:
+            pos = True
+        elif cr < -tol:
+            neg = True
+        elif dt < 0:
+            back = True                     # the ring doubles back on itself here
+        turn += math.atan2(cr, dt)
+        area2 += u[k] * v[kn] - u[kn] * v[k]
+    if not (pos or neg):
+        return True, ej, ej, ef             # all vertices on one line: zero area
+    if back or (pos and neg):
+        return False, ej, ej, ef
+    if abs(area2) <= 2e-12:                 # zero area: every cell's fraction is below 1e-12
+        return True, ej, ej, ef
+    if not abs(abs(turn) - 2 * math.pi) <= _TURN_TOL_RAD:
+        return False, ej, ej, ef            # turns one way, but winds more than once
+    orient = 1.0 if area2 > 0 else -1.0
+    # the candidate cells: the bounding box (as shapely's bounds), clipped to the grid
+    x_min, x_max, y_min, y_max = x_m[0], x_m[0], y_m[0], y_m[0]
+    for k in range(n_in):
+        x_min = min(x_min, x_m[k])
+        x_max = max(x_max, x_m[k])
+        y_min = min(y_min, y_m[k])
+        y_max = max(y_max, y_m[k])
+    i0 = max(int(math.floor((x_min - x0_m) / h_m)), 0)
+    i1 = min(int(math.floor((x_max - x0_m) / h_m)), nx - 1)
+    j0 = max(int(math.floor((y_min - y0_m) / h_m)), 0)
+    j1 = min(int(math.floor((y_max - y0_m) / h_m)), ny - 1)
+    if i1 < i0 or j1 < j0:
+        return True, ej, ej, ef
+    # the ring relative to cell (j0, i0)'s lower-left corner
+    su = (x_m[0] - x0_m) / h_m - i0
+    sv = (y_m[0] - y0_m) / h_m - j0
+    for k in range(n):
+        u[k] += su
+        v[k] += sv
+    # a convex ring gains at most one vertex per pass; any ring at most doubles, so 16 n
+    # bounds even a ring taken as convex within the tolerance
+    cap = 16 * n + 16
+    ax = np.empty(cap)
+    ay = np.empty(cap)
+    rx = np.empty(cap)                      # the row's strip
+    ry = np.empty(cap)
+    cx = np.empty(cap)
+    cy = np.empty(cap)
+    n_cells = (j1 - j0 + 1) * (i1 - i0 + 1)
+    out_j = np.empty(n_cells, np.int64)
+    out_i = np.empty(n_cells, np.int64)
+    out_f = np.empty(n_cells)
+    m = 0
+    for jr in range(j1 - j0 + 1):
+        na = _clip_axis(u, v, n, ax, ay, True, float(jr), True)
+        nr = _clip_axis(ax, ay, na, rx, ry, True, float(jr + 1), False)
+        if nr < 3:
+            continue
+        for ic in range(i1 - i0 + 1):
+            na = _clip_axis(rx, ry, nr, ax, ay, False, float(ic), True)
+            nc = _clip_axis(ax, ay, na, cx, cy, False, float(ic + 1), False)
+            if nc < 3:
+                continue
+            # shoelace in the cell's own frame (coordinates 0..1: no cancellation)
+            a2 = 0.0
+            qx, qy = cx[nc - 1] - ic, cy[nc - 1] - jr
+            for k in range(nc):
+                px, py = qx, qy
+                qx, qy = cx[k] - ic, cy[k] - jr
+                a2 += px * qy - qx * py
+            f = 0.5 * orient * a2
+            if f > 1e-12:
+                out_j[m] = j0 + jr
+                out_i[m] = i0 + ic
+                out_f[m] = min(f, 1.0)
+                m += 1
+    return True, out_j[:m], out_i[:m], out_f[:m]
 
 
 def initial_uniform_disc(grid: SeaGrid, cx_m: float, cy_m: float, radius_m: float,
@@ -104,35 +314,162 @@ def face_velocities(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray) -> tupl
     return uf, vf
 
 
-def _van_leer(r: np.ndarray) -> np.ndarray:
-    return (r + np.abs(r)) / (1.0 + np.abs(r))
+# --- the sub-step kernel (compiled; one pass over the window, no temporaries) -----------
+# Van Leer's limiter: B. van Leer, "Towards the ultimate conservative difference scheme
+# II. Monotonicity and conservation combined in a second-order scheme", J. Comput. Phys.
+# 14 (1974) 361-370; the limited upwind face value as in R. J. LeVeque, "Finite Volume
+# Methods for Hyperbolic Problems" (2002), ch. 6.
 
-def _advective_flux(m: np.ndarray, c: np.ndarray, scheme: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Advective mass crossing each face along axis 1 in one sub-step.
 
-    ``m`` [ny, nx] probability per cell, ``c`` [ny, nx+1] Courant numbers (u dt / h) on
-    the faces, positive towards +axis. Returns (F [ny, nx+1], m_left, m_right): the flux
-    and the cells either side of each face (zero outside). ``tvd`` is van Leer-limited
-    second order, otherwise first-order upwind."""
+@numba.njit(inline="always", cache=True)
+def _face_flux(m_ll: float, m_l: float, m_r: float, m_rr: float, c: float, tvd: bool) -> float:
+    """Advective mass crossing one face in one sub-step: ``c`` the face's Courant number
+    (u dt / h, positive towards the right cell), ``m_ll, m_l | m_r, m_rr`` the two cells
+    either side (0 outside the window). ``tvd``: van Leer-limited second order, else
+    first-order upwind."""
+    if not tvd:
+        return c * m_l if c > 0 else c * m_r
+    # limited face value m_up + 0.5 phi(r) (1 - |c|) dc with phi(r) = (r + |r|) / (1 + |r|),
+    # r = num / dc the upwind slope ratio: for r > 0, 0.5 phi dc = num dc / (num + dc)
+    # (one division), for r <= 0 (or dc == 0) phi = 0
+    dc = m_r - m_l
+    if c > 0:
+        num = m_l - m_ll
+        if num * dc > 0:
+            return c * (m_l + (1 - c) * (num * dc / (num + dc)))
+        return c * m_l
+    num = m_rr - m_r
+    if num * dc > 0:
+        return c * (m_r - (1 + c) * (num * dc / (num + dc)))
+    return c * m_r
+
+
+@numba.njit(inline="always", cache=True)
+def _at(m: np.ndarray, j: int, i: int, j0: int, j1: int, i0: int, i1: int) -> float:
+    """m[j, i] inside the window [j0, j1) x [i0, i1), 0 outside it."""
+    if j < j0 or j >= j1 or i < i0 or i >= i1:
+        return 0.0
+    return m[j, i]
+
+
+@numba.njit(cache=True)
+def _substep_kernel(m: np.ndarray, uf: np.ndarray, vf: np.ndarray, cx: np.ndarray, cy: np.ndarray,
+                    D_cells: np.ndarray, per_cell_D: bool, D_m2s: float, dt_s: float, h_m: float, tvd: bool,
+                    j0: int, j1: int, i0: int, i1: int) -> tuple[float, float]:
+    """One explicit sub-step of m on the window [j0, j1) x [i0, i1), in place.
+
+    ``uf`` [ny, nx+1], ``vf`` [ny+1, nx] face velocities (m/s); ``cx``, ``cy`` the faces'
+    diffusive conductances (1 between two sea cells, else 0); ``D_cells`` [ny, nx] the
+    per-cell D (m^2/s) when ``per_cell_D`` (a face takes the mean of its two cells' D),
+    else ``D_m2s`` everywhere. Returns ``(out, neg)``: the mass that left through the open
+    box edges and the (round-off) negative mass clipped to 0."""
     ny, nx = m.shape
-    mp = np.zeros((ny, nx + 2))  # m padded with one zero column each side
-    mp[:, 1:-1] = m
-    m_left, m_right = mp[:, :-1], mp[:, 1:]
-    if scheme != "tvd":
-        return np.where(c > 0, c * m_left, c * m_right), m_left, m_right
-    mp2 = np.zeros((ny, nx + 4))
-    mp2[:, 2:-2] = m
-    # upwind-side slope ratios for positive and negative face velocity
-    d = np.diff(mp2, axis=1)  # [ny, nx+3]; d[:, k] = mp2[k+1] - mp2[k]
-    dc = d[:, 1:-1]  # across the face
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r_pos = np.where(dc != 0, d[:, :-2] / dc, 0.0)
-        r_neg = np.where(dc != 0, d[:, 2:] / dc, 0.0)
-    a = np.abs(c)
-    face_pos = m_left + 0.5 * _van_leer(r_pos) * (1 - a) * dc
-    face_neg = m_right - 0.5 * _van_leer(r_neg) * (1 - a) * dc
-    return np.where(c > 0, c * face_pos, c * face_neg), m_left, m_right
+    W = i1 - i0
+    k = D_m2s * dt_s / (h_m * h_m)      # D dt / h^2, the diffusive number of a face
+    kc = dt_s / (h_m * h_m)             # per-cell D: a face's mean D times this
+    q = dt_s / h_m
+    diff = D_m2s > 0
+    fx = np.empty(W + 1)       # x-face fluxes of the current row
+    fy_lo = np.empty(W)        # y-face fluxes below the current row
+    fy_hi = np.empty(W)        # y-face fluxes above it
+    out = 0.0
+    neg = 0.0
+    # a row's new values go back two rows later, once no stencil reads its old ones
+    ring = np.empty((3, W))
+    for jj in range(j0, j1 + 1):
+        # y faces on the south side of row jj (global face index jj), between jj-1 and jj
+        for t in range(W):
+            i = i0 + t
+            c = vf[jj, i] * q
+            if jj == j0:
+                f = min(c, 0.0) * m[jj, i] if (j0 == 0 and jj < j1) else 0.0
+            elif jj == j1:
+                f = max(c, 0.0) * m[jj - 1, i] if j1 == ny else 0.0
+            else:
+                f = _face_flux(_at(m, jj - 2, i, j0, j1, i0, i1), m[jj - 1, i], m[jj, i],
+                               _at(m, jj + 1, i, j0, j1, i0, i1), c, tvd)
+                if diff:
+                    if per_cell_D:
+                        g = cy[jj, i] * (0.5 * (D_cells[jj - 1, i] + D_cells[jj, i])) * kc
+                    else:
+                        g = cy[jj, i] * k
+                    f += g * (m[jj - 1, i] - m[jj, i])
+            fy_hi[t] = f
+        if jj == j0:
+            for t in range(W):
+                out -= fy_hi[t]
+        elif jj == j1:
+            for t in range(W):
+                out += fy_hi[t]
+        if jj > j0:
+            # row jj-1 is complete: x faces of that row, then its new values
+            r = jj - 1
+            for t in range(W + 1):
+                i = i0 + t
+                c = uf[r, i] * q
+                if t == 0:
+                    f = min(c, 0.0) * m[r, i] if i0 == 0 else 0.0
+                elif t == W:
+                    f = max(c, 0.0) * m[r, i - 1] if i1 == nx else 0.0
+                else:
+                    f = _face_flux(_at(m, r, i - 2, j0, j1, i0, i1), m[r, i - 1], m[r, i],
+                                   _at(m, r, i + 1, j0, j1, i0, i1), c, tvd)
+                    if diff:
+                        if per_cell_D:
+                            g = cx[r, i] * (0.5 * (D_cells[r, i - 1] + D_cells[r, i])) * kc
+                        else:
+                            g = cx[r, i] * k
+                        f += g * (m[r, i - 1] - m[r, i])
+                fx[t] = f
+            out += fx[W] - fx[0]
+            slot = (r - j0) % 3
+            for t in range(W):
+                v = m[r, i0 + t] + (fx[t] - fx[t + 1]) + (fy_lo[t] - fy_hi[t])
+                if v < 0:
+                    neg += v
+                    v = 0.0
+                ring[slot, t] = v
+            # row r-2 is no longer read (the stencil reaches 2 rows): write it back
+            if r - 2 >= j0:
+                s2 = (r - 2 - j0) % 3
+                for t in range(W):
+                    m[r - 2, i0 + t] = ring[s2, t]
+        fy_lo, fy_hi = fy_hi, fy_lo
+    for r in range(max(j1 - 2, j0), j1):
+        s2 = (r - j0) % 3
+        for t in range(W):
+            m[r, i0 + t] = ring[s2, t]
+    return out, neg
 
+
+@numba.njit(cache=True)
+def _live_box(m: np.ndarray, rel_tol: float) -> tuple[int, int, int, int]:
+    """The bounding box [j0, j1) x [i0, i1) of the cells above ``rel_tol`` of the peak
+    cell; (0, 0, 0, 0) when m has no positive cell."""
+    ny, nx = m.shape
+    peak = 0.0
+    for j in range(ny):
+        for i in range(nx):
+            if m[j, i] > peak:
+                peak = m[j, i]
+    if peak <= 0:
+        return 0, 0, 0, 0
+    thr = rel_tol * peak
+    j0, j1, i0, i1 = ny, -1, nx, -1
+    for j in range(ny):
+        for i in range(nx):
+            if m[j, i] > thr:
+                if j < j0:
+                    j0 = j
+                j1 = j
+                if i < i0:
+                    i0 = i
+                if i > i1:
+                    i1 = i
+    return j0, j1 + 1, i0, i1 + 1
+
+
+_NO_D_CELLS = np.zeros((1, 1))
 
 
 @dataclass
@@ -158,6 +495,8 @@ class ProbabilityField:
     _uf: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
     _vf: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
     _cs: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
+    _out_rate: float = field(default=0.0, repr=False)
+    _out_rate_key: tuple | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.scheme not in ("tvd", "upwind"):
@@ -227,8 +566,12 @@ class ProbabilityField:
     def max_substep_s(self) -> float:
         """The longest stable sub-step for the current flow and D."""
         h = self.grid.cell_m
-        out_rate = (np.abs(self._uf[:, :-1]) + np.abs(self._uf[:, 1:]) + np.abs(self._vf[:-1, :])
-                    + np.abs(self._vf[1:, :])).max() / h
+        key = self._out_rate_key   # the arrays it was computed for (held, so never a reused id)
+        if key is None or key[0] is not self._uf or key[1] is not self._vf:   # once per flow
+            self._out_rate = float((np.abs(self._uf[:, :-1]) + np.abs(self._uf[:, 1:]) + np.abs(self._vf[:-1, :])
+                                    + np.abs(self._vf[1:, :])).max()) / h
+            self._out_rate_key = (self._uf, self._vf)
+        out_rate = self._out_rate
         # the limited flux can reach twice the upwind one
         rate = 2.0 * out_rate + 4.0 * self.D_m2s / (h * h)
         return math.inf if rate <= 0 else self.cfl / rate
@@ -259,60 +602,26 @@ class ProbabilityField:
 
     def _window(self, n_sub: int) -> tuple[int, int, int, int]:
         ny, nx = self.m.shape
-        peak = float(self.m.max()) if self.m.size else 0.0
-        if peak <= 0 or self.window_tol <= 0:
+        if self.window_tol <= 0:
             return 0, ny, 0, nx
-        live = self.m > self.window_tol * peak
-        rows = np.flatnonzero(live.any(axis=1))
-        cols = np.flatnonzero(live.any(axis=0))
+        j0, j1, i0, i1 = _live_box(self.m, self.window_tol)
+        if j1 <= j0:
+            return 0, ny, 0, nx
         pad = n_sub + 3
-        return (max(int(rows[0]) - pad, 0), min(int(rows[-1]) + 1 + pad, ny),
-                max(int(cols[0]) - pad, 0), min(int(cols[-1]) + 1 + pad, nx))
+        return max(j0 - pad, 0), min(j1 + pad, ny), max(i0 - pad, 0), min(i1 + pad, nx)
 
     def _substep(self, dt: float, j0: int = 0, j1: int | None = None, i0: int = 0, i1: int | None = None) -> None:
         ny_all, nx_all = self.m.shape
         j1 = ny_all if j1 is None else j1
         i1 = nx_all if i1 is None else i1
-        m = self.m[j0:j1, i0:i1]
-        uf = self._uf[j0:j1, i0:i1 + 1]
-        vf = self._vf[j0:j1 + 1, i0:i1]
-        h = self.grid.cell_m
-        # x faces: Fx[:, i] = mass crossing the face west of cell i eastward in dt
-        cx = uf * (dt / h)
-        Fx, m_left, m_right = _advective_flux(m, cx, self.scheme)
-        # open box edges: upwind-only, nothing flows in; inner window edges: closed
-        Fx[:, 0] = np.minimum(cx[:, 0], 0.0) * m[:, 0] if i0 == 0 else 0.0
-        Fx[:, -1] = np.maximum(cx[:, -1], 0.0) * m[:, -1] if i1 == nx_all else 0.0
-
-        cy = vf * (dt / h)
-        # y faces: the same scheme along axis 0 (transposed views, no copies)
-        Fy_t, m_below_t, m_above_t = _advective_flux(m.T, cy.T, self.scheme)
-        Fy, m_below, m_above = Fy_t.T, m_below_t.T, m_above_t.T
-        Fy[0, :] = np.minimum(cy[0, :], 0.0) * m[0, :] if j0 == 0 else 0.0
-        Fy[-1, :] = np.maximum(cy[-1, :], 0.0) * m[-1, :] if j1 == ny_all else 0.0
-
-        if self.D_m2s > 0:
-            k = self.D_m2s * dt / (h * h)
-            cxm = self._cx[j0:j1, i0:i1 + 1].copy()
-            cym = self._cy[j0:j1 + 1, i0:i1].copy()
-            if self.D_cells_m2s is not None:   # per face: the mean of its two cells' D, relative to D_m2s
-                Dc = self.D_cells_m2s[j0:j1, i0:i1] / self.D_m2s
-                cxm[:, 1:-1] *= 0.5 * (Dc[:, :-1] + Dc[:, 1:])
-                cym[1:-1, :] *= 0.5 * (Dc[:-1, :] + Dc[1:, :])
-            cxm[:, 0] = cxm[:, -1] = 0.0   # box edges have none anyway; window edges closed
-            cym[0, :] = cym[-1, :] = 0.0
-            Fx = Fx + k * cxm * (m_left - m_right)
-            Fy = Fy + k * cym * (m_below - m_above)
-
-        out = (-Fx[:, 0].sum() + Fx[:, -1].sum() - Fy[0, :].sum() + Fy[-1, :].sum())
-        new = m + (Fx[:, :-1] - Fx[:, 1:]) + (Fy[:-1, :] - Fy[1:, :])
-        # round-off can leave -1e-20 where a cell emptied; count it so the books balance
-        neg = new < 0
-        if neg.any():
-            self.mass_out += float(new[neg].sum())
-            new[neg] = 0.0
-        self.mass_out += float(out)
-        self.m[j0:j1, i0:i1] = new
+        per_cell = self.D_cells_m2s is not None and self.D_m2s > 0
+        out, neg = _substep_kernel(self.m, self._uf, self._vf, self._cx, self._cy,
+                                   self.D_cells_m2s if per_cell else _NO_D_CELLS, per_cell, float(self.D_m2s),
+                                   float(dt), float(self.grid.cell_m), self.scheme == "tvd", j0, j1, i0, i1)
+        # round-off can leave -1e-20 where a cell emptied: it is clipped to 0 and counted
+        # so the books balance
+        self.mass_out += neg
+        self.mass_out += out
 
     # --- sensing ----------------------------------------------------------------------
     def multiply_cells(self, j: np.ndarray, i: np.ndarray, factor: np.ndarray) -> float:

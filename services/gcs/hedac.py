@@ -262,14 +262,20 @@ def clearance_guard(uavs: list[UavState], cmds: list[Command], cfg: GuidanceConf
 
     Prioritised: UAVs in order of id keep their command when, flown for
     CLEARANCE_HORIZON_STEPS control periods at the command's (rate-limited) turn and
-    speed, it stays min_clearance_m + CLEARANCE_MARGIN_M from the planned paths of the UAVs
-    before them; otherwise they take, of the turns {hard and half starboard, straight, half
-    and hard port}, the one whose path keeps the largest separation (ties: the nearest to
-    the command), an escape manoeuvre in the manner of Ivic, Sikirica, Crnkovic, EAAI 116
+    speed, it stays min_clearance_m from the planned paths of the UAVs before them;
+    otherwise they take, of the turns {hard and half starboard, straight, half and hard
+    port}, the nearest to the command whose path keeps min_clearance_m + CLEARANCE_MARGIN_M
+    (or, if none does, the largest separation), an escape manoeuvre in the manner of Ivic, Sikirica, Crnkovic, EAAI 116
     (2022) 105441 (collision avoidance with a minimum clearance for Dubins vehicles).
-    Landing UAVs are left alone (they are leaving the air)."""
+    Landing UAVs are left alone (they are leaving the air).
+
+    The trigger is the clearance itself, not clearance + margin: the predicted path holds
+    the turn for the whole horizon, so it is pessimistic, and a guard that fired at the
+    margin turned UAVs 110-130 m apart away from their HEDAC course (mission 1 lost its
+    second target in every seed, 18 Dec); the margin is what an escape aims for."""
     by_id = {c.uav_id: c for c in cmds}
     planned: list[np.ndarray] = []
+    trigger = cfg.min_clearance_m
     need = cfg.min_clearance_m + CLEARANCE_MARGIN_M
     out: dict[int, Command] = {}
     for uav in sorted(uavs, key=lambda u: u.uav_id):
@@ -290,7 +296,7 @@ def clearance_guard(uavs: list[UavState], cmds: list[Command], cfg: GuidanceConf
             for turn in (cmd_turn, mt, 0.5 * mt, 0.0, -0.5 * mt, -mt):
                 p = path(turn)
                 dmin = min(float(np.min(np.hypot(*(p - q).T))) for q in planned)
-                if turn == cmd_turn and dmin >= need:
+                if turn == cmd_turn and dmin >= trigger:
                     best = (turn, p)
                     break
                 key = (min(dmin, need), -abs(wrap_deg(turn - cmd_turn)))

@@ -5,9 +5,10 @@
 in-process ones: FlowField -> Station.on_flow, UavTelemetry -> on_telemetry,
 ImageCapture -> on_capture, (uav_id, alive) -> on_alive, OperatorAction -> on_action,
 WindEstimate -> the leeway updater (shared.leeway.LeewayFromWind.add), and ``step`` -> the
-leeway update then Station.control_step (its commands returned). The same inputs in the
-same order give the same commands (tests/test_gcs_replay.py replays a live service's
-recording).
+leeway update then Station.control_step (its commands returned; before the search, while no
+leeway has been given, the step waits for it: LeewayFromWind.holds_drift). The same
+inputs in the same order give the same commands (tests/test_gcs_replay.py replays a live
+service's recording).
 
 ``InputRecorder``: a JSON line per input as the service applied it: kind, the mission
 time it was applied at, the message (shared.messages msgpack in base64; ``alive`` as
@@ -23,12 +24,21 @@ from typing import Any
 from shared.messages import MESSAGE_TYPES, UavCommand, decode, encode
 
 
+def control_step(station, t_s: float, leeway=None) -> list[UavCommand]:
+    """The station's control step at t_s, unless m waits for its first leeway
+    (``LeewayFromWind.holds_drift``: counted ``steps_awaiting_leeway``, no commands)."""
+    if leeway is not None and leeway.holds_drift(station, t_s):
+        station.counters["steps_awaiting_leeway"] += 1
+        return []
+    return station.control_step(t_s)
+
+
 def apply_input(station, kind: str, msg: Any, t_s: float, leeway=None) -> list[UavCommand]:
     """Give the station one input (``leeway``: the LeewayFromWind of the wind inputs)."""
     if kind == "step":
         if leeway is not None:
             leeway.step(station, t_s)
-        return station.control_step(t_s)
+        return control_step(station, t_s, leeway)
     if kind == "flow":
         station.on_flow(msg)
     elif kind == "leeway":         # a leeway given directly: (t_valid_s, east, north, D_add, detail)

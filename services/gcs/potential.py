@@ -14,7 +14,7 @@ Three ways to solve it, chosen by ``solver`` (the scenario's ``hedac.potential_s
   (scipy.sparse.linalg.splu, minimum-degree ordering of A^T + A); each control step is
   one back-substitution. Exact, but the factor's fill grows faster than the cell count
   (n^1.5 for a 2-D lattice with nested dissection, worse with minimum degree), so the
-  step is ~10 ms at Valun Bay (60 k sea cells) and ~0.25 s at 600 k.
+  step is ~16 ms at Valun Bay (88 k sea cells, load ~1) and ~0.25 s at 600 k.
 - ``coarse``: the same operator on a lattice ``coarsen`` times coarser than m (its length
   scale sqrt(alpha/beta) = 224 m is eleven 20 m cells: a 4x coarser lattice still
   resolves it with about three cells), factorised once; m's mass is summed into the
@@ -28,7 +28,20 @@ Three ways to solve it, chosen by ``solver`` (the scenario's ``hedac.potential_s
   algebraic multigrid (pyamg), warm-started from the previous step's u (successive
   right-hand sides differ by one control step of drift and sensing); stops at a relative
   residual of ``rtol``.
-- ``auto`` (the default): ``direct`` up to AUTO_DIRECT_MAX_CELLS sea cells, ``coarse`` above.
+- ``auto`` (the default): ``direct`` up to AUTO_DIRECT_MAX_CELLS sea cells; above,
+  ``coarse`` on the lattice ``auto_coarsen`` picks: the coarsest whose cell is at most a
+  fifth of sqrt(alpha/beta) (AUTO_CELLS_PER_LENGTH), made coarser still until it has at
+  most AUTO_DIRECT_MAX_CELLS sea cells (a 1 M-cell 20 m box gets a 60 m lattice).
+  Why not coarse everywhere: at Valun Bay (20 m, 88 k sea cells) a 40 m lattice solves in
+  5.8 ms instead of 16 ms and its headings agree with ``direct`` to 0.02 deg median (p99
+  1 deg) on the search-start m, but once images have cut footprint-wide swaths out of m
+  the coarse potential smooths their edges, and HEDAC then left one of mission 1's four
+  targets unfound in 4 of 4 seeds (found at ~710 s with ``direct``;
+  reproduce: ``valun bench strategies --cases mission1`` with ``hedac.potential_solver =
+  "coarse"``).
+
+``coarsen`` (the scenario's ``hedac.potential_coarsen``) 0 means ``auto_coarsen``; a
+positive value fixes the lattice for ``coarse`` (and for ``auto``).
 """
 from __future__ import annotations
 
@@ -40,7 +53,19 @@ from scipy.sparse.linalg import splu
 from shared.domain import SeaGrid
 
 SOLVERS = ("auto", "direct", "coarse", "amg")
-AUTO_DIRECT_MAX_CELLS = 150_000   # ``auto``: the exact solve up to here (~10 ms), the coarse lattice above
+AUTO_DIRECT_MAX_CELLS = 150_000   # ``auto``: at most this many sea cells factorised (~10-15 ms a solve)
+AUTO_CELLS_PER_LENGTH = 5.0       # ``auto``: lattice cells per sqrt(alpha/beta), at least
+
+
+def auto_coarsen(n_sea_cells: int, cell_m: float, alpha: float, beta: float) -> int:
+    """The lattice factor ``auto`` uses (1 = the m grid): the largest k whose cell k*cell_m
+    is at most sqrt(alpha/beta) / AUTO_CELLS_PER_LENGTH, raised until the lattice has at most
+    AUTO_DIRECT_MAX_CELLS sea cells (about n_sea_cells / k^2)."""
+    length_m = (alpha / beta) ** 0.5
+    k = max(1, int(length_m / (AUTO_CELLS_PER_LENGTH * cell_m)))
+    while n_sea_cells / (k * k) > AUTO_DIRECT_MAX_CELLS:
+        k += 1
+    return k
 
 
 def hedac_operator(sea: np.ndarray, cell_m: float, alpha: float, beta: float) -> tuple[sp.csc_matrix, np.ndarray]:
@@ -89,14 +114,16 @@ class HedacPotential:
     a UAV can fly and is ~0 across the coast (Neumann)."""
 
     def __init__(self, grid: SeaGrid, alpha: float = 5000.0, beta: float = 0.1, dtype=np.float32,
-                 solver: str = "auto", coarsen: int = 4, rtol: float = 1e-4) -> None:
+                 solver: str = "auto", coarsen: int = 0, rtol: float = 1e-4) -> None:
         if alpha <= 0 or beta <= 0:
             raise ValueError("alpha and beta must be positive")
         if solver not in SOLVERS:
             raise ValueError(f"unknown potential solver {solver!r}: one of {', '.join(SOLVERS)}")
-        if int(coarsen) < 1:
-            raise ValueError("coarsen must be >= 1")
+        if int(coarsen) < 0:
+            raise ValueError("coarsen must be >= 1 (or 0: auto)")
         self.grid, self.alpha, self.beta = grid, float(alpha), float(beta)
+        if int(coarsen) == 0:
+            coarsen = auto_coarsen(int(grid.sea.sum()), grid.cell_m, self.alpha, self.beta)
         if solver == "auto":
             solver = "direct" if int(grid.sea.sum()) <= AUTO_DIRECT_MAX_CELLS else "coarse"
         self.solver, self.coarsen, self.rtol = solver, int(coarsen), float(rtol)

@@ -11,7 +11,8 @@ ServiceStatus on keys.status('gcs'), ActionAck on keys.action_ack.
 
 Handlers only queue messages; the control loop (main thread) applies them, so the state
 has a single writer. State dir: a checkpoint at every flow update and every
-``--checkpoint-every`` steps; every capture and flow field is journalled before it is
+``--checkpoint-every`` steps (its parts taken in the loop, written on a background
+thread: services.gcs.checkpoint.CheckpointWriter; on exit in the loop); every capture and flow field is journalled before it is
 applied. On start the checkpoint is restored and the journalled captures and flows it had
 not taken are given to the station again (each at its own mission time).
 """
@@ -30,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.gcs.checkpoint import CaptureJournal, FlowJournal, LeewayJournal, resume, save_checkpoint
-from services.gcs.inputs import InputRecorder
+from services.gcs.checkpoint import CaptureJournal, CheckpointWriter, FlowJournal, LeewayJournal, resume
+from services.gcs.inputs import InputRecorder, control_step
 from services.gcs.station import Station, StationConfig
 from shared.bus import Bus
 from shared.clock import MissionClock
@@ -43,6 +44,9 @@ from shared.messages import (ActionAck, ClockState, FlowField, ImageCapture, Ope
 from shared.scenario import load_scenario
 
 log = logging.getLogger("valun.gcs")
+
+#: a control step this long (wall ms) is logged with the lattice steps it advanced and replayed
+SLOW_STEP_MS = 1000.0
 
 
 def parse_leeway(text: str) -> tuple[float, float] | None:
@@ -73,8 +77,10 @@ class GcsService:
                                                                      args.category or self.scenario.search.category)
         self.clock = MissionClock.from_env(default_mission_s=self.mission.start_s)
         self.step_ms: deque[float] = deque(maxlen=5000)
+        self.drift_step_ms: deque[float] = deque(maxlen=5000)   # the steps before the search
         self.capture_latency_s: deque[float] = deque(maxlen=5000)
         self.state_dir = Path(args.state_dir)
+        self.ckpt = CheckpointWriter(self.state_dir)
         self.inbox: queue.Queue = queue.Queue()
         self.stop = threading.Event()
         self.instance = str(args.mission_id)
@@ -99,13 +105,13 @@ class GcsService:
     def restore(self) -> None:
         resume(self.station, self.state_dir)
 
-    def checkpoint(self) -> None:
-        try:
-            save_checkpoint(self.state_dir, *self.station.checkpoint_parts())
-            self.station.counters["checkpoints"] += 1
-        except OSError as exc:
-            self.station.counters["checkpoint_errors"] += 1
-            log.error("checkpoint failed: %s", exc)
+    def checkpoint(self, wait: bool = False) -> None:
+        """Take the checkpoint's parts now (in the loop) and write them on the writer's
+        thread (``wait``: here, after any write in progress; on exit)."""
+        self.ckpt.submit(self.station.checkpoint_parts(), wait=wait)
+        c = self.station.counters
+        c["checkpoints"], c["checkpoint_errors"] = self.ckpt.written, self.ckpt.errors
+        c["checkpoints_superseded"] = self.ckpt.superseded
 
     def drain(self, bus: Bus, journal: CaptureJournal, flow_journal: FlowJournal) -> bool:
         """Apply everything queued; True when a new flow was taken (checkpoint due)."""
@@ -184,13 +190,17 @@ class GcsService:
         return out
 
     def timing(self) -> dict:
-        """Control-step time (wall ms) and capture-to-m latency (mission s) over the
-        recent window, for `valun bench mission`."""
+        """Control-step time (wall ms; in the search, and ``drift_*`` before it) and
+        capture-to-m latency (mission s) over the recent window, for `valun bench mission`."""
         out = {}
         if self.step_ms:
             a = np.asarray(self.step_ms)
             out.update(step_ms_median=round(float(np.median(a)), 2), step_ms_p90=round(float(np.percentile(a, 90)), 2),
                        steps_measured=int(a.size))
+        if self.drift_step_ms:
+            a = np.asarray(self.drift_step_ms)
+            out.update(drift_step_ms_median=round(float(np.median(a)), 2),
+                       drift_step_ms_max=round(float(a.max()), 2), drift_steps_measured=int(a.size))
         if self.capture_latency_s:
             a = np.asarray(self.capture_latency_s)
             out.update(capture_latency_mission_s_median=round(float(np.median(a)), 3),
@@ -237,8 +247,10 @@ class GcsService:
                     except Exception:  # a bad estimate must not stop the station
                         self.station.counters["leeway_errors"] += 1
                         log.exception("leeway update failed")
+                tl = self.station.timeline
+                k_before, replayed_before = tl.k, self.station.counters["replayed_steps"]
                 try:
-                    cmds = self.station.control_step(now)
+                    cmds = control_step(self.station, now, self.leeway)   # the one rule (services.gcs.inputs)
                 except Exception:  # keep the station up; the next step tries again
                     self.station.counters["step_errors"] += 1
                     log.exception("control step failed")
@@ -246,8 +258,15 @@ class GcsService:
                 for c in cmds:
                     bus.publish(k.uav_command(c.uav_id), c)
                 self.last_step_ms = (time.perf_counter() - t0) * 1e3
+                if self.last_step_ms >= SLOW_STEP_MS:   # where the time went (docs/scenarios.md)
+                    log.info("slow control step at %s: %.2f s wall, %d lattice steps advanced, %d replayed "
+                             "(replays %d so far)", self.scenario.unix_to_clock(now), self.last_step_ms / 1e3,
+                             tl.k - k_before, self.station.counters["replayed_steps"] - replayed_before,
+                             self.station.counters["replays"])
                 if now >= self.mission.start_s:
                     self.step_ms.append(self.last_step_ms)
+                else:
+                    self.drift_step_ms.append(self.last_step_ms)
                 steps += 1
                 wall = time.monotonic()
                 if wall - last_snap >= 1.0 / self.args.snapshot_hz:
@@ -262,7 +281,7 @@ class GcsService:
                 next_t = max(next_t + self.dt, self.clock.now())
         finally:
             self.drain(bus, journal, flow_journal)
-            self.checkpoint()
+            self.checkpoint(wait=True)
             try:
                 bus.publish_state(k.status("gcs"), self.status("stopping"))
             except Exception:

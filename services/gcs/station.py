@@ -18,9 +18,10 @@ positions ENU metres (lat/lon only at the message boundary).
   leeway's uncertainty term. ``StationConfig.leeway_mps`` is the value before the first
   one (default none). The GCS is never told the truth windage.
   It drives m from its t_valid_s on. If no newer flow arrives, the last one is kept and
-  D grows linearly with the time since it became valid beyond one T_u:
-  D(t) = D * max(1, (t - t_valid) / T_u), capped at D_max (the drift error S grows
-  about linearly with time, D ~ S^2 / t).
+  D grows with the time since it became valid beyond one T_u:
+  D(t) = D * 2 (t - t_valid) / T_u, capped at D_max (shared.drift.diffusion_growth:
+  the steady field's velocity error persists, so the position error grows linearly
+  with time, <r^2> = 4 D T_u ((t - t_valid) / T_u)^2).
 - Captures: de-duplicated by capture_id; a failed one changes nothing; the footprint is
   the message's footprint_latlon when it has 4 corners, else the camera model at the
   capture pose; it is applied at the first lattice time at or after its t_s.
@@ -52,6 +53,7 @@ from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, 
 from services.gcs.sensing import Sensor, capture_footprint
 from services.gcs.timeline import CaptureEvent, FieldTimeline, FlowEpoch, LeewayEpoch
 from shared.drift import diffusion_from_scenario
+from shared.domain import SeaGrid
 from shared.geo import valid_latlon
 from shared.messages import (ActionAck, FieldSnapshot, FlowField, GridSpec, ImageCapture, OperatorAction, UavCommand,
                              UavTelemetry)
@@ -82,12 +84,29 @@ def modelled_recall(scenario: Scenario, override: float | None = None) -> float:
 STRATEGIES = ("hedac",) + PATTERNS
 
 
+def snapshot_blocks(m: np.ndarray, grid: SeaGrid, min_factor: int = 4,
+                    max_cells: int = 40_000) -> tuple[GridSpec, np.ndarray]:
+    """m [ny, nx] summed over k x k-cell blocks, float32 (probability per block), and the
+    blocks' grid. k is ``min_factor`` or, on a larger grid, the least k that keeps the
+    snapshot within ``max_cells`` blocks: a snapshot's size (what the bus carries every
+    second to the web map and the recorder) stays about 160 kB whatever the area
+    (Valun Bay's 400 x 355 cells: k 4, 8.9 k blocks; 1 M cells: k 6; 2 M: k 8)."""
+    g = grid
+    k = max(1, int(min_factor), math.ceil(math.sqrt(g.ny * g.nx / max(1, int(max_cells)))))
+    ny, nx = -(-g.ny // k), -(-g.nx // k)
+    pad = np.zeros((ny * k, nx * k))
+    pad[:g.ny, :g.nx] = m
+    coarse = pad.reshape(ny, k, nx, k).sum(axis=(1, 3)).astype(np.float32)
+    return GridSpec(g.x0_m, g.y0_m, g.cell_m * k, nx, ny), coarse
+
+
 @dataclass
 class StationConfig:
     mission_id: int = 1
     strategy: str = "hedac"
     leeway_mps: tuple[float, float] = (0.0, 0.0)
-    snapshot_factor: int = 4          # snapshot cells are this many m-grid cells wide
+    snapshot_factor: int = 4          # snapshot cells are at least this many m-grid cells wide
+    snapshot_max_cells: int = 40_000  # ... and wider where needed to keep a snapshot this small
     telemetry_timeout_s: float = 30.0  # mission seconds without telemetry: not commanded
     sensing_model: str | None = None
     recall: float | None = None        # the sensing model's r; None: modelled_recall(scenario)
@@ -444,15 +463,11 @@ class Station:
         return out
 
     def snapshot(self, t_s: float) -> FieldSnapshot:
-        """m summed over ``snapshot_factor``-cell blocks (probability per coarse cell)."""
-        k = max(1, int(self.cfg.snapshot_factor))
+        """m summed over blocks of cells (probability per coarse cell): ``snapshot_blocks``."""
         g = self.grid
-        ny, nx = -(-g.ny // k), -(-g.nx // k)
-        pad = np.zeros((ny * k, nx * k))
-        pad[:g.ny, :g.nx] = self.field.m
-        coarse = pad.reshape(ny, k, nx, k).sum(axis=(1, 3)).astype(np.float32)
+        spec, coarse = snapshot_blocks(self.field.m, g, self.cfg.snapshot_factor, self.cfg.snapshot_max_cells)
         n_targets = self.deployment.n_targets
-        return FieldSnapshot(t_s, GridSpec(g.x0_m, g.y0_m, g.cell_m * k, nx, ny), coarse, self.field.eta,
+        return FieldSnapshot(t_s, spec, coarse, self.field.eta,
                              self.field.mass_out, self.field.eta * n_targets, self.field.D_m2s,
                              self.counters["captures_applied"])
 

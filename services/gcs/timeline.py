@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.drift import diffusion_growth
 from services.gcs.field import ProbabilityField
 from services.gcs.sensing import Sensor
 
@@ -61,11 +62,12 @@ class FlowEpoch:
         return (self.k_from, *self.identity)
 
     def D_at(self, t_s: float, T_u_s: float, D_max_m2s: float) -> float | np.ndarray:
-        """D(t) = D_base * max(1, (t - t_valid) / T_u), capped at D_max (m^2/s), per cell
-        when D_base is."""
+        """D(t) = D_base * shared.drift.diffusion_growth(t - t_valid, T_u) (1 within T_u,
+        2 (t - t_valid) / T_u beyond: ballistic growth of a steady field's error), capped
+        at D_max (m^2/s), per cell when D_base is."""
         if self.t_valid_s is None:
             return self.D_base_m2s
-        D = np.minimum(D_max_m2s, self.D_base_m2s * max(1.0, (t_s - self.t_valid_s) / T_u_s))
+        D = np.minimum(D_max_m2s, self.D_base_m2s * diffusion_growth(t_s - self.t_valid_s, T_u_s))
         return float(D) if np.ndim(D) == 0 else D
 
     def same_as(self, other: "FlowEpoch") -> bool:

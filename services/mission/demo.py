@@ -1,4 +1,5 @@
-"""``valun demo`` (``make demo``): the Valun Bay mission end to end, as real processes,
+"""``valun demo`` (``make demo``): a scenario's mission end to end (default Valun Bay's
+first; ``--scenario kvarner`` the open-water search, docs/scenarios.md), as real processes,
 through the one mission runner (services.mission.mission.run_mission). ``--drifters-only``
 runs the drifter pipeline alone (router, sea simulator, gateway) for ``--duration-s``
 mission seconds; its outputs are described in services.mission.drifters.
@@ -15,15 +16,20 @@ from services.mission.mission import MissionOptions, run_mission
 
 
 def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="valun demo", description="Run the Valun Bay search mission end to end "
-                                 "(every service a process over the Zenoh router); --drifters-only runs only "
-                                 "the drifter pipeline for --duration-s.")
+    ap = argparse.ArgumentParser(prog="valun demo", description="Run a scenario's search mission (default Valun "
+                                 "Bay) end to end (every service a process over the Zenoh router); --drifters-only "
+                                 "runs only the drifter pipeline for --duration-s.")
     ap.add_argument("--scenario", default="valun_bay")
-    ap.add_argument("--mission-id", type=int, default=1, help="1: 11:20-11:45, 2: 12:00-12:10, 3: 14:45-15:05")
+    ap.add_argument("--mission-id", type=int, default=1,
+                    help="the scenario's mission (Valun Bay 1: 11:20-11:45, 2: 12:00-12:10, 3: 14:45-15:05; "
+                         "kvarner 1: 6 UAVs, 2: 16 UAVs)")
     ap.add_argument("--uavs", type=int, default=None, help="number of UAVs (default: the mission's)")
     ap.add_argument("--strategy", default="hedac", choices=["hedac", "lawnmower", "expanding_square"])
-    ap.add_argument("--drift-scale", type=float, default=60.0, help="clock speed before the search")
-    ap.add_argument("--search-scale", type=float, default=6.0, help="clock speed during the search")
+    ap.add_argument("--drift-scale", type=float, default=None,
+                    help="clock speed before the search (default: the scenario's [demo] drift_scale, 60)")
+    ap.add_argument("--search-scale", type=float, default=None,
+                    help="clock speed during the search (default: the scenario's [demo] search_scale, 6, lowered "
+                         "to [demo] images_per_wall_s x camera interval / UAVs: Valun Bay 6, kvarner mission 1 2)")
     ap.add_argument("--search-minutes", type=float, default=None, help="shorten the search")
     ap.add_argument("--camera-fail", action="append", default=[], metavar="UAV:RATE",
                     help="camera failure rate of a UAV (the paper's first mission: 2:0.9)")

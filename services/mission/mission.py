@@ -16,6 +16,7 @@ services.mission.drifters writes its outputs (fixes, truth, track map) and summa
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as dt
 import json
 import logging
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from services.mission import drifters, report
+from services.mission.busload import bus_load
 from services.mission.record import BusRecorder
 from services.supervisor.backend_process import ProcessSupervisor
 from services.supervisor.plan import Network, mission_start, select, service_plan
@@ -50,8 +52,8 @@ class MissionOptions:
     mission_id: int = 1
     n_uavs: int | None = None            # None: the mission's UAVs
     strategy: str = "hedac"              # hedac | lawnmower | expanding_square
-    drift_scale: float = 60.0            # mission s per wall s before the search
-    search_scale: float = 6.0            # ... during the search
+    drift_scale: float | None = None     # mission s per wall s before the search (None: the scenario's [demo])
+    search_scale: float | None = None    # ... during the search (None: [demo], see demo_scales)
     search_minutes: float | None = None  # shorten the search (tests, benchmarks)
     capture_fail: dict[int, float] = field(default_factory=dict)  # uav id -> failure rate
     detector: bool = True
@@ -71,8 +73,9 @@ class MissionOptions:
     on_tick: Callable[["MissionContext"], None] | None = None
     on_end: Callable[["MissionContext"], None] | None = None
     # the drifter pipeline alone (DRIFTER_SERVICES) for duration_s mission seconds at
-    # drift_scale from start (deployment | mission | HH:MM[:SS]); lead_s: wall seconds the
-    # services have to start before the clock reaches the start
+    # drift_scale from start (deployment | mission | HH:MM[:SS]; a whole mission starts its
+    # clock there too: the drift period cut short); lead_s: wall seconds the services have
+    # to start before the clock reaches the start
     drifters_only: bool = False
     duration_s: float = 3600.0
     start: str = "deployment"
@@ -90,6 +93,28 @@ class MissionContext:
     scenario: Scenario
     keys: Keys
     run_dir: Path
+
+
+def demo_scales(scenario: Scenario, mission, drift_scale: float | None = None,
+                search_scale: float | None = None) -> tuple[float, float, str]:
+    """The clock scales of a run: those given, else the scenario's ``[demo]``: its
+    drift_scale, and its search_scale lowered so that the mission's UAVs, one image each
+    per camera.interval_s of mission time, ask the UAV simulators' renderers (and the
+    detector) for at most ``images_per_wall_s`` images per wall second in all. Returns
+    (drift, search, why) with why saying where the search scale came from."""
+    d = scenario.demo
+    drift = float(d.drift_scale if drift_scale is None else drift_scale)
+    if search_scale is not None:
+        return drift, float(search_scale), "given"
+    search, why = float(d.search_scale), "[demo] search_scale"
+    n = len(mission.uavs)
+    if d.images_per_wall_s > 0 and n > 0:
+        cap = d.images_per_wall_s * float(scenario.camera.interval_s) / n
+        if cap < search:
+            search = cap
+            why = (f"[demo] images_per_wall_s {d.images_per_wall_s:g}: {n} UAVs, an image each per "
+                   f"{scenario.camera.interval_s:g} s")
+    return drift, search, why
 
 
 def _free_port(kind: int) -> int:
@@ -230,8 +255,10 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
     scen_path = derived_scenario(opts, run_dir)
     scenario = load_scenario(scen_path)
     mission = scenario.mission(opts.mission_id)
+    drift_scale, search_scale, scale_why = demo_scales(scenario, mission, opts.drift_scale, opts.search_scale)
+    opts = dataclasses.replace(opts, drift_scale=drift_scale, search_scale=search_scale)
     keys = Keys(scenario.name)
-    t0 = mission_start(scenario, opts.mission_id, opts.start if opts.drifters_only else "deployment")
+    t0 = mission_start(scenario, opts.mission_id, opts.start)
     slow_at = mission.start_s - 60.0
     clock = MissionClock(t0, opts.drift_scale, t0_wall_s=time.time() + opts.lead_s)
     net = Network.local(_free_port(socket.SOCK_DGRAM), opts.router_port or _free_port(socket.SOCK_STREAM),
@@ -243,8 +270,8 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
         return _run_drifters(opts, stop, wall0, run_dir, scenario, keys, clock, net, plan, sup, t0)
     print(f"valun demo: {scenario.name} mission {mission.id} ({scenario.unix_to_clock(mission.start_s)}-"
           f"{scenario.unix_to_clock(mission.end_s)}), {len(mission.uavs)} UAV(s), strategy {opts.strategy}; "
-          f"drift from {scenario.unix_to_clock(t0)} at x{opts.drift_scale:g}, search at x{opts.search_scale:g}; "
-          f"-> {run_dir}", flush=True)
+          f"drift from {scenario.unix_to_clock(t0)} at x{opts.drift_scale:g}, search at x{opts.search_scale:g} "
+          f"({scale_why}); -> {run_dir}", flush=True)
     wall_search = [None, None]
     with _recording(sup, net, keys) as rec:
         rec_t0 = time.time()
@@ -259,6 +286,8 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
             sup.poll()
             if opts.on_tick is not None:
                 opts.on_tick(ctx)
+            if "search_start" not in rec.record.marks and clock.now() >= mission.start_s:
+                rec.mark("search_start", time.time(), clock.now())   # the bus load's window (busload.py)
             if not slowed and clock.now() >= slow_at:
                 st = clock.set_scale(opts.search_scale)
                 sup.status_bus.publish_state(keys.clock, st)
@@ -270,6 +299,7 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
                 last = time.monotonic()
             stop.wait(0.1)
         wall_search[1] = time.time()
+        rec.mark("search_end", wall_search[1], clock.now())
         # the detector works through the captures still queued
         if opts.detector and not stop.is_set():
             t_end = time.monotonic() + opts.drain_wall_s
@@ -300,6 +330,10 @@ def run_mission(opts: MissionOptions, stop: threading.Event | None = None) -> di
     gcs = record.statuses.get("gcs")
     if gcs is not None:
         extra["gcs_status"] = {k: v for k, v in gcs.detail.items() if k != "uavs"}
+    if "search_start" in record.marks:
+        # the search's bus load per UAV and key class, command cadence, telemetry rate
+        extra["bus"] = bus_load(record, record.marks["search_start"], record.marks["search_end"], mission.uavs,
+                                float(scenario.hedac.control_dt_s))
     metrics = report.write_outputs(run_dir, scenario, mission, record, extra)
     return metrics
 

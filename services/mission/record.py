@@ -9,6 +9,7 @@ the latest full fields; flow fields are all kept (one per T_u).
 """
 from __future__ import annotations
 
+import re
 import threading
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
@@ -16,6 +17,35 @@ from typing import Any
 
 from shared.messages import (Detection, DrifterFix, FieldSnapshot, FlowField, ImageCapture, SeaTruth,
                              ServiceStatus, UavCommand, UavTelemetry, DecodeError, decode)
+
+
+_INSTANCE = re.compile(r"^(.*-)\d+$")
+
+
+def key_class(key: str) -> str:
+    """A key's class: the key below ``valun/<scenario>/`` with ids folded to ``*``
+    (``uav/*/telemetry``, ``drifters/*/fix``, ``status/uav-agent-*``)."""
+    out = []
+    for p in key.split("/")[2:]:
+        if p.isdigit():
+            p = "*"
+        else:
+            m = _INSTANCE.match(p)
+            if m:
+                p = m.group(1) + "*"
+        out.append(p)
+    return "/".join(out)
+
+
+@dataclass(frozen=True)
+class BusMark:
+    """The recorder's counters at one moment (wall and mission time): the start or end
+    of a measurement window (services.mission.busload)."""
+
+    wall_s: float
+    mission_s: float
+    bytes_by_key: dict[str, int]
+    msgs_by_key: dict[str, int]
 
 
 @dataclass
@@ -33,16 +63,27 @@ class MissionRecord:
     statuses: dict[str, ServiceStatus] = field(default_factory=dict)             # the latest per service
     status_by_instance: dict[str, ServiceStatus] = field(default_factory=dict)   # ... per "<service>/<instance>"
     commands: Counter = field(default_factory=Counter)
+    command_times: dict[int, list[float]] = field(default_factory=lambda: defaultdict(list))  # UavCommand.t_s
     message_counts: Counter = field(default_factory=Counter)
-    bytes_by_key: Counter = field(default_factory=Counter)
+    bytes_by_key: Counter = field(default_factory=Counter)   # payload bytes per key class (key_class)
+    msgs_by_key: Counter = field(default_factory=Counter)    # messages per key class
+    marks: dict[str, BusMark] = field(default_factory=dict)
     search_start_s: float | None = None
+    # the leeway the GCS believed, from its status (t_s, east m/s, north m/s) when it changed
+    gcs_leeways: list[tuple[float, float, float]] = field(default_factory=list)
+
+    def mark(self, name: str, wall_s: float, mission_s: float) -> BusMark:
+        """Remember the counters now as ``name`` (a window's start or end)."""
+        m = BusMark(wall_s, mission_s, dict(self.bytes_by_key), dict(self.msgs_by_key))
+        self.marks[name] = m
+        return m
 
     def add(self, key: str, msg: Any, nbytes: int = 0) -> None:
         self.message_counts[type(msg).__name__] += 1
-        # bytes per link class: the key with ids folded, e.g. valun/x/uav/*/telemetry
-        parts = key.split("/")
-        folded = "/".join("*" if p.isdigit() else p for p in parts[2:])
+        # per link class: the key with ids folded, e.g. valun/x/uav/*/telemetry
+        folded = key_class(key)
         self.bytes_by_key[folded] += nbytes
+        self.msgs_by_key[folded] += 1
         if isinstance(msg, DrifterFix):
             self.fixes.append(msg)
         elif isinstance(msg, FlowField):
@@ -68,8 +109,14 @@ class MissionRecord:
         elif isinstance(msg, ServiceStatus):
             self.statuses[msg.service] = msg
             self.status_by_instance[f"{msg.service}/{msg.instance}"] = msg
+            d = msg.detail or {}
+            e, n = d.get("leeway_east_mps"), d.get("leeway_north_mps")
+            if msg.service == "gcs" and isinstance(e, (int, float)) and isinstance(n, (int, float)) and \
+                    (not self.gcs_leeways or self.gcs_leeways[-1][1:] != (float(e), float(n))):
+                self.gcs_leeways.append((float(msg.t_s), float(e), float(n)))
         elif isinstance(msg, UavCommand):
             self.commands[msg.uav_id] += 1
+            self.command_times[msg.uav_id].append(msg.t_s)
 
 
 class BusRecorder:
@@ -93,6 +140,10 @@ class BusRecorder:
     def snapshot(self):
         with self._lock:
             return self.record
+
+    def mark(self, name: str, wall_s: float, mission_s: float) -> BusMark:
+        with self._lock:
+            return self.record.mark(name, wall_s, mission_s)
 
     def close(self) -> None:
         self._sub.close()

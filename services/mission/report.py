@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from services.detector.objects import FusionConfig, ObjectFuser, detection_id, flow_drift
+from services.detector.objects import FusionConfig, LeewaySchedule, ObjectFuser, detection_id, flow_drift
 from services.detector.recall import sensing_recall
 from services.mission.record import MissionRecord
 from shared.domain import SeaGrid
@@ -532,9 +532,13 @@ the estimate is what the system computed from the drifters, captures and detecti
 def fuse_objects(scenario: Scenario, record: MissionRecord, recall: float | None = None):
     """The mission's detections fused into objects (services/detector/objects.py), every
     successful image's footprint counted as a chance to see them, carried by the flow in
-    force at each time (the fits the GCS had)."""
+    force at each time (the fits the GCS had); the boards also with the leeway the GCS
+    believed (its status: from the wind estimate, not the simulator's wind)."""
     cfg = FusionConfig(recall=float(recall)) if recall else FusionConfig()
-    fuser = ObjectFuser(cfg, drift=flow_drift(record.flows))
+    lw = LeewaySchedule()
+    for t, e, n in sorted(record.gcs_leeways):
+        lw = lw.with_entry(t, e, n)
+    fuser = ObjectFuser(cfg, drift=flow_drift(record.flows), leeway=lw)
     fr = scenario.frame
     for c in record.captures.values():
         fp = np.asarray(c.footprint_latlon, float)

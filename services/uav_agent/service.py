@@ -45,6 +45,9 @@ from shared.messages import FlightMode, OperatorVerb, UavAction
 
 log = logging.getLogger("valun.uav_agent")
 
+#: UavTelemetry on the bus: (Hz of mission time, at most this many per wall second)
+TELEMETRY_RATE = (2.0, 10.0)
+
 MODE_NUMBERS = {"STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 MODE_NAMES = {v: k for k, v in MODE_NUMBERS.items()}
 MASK_VELOCITY_YAW = 0b0000_1001_1100_0111   # use vx, vy, vz, yaw
@@ -136,7 +139,7 @@ class UavAgent:
         # 2 Hz (mission), up to 50 Hz wall: several heartbeats within the vehicle's
         # FS_GCS_TIMEOUT even on a fast mission clock
         self.heartbeat_rate = Rate(2.0, 50.0)
-        self.telemetry_rate = Rate(2.0, 10.0)
+        self.telemetry_rate = Rate(*TELEMETRY_RATE)
         self._lq_counts = (0, 0)
         self.stop = threading.Event()
         self._wake = threading.Event()

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from services.detector.objects import FusionConfig, ObjectFuser, detection_id, flow_drift
+from services.detector.objects import FusionConfig, LeewaySchedule, ObjectFuser, detection_id, flow_drift
 from shared.camera import footprint_enu, nadir_quaternion
 from shared.messages import (ActionAck, ClockState, Detection, DrifterFix, FieldSnapshot, FlowField, ImageCapture,
                              OperatorAction, ServiceStatus, UavCommand, UavTelemetry)
@@ -436,7 +436,21 @@ class OperatorPicture:
         key = f"{msg.service}/{msg.instance}"
         s = self.services.setdefault(key, {"service": msg.service, "instance": msg.instance, "alive": None})
         s.update(state=msg.state, counters=dict(msg.counters), t_s=msg.t_s, status_wall_s=wall_s)
+        if msg.service == "gcs":
+            self._gcs_leeway(msg)
         self._bump("services")
+
+    def _gcs_leeway(self, msg: ServiceStatus) -> None:
+        """The leeway the GCS believes (its status; from the wind estimate, not the truth)
+        carries the board objects with the current (services/detector/objects.py)."""
+        d = msg.detail or {}
+        e, n = d.get("leeway_east_mps"), d.get("leeway_north_mps")
+        if not (isinstance(e, (int, float)) and isinstance(n, (int, float))):
+            return
+        sched = (self.fuser.leeway or LeewaySchedule()).with_entry(float(msg.t_s), float(e), float(n))
+        if sched is not self.fuser.leeway:
+            self.fuser.set_leeway(sched)
+            self._bump("objects")
 
     def on_alive(self, key: str, alive: bool, wall_s: float) -> None:
         """A liveliness token ``valun/<scenario>/alive/<service>/<instance>`` appeared/vanished."""

@@ -20,7 +20,11 @@ of the targets (seeds that never reach it count as the search duration: censored
 their share is reported); eta at the end against the detected fraction; and for HEDAC
 minus each baseline the paired difference of every metric with a 95 % paired t-interval
 and a 95 % paired-bootstrap percentile interval (10 000 resamples of the seeds), plus the
-ratio of mean AUCs with its bootstrap interval.
+ratio of mean AUCs with its bootstrap interval. ``auc_reach_bound``: the AUC if every
+target were found the moment a UAV flying straight from its launch point at its speed
+could first have it inside the footprint's circumscribed circle (truth positions; an
+upper bound no strategy can pass), and its ratio to the best baseline: the largest
+HEDAC/baseline ratio the case allows.
 
 Runs go to a JSON-lines file as they finish (``--runs``; ``--resume`` skips what is
 there), the summary to ``--out`` and the plot (detected fraction against search time,
@@ -168,6 +172,16 @@ def summarize_case(runs: dict[str, dict[int, dict]], duration_s: float) -> dict:
             out["best_baseline"] = best
             out["hedac_auc_over_best_baseline"] = (out["strategies"]["hedac"]["auc"] / base[best]
                                                    if base[best] > 0 else None)
+    reach = [runs[strategies[0]][k].get("reachable_s") for k in seeds]
+    if all(r is not None for r in reach):
+        # the reach bound: every target found the moment a UAV flying straight from launch
+        # could first image it; no strategy's AUC can exceed it
+        bound = float(np.mean([run_metrics({**runs[strategies[0]][k], "first_detection_s": reach[i]},
+                                           duration_s)["auc"] for i, k in enumerate(seeds)]))
+        out["auc_reach_bound"] = bound
+        if out.get("best_baseline"):
+            b = out["strategies"][out["best_baseline"]]["auc"]
+            out["auc_reach_bound_over_best_baseline"] = bound / b if b > 0 else None
     return out
 
 
@@ -282,7 +296,13 @@ def markdown(summary: dict) -> str:
             ratio = a.get("ratio")
             diffs.append(f"| {c} | {b} | {a['mean_diff']:+.3f} ({t[0]:+.3f}..{t[1]:+.3f}; {bs[0]:+.3f}..{bs[1]:+.3f}) | "
                          + ("n/a" if ratio is None else f"{ratio:.2f}x ({rb[0]:.2f}..{rb[1]:.2f})") + " |")
-    return "\n".join(rows) + "\n\n" + "\n".join(diffs) + "\n"
+    bounds = ["| case | best baseline | HEDAC / best (AUC) | reach bound / best (the most any strategy could get) |",
+              "|---|---|---|---|"]
+    for c, v in summary["cases"].items():
+        if v.get("best_baseline") and v.get("auc_reach_bound_over_best_baseline"):
+            bounds.append(f"| {c} | {v['best_baseline']} | {v['hedac_auc_over_best_baseline']:.2f}x | "
+                          f"{v['auc_reach_bound_over_best_baseline']:.2f}x |")
+    return "\n".join(rows) + "\n\n" + "\n".join(diffs) + "\n\n" + "\n".join(bounds) + "\n"
 
 
 def main(argv: list[str]) -> int:

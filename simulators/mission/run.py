@@ -488,6 +488,9 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
                        mission.start_s - dep.time_s, windage=True)
     n_targets = len(tgt)
     detected_at = [None] * n_targets
+    # an upper bound on any strategy: the first time a UAV flying straight from its launch
+    # point at its speed could have the target inside its footprint's circumscribed circle
+    reach_at = np.full(n_targets, np.nan)
     n_detections = 0
     uavs: list[SimUav] = []
     cen = m_centroid(station.field.m, g)
@@ -497,6 +500,9 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
         head = course_to(cen[0] - hx, cen[1] - hy) if cen else 0.0   # on the ground, facing the datum
         uavs.append(SimUav(uid, hx, hy, head, spec.speed_mps, spec.altitude_m, spec.endurance_s, spec.endurance_s))
     home = {u.uav_id: sc.frame.to_enu(sc.uav(u.uav_id).launch.lat, sc.uav(u.uav_id).launch.lon) for u in uavs}
+    fp_reach_m = {u.uav_id: float(np.max(np.hypot(*(np.asarray(capture_footprint(sc.camera, 0.0, 0.0, u.altitude_m,
+                                                                                0.0), float).T))))
+                  for u in uavs}
     images = {u.uav_id: 0 for u in uavs}
     images_failed = {u.uav_id: 0 for u in uavs}
     # the area for search/transit accounting: the 95 % area at start, grown for drift
@@ -571,6 +577,14 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
                 min_sep = min(min_sep, math.hypot(flying[a].x_m - flying[b].x_m, flying[a].y_m - flying[b].y_m))
         # --- the sea moves (truth) ---------------------------------------------------------
         tgt = truth.advect(tgt, t - dt, dt, windage=True, step_s=dt)
+        open_ = np.isnan(reach_at)
+        if open_.any():
+            flown = t - mission.start_s
+            near = np.zeros(n_targets, bool)
+            for u in uavs:
+                hx, hy = home[u.uav_id]
+                near |= np.hypot(tgt[:, 0] - hx, tgt[:, 1] - hy) - fp_reach_m[u.uav_id] <= u.speed_mps * flown
+            reach_at[open_ & near] = flown
         # --- images (the GCS gets them with the next step's inputs) ----------------------
         for u in uavs:
             if u.state == "LANDED" or t - last_capture[u.uav_id] < sc.camera.interval_s - 1e-6:
@@ -620,6 +634,7 @@ def run_seed(prep: Prepared, strategy: str, seed: int, targets_mode: str = "unif
         "detected_fraction": nd / n_targets if n_targets else 0.0,
         "detections": n_detections,
         "first_detection_s": detected_at,
+        "reachable_s": [None if math.isnan(x) else float(x) for x in reach_at],
         "eta_final": fld.eta,
         "expected_found": fld.eta * n_targets,
         "mass_out": fld.mass_out,
