@@ -10,7 +10,7 @@ from shared.messages import DrifterFix, FlowField, decode, encode
 from shared.scenario import load_scenario
 from services.flow_fit.fit import (DrifterSamples, cv_choose, fit_flow, grid_spec, sample_drifters)
 from services.flow_fit.residual import StreamGP
-from services.flow_fit.uncertainty import diffusion_field, drift_particles, region_rank
+from services.flow_fit.uncertainty import diffusion_field, diffusion_for_fit, drift_particles, region_rank
 
 
 @pytest.fixture(scope="module")
@@ -151,6 +151,25 @@ def test_default_fit_has_a_spread_that_grows_away_from_the_drifters(scenario, fi
     D2, _ = diffusion_field(g, 0 * res.u_std_mps, 0 * res.v_std_mps, 600.0, np.array([1.0]), np.array([0.0]), 0.05, 20.0,
                             floor_always=True)
     assert np.allclose(D1[g.sea], 1.0 / 2400.0) and np.allclose(D2[g.sea], 0.05)
+    # the cross-validated held-out error floors the velocity variance where the spread is
+    # smaller (between the drifters) and leaves it where the spread is larger (far away)
+    s_cv = float(res.cv.score_mps)
+    assert 0.0 < s_cv < 0.2
+    st = np.array([[s.x_m[0], s.y_m[0]]] * 2)
+    Dh, Rh = diffusion_for_fit(g, res, 600.0, np.array([10.0, 20.0]), st, 0.0, 20.0)
+    Ds, Rs = diffusion_for_fit(g, res, 600.0, np.array([10.0, 20.0]), st, 0.0, 20.0, held_out=False)
+    var = res.u_std_mps ** 2 + res.v_std_mps ** 2
+    low, high = g.sea & (var < s_cv ** 2), g.sea & (var > s_cv ** 2)
+    assert low.any() and high.any()
+    # the remainder D_res counts only what the drift errors show beyond the floored
+    # variance at the start points (no double counting): smaller with the floor
+    v0 = max(float(g.bilinear(var, st[:, 0], st[:, 1]).mean()), 0.0)
+    v0h = float(np.maximum(g.bilinear(var, st[:, 0], st[:, 1]), s_cv ** 2).mean())
+    assert Rs == pytest.approx(max(0.0, 250.0 - 600.0 ** 2 * v0) / 2400.0)
+    assert Rh == pytest.approx(max(0.0, 250.0 - 600.0 ** 2 * v0h) / 2400.0) and Rh <= Rs
+    np.testing.assert_allclose(Dh[high] - Rh, Ds[high] - Rs, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose((Dh[low] - Rh) - (Ds[low] - Rs), (s_cv ** 2 - var[low]) * 600.0 / 4.0,
+                               rtol=1e-9, atol=1e-12)
     msg = res.to_message(t, grid_spec(scenario), D_m2s=0.1, D_field_m2s=D)
     back = decode(encode(msg), FlowField)
     assert back.u_std_mps.shape == g.shape and back.D_field_m2s.dtype == np.float32

@@ -26,7 +26,12 @@ from services.mission.mission import MissionOptions, run_mission
 from shared.scenario import load_scenario
 from simulators.sea.truth import SeaTruthModel
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow]
+# heavy (deselected by default) since 20 Dec: 117 s on an idle 2-core machine and about twice that
+# on CI, where it pushed the default suite towards its 20-minute budget; under load it can image
+# too few targets to check. The distributed pipeline stays covered in the default suite piece by
+# piece (test_gcs_service, test_flowfit_service, test_uav_flight, test_detector_service,
+# test_up_supervisor) and in-process by test_demo. Run with -m heavy.
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.heavy]
 
 # a target imaged k times and not detected has likelihood (1 - r)^k under the detector's
 # measured recall r at the simulator's resolution; below this the miss is a failure

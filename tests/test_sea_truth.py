@@ -123,3 +123,18 @@ def test_tracks_and_drift_agree(model, scenario):
     np.testing.assert_allclose(drift.at(t_dep + 1200.0), tracks[2], atol=1e-6)
     _, ppos = model.drifter_positions("A", t_dep + 1200.0)
     np.testing.assert_allclose(ppos, tracks[2])
+
+
+def test_the_random_part_alone_is_what_a_truth_without_it_lacks(model, scenario):
+    """noise_velocity_on_grid is exactly the random small-scale current: the same truth with
+    noise_speed_mps = 0 (same seed, so the same eddy and tide phases) is the difference."""
+    import dataclasses
+    quiet = SeaTruthModel(dataclasses.replace(scenario, truth=dataclasses.replace(scenario.truth, noise_speed_mps=0.0)))
+    t = t0(scenario) + 777.0
+    u, v = model.velocity_on_grid(t)
+    nu, nv = model.noise_velocity_on_grid(t)
+    qu, qv = quiet.velocity_on_grid(t)
+    np.testing.assert_allclose(u - nu, qu, atol=1e-12)
+    np.testing.assert_allclose(v - nv, qv, atol=1e-12)
+    rms = float(np.sqrt(np.mean(nu[scenario.grid.sea] ** 2 + nv[scenario.grid.sea] ** 2)))
+    assert 0.5 * scenario.truth.noise_speed_mps < rms < 2.0 * scenario.truth.noise_speed_mps

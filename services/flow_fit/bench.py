@@ -13,13 +13,18 @@ noise from the scenario) up to the window end t (default: mission 1 start). Meth
 all on the same fixes: ``default`` (services.flow_fit.fit.fit_flow), ``paper`` (PSO on
 full solves, --paper-budget-s), ``ensemble_mean`` (the default's bootstrap mean),
 ``idw`` and ``rbf`` (their power / smoothing chosen by the same leave-one-drifter-out
-cross-validation on the fitting drifters, on the default's samples) and ``zero``.
+cross-validation on the fitting drifters, on the default's samples) and ``zero``; and
+two bounds that read the truth (not estimators): ``bound_truth_steady`` (the truth at t
+held steady) and ``bound_truth_without_random`` (that without the truth's random
+small-scale current, ``noise_speed_mps`` at ``noise_length_m``), the floor an estimator
+that resolved everything else would reach.
 Per truth and method: validation velocity RMSE, the validation drifters' position
 error after 10 and 60 min (integrated from their true position at t through the steady
 field, against the truth), the far-field error (RMS against the truth over the sea
 cells beyond 1 km from every fitting drifter), fit wall time; the calibration of the
 drifted point distributions (services.flow_fit.uncertainty) with the per-cell D of the
-default (also with the scenario's D_min floor always applied) and with the paper's D = S^2/(4 T_u):
+default (also with the scenario's D_min floor always applied, and from the bootstrap spread
+alone without the held-out error's floor) and with the paper's D = S^2/(4 T_u):
 the fraction of validation-drifter positions inside the 50 % and 90 % regions after
 10 and 60 min. Then mean and spread
 over the truths, the per-truth ratios to IDW and the issue's goals.
@@ -208,7 +213,7 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     from services.flow_fit.drift import drift_error, endpoints
     from services.flow_fit.fit import fit_flow, fit_plain_pso, sample_drifters
     from services.flow_fit.synthetic import truth_fixes
-    from services.flow_fit.uncertainty import diffusion_field, drift_particles, region_rank
+    from services.flow_fit.uncertainty import diffusion_for_fit, drift_particles, region_rank
 
     sc = dataclasses.replace(scenario, truth=dataclasses.replace(scenario.truth, **overrides))
     fl = sc.flow
@@ -285,8 +290,7 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
                                 "wall_s": r.wall_s}
     # uncertainty: the default's per-cell D, and the paper's scalar D, from the same hindcast
     err, starts = hindcast(r.u_mps, r.v_mps)
-    var0 = grid.bilinear(r.u_std_mps ** 2 + r.v_std_mps ** 2, starts[:, 0], starts[:, 1]) if len(starts) else None
-    Dfield, D_res = diffusion_field(grid, r.u_std_mps, r.v_std_mps, T_u, err, var0, D_min, D_max)
+    Dfield, D_res = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max)
     S = float(np.mean(err)) if len(err) else math.nan
     D_paper = diffusion_from_scenario(sc, S, T_u)
     far_std = float(np.sqrt(np.mean(r.u_std_mps[far] ** 2 + r.v_std_mps[far] ** 2)))
@@ -297,8 +301,9 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
         "D_field_m2s": _stats(Dfield[grid.sea]), "spread_far_mps": far_std, "spread_near_drifters_mps": near_std,
         "default_field_D_field": calibration(r.u_mps, r.v_mps, Dfield),
         "default_field_D_field_floored": calibration(
-            r.u_mps, r.v_mps, diffusion_field(grid, r.u_std_mps, r.v_std_mps, T_u, err, var0, D_min, D_max,
-                                              floor_always=True)[0]),
+            r.u_mps, r.v_mps, diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, floor_always=True)[0]),
+        "default_field_D_field_spread_only": calibration(
+            r.u_mps, r.v_mps, diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, held_out=False)[0]),
         "default_field_D_paper": calibration(r.u_mps, r.v_mps, D_paper)}
     if not skip_paper:
         p = fit_plain_pso(sc, fit_fixes, budget_s=paper_budget_s, seed=seed)
@@ -317,6 +322,13 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     ru, rv = _rbf_points(xs, ys, us, vs, smooth, X, Y)
     methods["rbf"] = {**score(np.where(grid.sea, ru, 0.0), np.where(grid.sea, rv, 0.0)),
                       "wall_s": time.perf_counter() - t0, "cv_smoothing": smooth, "cv_score_mps": sc_rbf}
+    # bounds, not estimators (they read the truth): the truth at t held steady (what a
+    # perfect steady field loses to the flow's change over the horizon), and that without
+    # its random 250 m current (the best any estimator could do that resolves everything
+    # but the part drifters ~500 m apart cannot see)
+    nu, nv = truth.noise_velocity_on_grid(t)
+    methods["bound_truth_steady"] = score(tu, tv)
+    methods["bound_truth_without_random"] = score(np.where(grid.sea, tu - nu, 0.0), np.where(grid.sea, tv - nv, 0.0))
     res["methods"] = methods
     return res
 
@@ -361,8 +373,8 @@ def main(argv: list[str]) -> int:
             ratios[m][k] = {"ratio_of_means": (summary[m][k]["mean"] / summary["idw"][k]["mean"])
                             if summary["idw"][k]["mean"] else None, **_stats(rr)}
     calib = {}
-    for case in ("default_field_D_field", "default_field_D_field_floored", "default_field_D_paper",
-                 "paper_field_D_paper"):
+    for case in ("default_field_D_field", "default_field_D_field_floored", "default_field_D_field_spread_only",
+                 "default_field_D_paper", "paper_field_D_paper"):
         rows = [p["uncertainty"][case] for p in per if case in p["uncertainty"]]
         if not rows:
             continue

@@ -42,7 +42,7 @@ from shared.scenario import load_scenario
 from services.flow_fit.drift import drift_error, endpoints
 from services.flow_fit.fit import (METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec,
                                    sample_window_s)
-from services.flow_fit.uncertainty import diffusion_field
+from services.flow_fit.uncertainty import diffusion_for_fit
 from services.mission.fixes import parse_time, read_fixes
 
 log = logging.getLogger("valun.flowfit")
@@ -139,12 +139,8 @@ def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_
         D = diffusion_from_scenario(scenario, S, T_u)
         fit_k = [k for k, i in enumerate(ids) if roles[i] != "validation"]
         errs, starts = de.error_m[fit_k], a[fit_k]
-    D_field = D_res = None
-    if res.u_std_mps is not None:
-        var0 = (scenario.grid.bilinear(res.u_std_mps ** 2 + res.v_std_mps ** 2, starts[:, 0], starts[:, 1])
-                if starts is not None and len(starts) else None)
-        D_field, D_res = diffusion_field(scenario.grid, res.u_std_mps, res.v_std_mps, T_u, errs, var0,
-                                         float(fl.D_min_m2s), float(fl.D_max_m2s))
+    D_field, D_res = diffusion_for_fit(scenario.grid, res, T_u, errs, starts, float(fl.D_min_m2s),
+                                       float(fl.D_max_m2s))
     out.mkdir(parents=True, exist_ok=True)
     summary = {
         "scenario": scenario.name, "t_valid_s": t_end, "E_d_mps": res.E_d_mps,

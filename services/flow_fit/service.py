@@ -11,7 +11,7 @@
   sample window (``sample_window_s``), warm-started from the previous window, measures
   the drift error S of the previous field (drifters integrated from their positions at
   t - T_u), the paper's scalar D and the per-cell D field (services.flow_fit
-  .uncertainty.diffusion_field, from the spread and the drift errors), and publishes
+  .uncertainty.diffusion_for_fit, from the spread, the held-out error and the drift errors), and publishes
   the FlowField (with u_std_mps / v_std_mps / D_field_m2s) on ``keys.flow_field`` on
   scenario.grid with ``publish_state`` (late joiners get it).
 - Bad windows (too few usable fitting drifters, drifters on land/outside, NaN or absurd
@@ -48,7 +48,7 @@ from shared.scenario import load_scenario
 from services.flow_fit.drift import drift_error, endpoints
 from services.flow_fit.fit import (METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec,
                                    sample_window_s)
-from services.flow_fit.uncertainty import diffusion_field
+from services.flow_fit.uncertainty import diffusion_for_fit
 
 log = logging.getLogger("valun.flow-fit")
 SERVICE = "flow-fit"
@@ -151,14 +151,9 @@ class FlowFitService:
                             "n_fixes": len(fixes), "S_m": S_all, "S_validation_m": S_val, "D_m2s": D}
         if status == FlowStatus.OK and res is not None:
             self.counters["fits_ok"] += 1
-            D_field = None
-            if res.u_std_mps is not None:
-                g, fl = self.scenario.grid, self.scenario.flow
-                var0 = (g.bilinear(res.u_std_mps ** 2 + res.v_std_mps ** 2, starts[:, 0], starts[:, 1])
-                        if len(starts) else None)
-                D_field, _ = diffusion_field(g, res.u_std_mps, res.v_std_mps, self.T_u, errs if len(errs) else None,
-                                             var0, float(fl.D_min_m2s),
-                                             float(fl.D_max_m2s))
+            fl = self.scenario.flow
+            D_field, _ = diffusion_for_fit(self.scenario.grid, res, self.T_u, errs, starts, float(fl.D_min_m2s),
+                                           float(fl.D_max_m2s))
             msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail,
                                  D_field_m2s=D_field)
             self.last_good = FitState(res, msg)

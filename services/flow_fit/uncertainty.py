@@ -25,6 +25,17 @@ scenario's floor D_min only without drift errors (the first window): D_res measu
 dispersion the floor stands in for. Beyond T_u the GCS grows D ballistically
 (shared.drift.diffusion_growth).
 
+The bootstrap's variance is small at and between the drifters (each member still
+follows every drifter's measured velocity), but a point between drifters is not a
+drifter: the leave-one-drifter-out cross-validation measures how well the estimate
+predicts the velocity where no drifter was (its RMS held-out vector error s_cv, m/s,
+``fit.CvChoice.score_mps``; from the fitting drifters only). So the velocity variance
+used is max(var_u + var_v, s_cv^2) (``held_out_mps``): the held-out error is the floor
+of the flow's uncertainty away from the measurements, and the spread takes over where it
+is larger (far from the drifters, near the open boundary). Without it the 90 % regions of
+the bench's drifted clouds held 0.79 and 0.71 of the validation drifters at 10 and 60 min
+(docs/flowfit.md).
+
 Calibration (``drift_particles``, ``region_rank``): particles from a start point drift
 through the steady field with the random walk of the m field's diffusion
 (dX = w dt + grad D dt + sqrt(2 D) dW: the Ito form of dm/dt = div(D grad m) - div(w m)
@@ -100,22 +111,53 @@ def bootstrap_spread(scenario, post, G: np.ndarray, r0: np.ndarray, z_hat: np.nd
 
 def diffusion_field(grid: SeaGrid, u_std_mps: np.ndarray, v_std_mps: np.ndarray, T_u_s: float,
                     drift_errors_m=None, var_at_starts=None, D_min_m2s: float = 0.0,
-                    D_max_m2s: float = math.inf, floor_always: bool = False) -> tuple[np.ndarray, float]:
+                    D_max_m2s: float = math.inf, floor_always: bool = False,
+                    held_out_mps: float | None = None) -> tuple[np.ndarray, float]:
     """(D [ny, nx] m^2/s, D_res m^2/s) from the spread and the drifters' drift errors
     (module docstring); without drift errors D_res = 0. 0 on land. The floor D_min
     applies only without drift errors (or with ``floor_always``): D_res is the measured
     dispersion the floor stands in for, and a floor on top of it widens the cloud where
-    the flow is known (the bench's calibration, docs/flowfit.md)."""
+    the flow is known (the bench's calibration, docs/flowfit.md). ``held_out_mps``: the
+    cross-validated held-out velocity error (m/s), the floor of the velocity variance
+    (module docstring); None or NaN: the spread alone."""
     var = np.asarray(u_std_mps, float) ** 2 + np.asarray(v_std_mps, float) ** 2
+    floor2 = 0.0
+    if held_out_mps is not None and math.isfinite(held_out_mps) and held_out_mps > 0:
+        floor2 = float(held_out_mps) ** 2
+        var = np.maximum(var, floor2)
     D_res = 0.0
     evidence = drift_errors_m is not None and len(drift_errors_m) > 0
     if evidence:
         e2 = float(np.mean(np.asarray(drift_errors_m, float) ** 2))
-        v0 = float(np.mean(var_at_starts)) if var_at_starts is not None and len(var_at_starts) else 0.0
+        # the variance the field already carries at the start points (floored like var:
+        # D_res is only what the drift errors show beyond it, not counted twice)
+        v0 = (float(np.mean(np.maximum(np.asarray(var_at_starts, float), floor2)))
+              if var_at_starts is not None and len(var_at_starts) else floor2)
         D_res = max(0.0, e2 - T_u_s * T_u_s * v0) / (4.0 * T_u_s)
     D_lo = D_min_m2s if (floor_always or not evidence) else 0.0
     D = np.clip(D_res + var * T_u_s / 4.0, D_lo, D_max_m2s)
     return np.where(grid.sea, D, 0.0), D_res
+
+
+def diffusion_for_fit(grid: SeaGrid, res, T_u_s: float, drift_errors_m=None, starts_xy_m=None,
+                      D_min_m2s: float = 0.0, D_max_m2s: float = math.inf, floor_always: bool = False,
+                      held_out: bool = True) -> tuple[np.ndarray | None, float | None]:
+    """``diffusion_field`` for a fit result (``fit.FitResult``: its u_std_mps / v_std_mps
+    spread and its cross-validated held-out error ``cv.score_mps``), the spread at the
+    drifters' start points ``starts_xy_m`` [n, 2] taken from it. (None, None) when the fit
+    has no spread (``--method paper``). The one call the service, ``valun flowfit`` and the
+    bench make."""
+    if res.u_std_mps is None:
+        return None, None
+    errs = None if drift_errors_m is None or len(drift_errors_m) == 0 else np.asarray(drift_errors_m, float)
+    var0 = None
+    if errs is not None and starts_xy_m is not None and len(starts_xy_m):
+        st = np.asarray(starts_xy_m, float).reshape(-1, 2)
+        var0 = grid.bilinear(res.u_std_mps ** 2 + res.v_std_mps ** 2, st[:, 0], st[:, 1])
+    cv = getattr(res, "cv", None)
+    s_cv = float(cv.score_mps) if (held_out and cv is not None) else None
+    return diffusion_field(grid, res.u_std_mps, res.v_std_mps, T_u_s, errs, var0, D_min_m2s, D_max_m2s,
+                           floor_always=floor_always, held_out_mps=s_cv)
 
 
 def drift_particles(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, D_m2s, xy0_m: np.ndarray,

@@ -217,6 +217,17 @@ class SeaTruthModel:
         u, v = self._compose(X, Y, float(t_s), self._fields)
         return np.where(self._land, 0.0, u), np.where(self._land, 0.0, v)
 
+    def noise_velocity_on_grid(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The random small-scale part of ``velocity_on_grid(t_s)`` alone (u, v) [ny, nx]
+        (m/s): what no estimator from drifters a few hundred metres apart can resolve. The
+        flow-fit bench subtracts it for its bound "truth without the random current"."""
+        p = self.params
+        a = self._noise_phase0 + 2 * math.pi * (float(t_s) - self.t_ref_s) / p.noise_period_s
+        f = self._fields
+        u = math.cos(a) * f[2] + math.sin(a) * f[4]
+        v = math.cos(a) * f[3] + math.sin(a) * f[5]
+        return np.where(self._land, 0.0, u), np.where(self._land, 0.0, v)
+
     def leeway_mps(self) -> tuple[float, float]:
         """Wind-driven drift of a floating target (windage x wind), m/s east/north."""
         p = self.params
