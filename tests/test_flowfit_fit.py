@@ -62,6 +62,8 @@ def sea_points(scenario, n, seed):
     return np.array(pts)
 
 
+# heavy since 21 Dec (CI time: up to its 80 s budget on a slow machine); the fit itself stays covered by test_flowfit_offline / _uncertainty / _service
+@pytest.mark.heavy
 def test_fit_recovers_a_field_the_model_produced(scenario):
     fm = flow_model(scenario)
     rng = np.random.default_rng(11)

@@ -126,6 +126,8 @@ def _valun_drift(sc, flows, xy, t0: float, duration_s: float) -> np.ndarray:
     return xy
 
 
+# heavy since 21 Dec (CI time): test_opendrift_cloud_goes_where_the_gcs_m_went keeps OpenDrift on flows.nc in the default suite
+@pytest.mark.heavy
 def test_one_window_flowfit_file_drifts_for_its_whole_validity(fitted):
     from services.flow_fit.cf import read_flows_netcdf
 
@@ -144,6 +146,8 @@ def test_one_window_flowfit_file_drifts_for_its_whole_validity(fitted):
     assert err.max() < 3.0, err
 
 
+# heavy since 21 Dec (CI time): test_opendrift_cloud_goes_where_the_gcs_m_went keeps OpenDrift on flows.nc in the default suite
+@pytest.mark.heavy
 def test_multi_window_file_as_the_gcs_holds_it(fitted):
     from services.flow_fit.cf import read_flows_netcdf
 

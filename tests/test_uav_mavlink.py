@@ -114,6 +114,8 @@ def test_user_pymavlink_script_flies_the_simulator(tmp_path):
     assert len(list((tmp_path / "img").glob("*.jpg"))) >= images
 
 
+# heavy since 21 Dec (CI time): a user's pymavlink script stays covered by test_user_pymavlink_script_flies_the_simulator
+@pytest.mark.heavy
 def test_script_without_heartbeat_is_not_sent_home(tmp_path):
     """simulators/uav/examples/stream_velocity.py sends no HEARTBEAT (as most published
     pymavlink examples): with FS_GCS_ENABLE = 1 the vehicle still never heard a GCS, so,

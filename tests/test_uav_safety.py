@@ -60,6 +60,8 @@ def test_battery_return_and_geofence(services, router, tmp_path):
     assert last.battery_remaining_s > 0.5 * spec.reserve_s
 
 
+# heavy since 21 Dec (CI time): the link-outage behaviour stays covered by test_uav_flight's router outage
+@pytest.mark.heavy
 def test_command_link_outage_vehicle_failsafe_signed(services, router, tmp_path):
     """A 40 s radio outage: the vehicle returns on its own after --failsafe-link-s, the
     agent does not fight it when the link is back, and the UAV lands at home. The link
