@@ -151,13 +151,13 @@ def test_default_fit_has_a_spread_that_grows_away_from_the_drifters(scenario, fi
     D2, _ = diffusion_field(g, 0 * res.u_std_mps, 0 * res.v_std_mps, 600.0, np.array([1.0]), np.array([0.0]), 0.05, 20.0,
                             floor_always=True)
     assert np.allclose(D1[g.sea], 1.0 / 2400.0) and np.allclose(D2[g.sea], 0.05)
-    # the cross-validated held-out error floors the velocity variance where the spread is
+    # the option: the cross-validated held-out error floors the velocity variance where the spread is
     # smaller (between the drifters) and leaves it where the spread is larger (far away)
     s_cv = float(res.cv.score_mps)
     assert 0.0 < s_cv < 0.2
     st = np.array([[s.x_m[0], s.y_m[0]]] * 2)
-    Dh, Rh = diffusion_for_fit(g, res, 600.0, np.array([10.0, 20.0]), st, 0.0, 20.0)
-    Ds, Rs = diffusion_for_fit(g, res, 600.0, np.array([10.0, 20.0]), st, 0.0, 20.0, held_out=False)
+    Dh, Rh = diffusion_for_fit(g, res, 600.0, np.array([10.0, 20.0]), st, 0.0, 20.0, held_out=True)
+    Ds, Rs = diffusion_for_fit(g, res, 600.0, np.array([10.0, 20.0]), st, 0.0, 20.0)
     var = res.u_std_mps ** 2 + res.v_std_mps ** 2
     low, high = g.sea & (var < s_cv ** 2), g.sea & (var > s_cv ** 2)
     assert low.any() and high.any()

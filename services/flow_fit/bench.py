@@ -23,8 +23,8 @@ error after 10 and 60 min (integrated from their true position at t through the 
 field, against the truth), the far-field error (RMS against the truth over the sea
 cells beyond 1 km from every fitting drifter), fit wall time; the calibration of the
 drifted point distributions (services.flow_fit.uncertainty) with the per-cell D of the
-default (also with the scenario's D_min floor always applied, and from the bootstrap spread
-alone without the held-out error's floor) and with the paper's D = S^2/(4 T_u):
+default (also with the scenario's D_min floor always applied, and with the cross-validated
+held-out error as a floor of the velocity variance) and with the paper's D = S^2/(4 T_u):
 the fraction of validation-drifter positions inside the 50 % and 90 % regions after
 10 and 60 min. Then mean and spread
 over the truths, the per-truth ratios to IDW and the issue's goals.
@@ -302,8 +302,8 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
         "default_field_D_field": calibration(r.u_mps, r.v_mps, Dfield),
         "default_field_D_field_floored": calibration(
             r.u_mps, r.v_mps, diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, floor_always=True)[0]),
-        "default_field_D_field_spread_only": calibration(
-            r.u_mps, r.v_mps, diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, held_out=False)[0]),
+        "default_field_D_field_held_out_floor": calibration(
+            r.u_mps, r.v_mps, diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, held_out=True)[0]),
         "default_field_D_paper": calibration(r.u_mps, r.v_mps, D_paper)}
     if not skip_paper:
         p = fit_plain_pso(sc, fit_fixes, budget_s=paper_budget_s, seed=seed)
@@ -373,7 +373,7 @@ def main(argv: list[str]) -> int:
             ratios[m][k] = {"ratio_of_means": (summary[m][k]["mean"] / summary["idw"][k]["mean"])
                             if summary["idw"][k]["mean"] else None, **_stats(rr)}
     calib = {}
-    for case in ("default_field_D_field", "default_field_D_field_floored", "default_field_D_field_spread_only",
+    for case in ("default_field_D_field", "default_field_D_field_floored", "default_field_D_field_held_out_floor",
                  "default_field_D_paper", "paper_field_D_paper"):
         rows = [p["uncertainty"][case] for p in per if case in p["uncertainty"]]
         if not rows:

@@ -11,7 +11,7 @@
   sample window (``sample_window_s``), warm-started from the previous window, measures
   the drift error S of the previous field (drifters integrated from their positions at
   t - T_u), the paper's scalar D and the per-cell D field (services.flow_fit
-  .uncertainty.diffusion_for_fit, from the spread, the held-out error and the drift errors), and publishes
+  .uncertainty.diffusion_for_fit, from the spread and the drift errors), and publishes
   the FlowField (with u_std_mps / v_std_mps / D_field_m2s) on ``keys.flow_field`` on
   scenario.grid with ``publish_state`` (late joiners get it).
 - Bad windows (too few usable fitting drifters, drifters on land/outside, NaN or absurd

@@ -25,16 +25,16 @@ scenario's floor D_min only without drift errors (the first window): D_res measu
 dispersion the floor stands in for. Beyond T_u the GCS grows D ballistically
 (shared.drift.diffusion_growth).
 
-The bootstrap's variance is small at and between the drifters (each member still
-follows every drifter's measured velocity), but a point between drifters is not a
-drifter: the leave-one-drifter-out cross-validation measures how well the estimate
-predicts the velocity where no drifter was (its RMS held-out vector error s_cv, m/s,
-``fit.CvChoice.score_mps``; from the fitting drifters only). So the velocity variance
-used is max(var_u + var_v, s_cv^2) (``held_out_mps``): the held-out error is the floor
-of the flow's uncertainty away from the measurements, and the spread takes over where it
-is larger (far from the drifters, near the open boundary). Without it the 90 % regions of
-the bench's drifted clouds held 0.79 and 0.71 of the validation drifters at 10 and 60 min
-(docs/flowfit.md).
+Held-out floor (an option, ``held_out_mps``; not the default): the leave-one-drifter-out
+cross-validation's RMS held-out vector error s_cv (m/s, ``fit.CvChoice.score_mps``, from
+the fitting drifters only) as a floor of the velocity variance, max(var_u + var_v,
+s_cv^2), on the argument that a point between drifters is not a drifter. Measured on the
+bench (docs/flowfit.md, 21 Dec) it over-disperses: s_cv was 0.023-0.063 m/s against
+validation errors of 0.008-0.033 m/s (leaving one drifter out of a nine-drifter cluster
+makes the edge drifters extrapolations), it exceeded the spread on every sea cell (a
+uniform D, no longer larger where the flow is unknown), and 0.92 / 0.88 of the
+validation positions fell inside the 50 % regions at 10 / 60 min (0.96 / 0.88 in a
+second run). The default is the spread alone.
 
 Calibration (``drift_particles``, ``region_rank``): particles from a start point drift
 through the steady field with the random walk of the m field's diffusion
@@ -141,9 +141,10 @@ def diffusion_field(grid: SeaGrid, u_std_mps: np.ndarray, v_std_mps: np.ndarray,
 
 def diffusion_for_fit(grid: SeaGrid, res, T_u_s: float, drift_errors_m=None, starts_xy_m=None,
                       D_min_m2s: float = 0.0, D_max_m2s: float = math.inf, floor_always: bool = False,
-                      held_out: bool = True) -> tuple[np.ndarray | None, float | None]:
+                      held_out: bool = False) -> tuple[np.ndarray | None, float | None]:
     """``diffusion_field`` for a fit result (``fit.FitResult``: its u_std_mps / v_std_mps
-    spread and its cross-validated held-out error ``cv.score_mps``), the spread at the
+    spread; with ``held_out`` also its cross-validated held-out error ``cv.score_mps`` as
+    the variance floor, module docstring), the spread at the
     drifters' start points ``starts_xy_m`` [n, 2] taken from it. (None, None) when the fit
     has no spread (``--method paper``). The one call the service, ``valun flowfit`` and the
     bench make."""
