@@ -16,8 +16,9 @@ full solves, --paper-budget-s), ``ensemble_mean`` (the default's bootstrap mean)
 cross-validation on the fitting drifters, on the default's samples) and ``zero``; and
 two bounds that read the truth (not estimators): ``bound_truth_steady`` (the truth at t
 held steady) and ``bound_truth_without_random`` (that without the truth's random
-small-scale current, ``noise_speed_mps`` at ``noise_length_m``), the floor an estimator
-that resolved everything else would reach.
+small-scale current, ``noise_speed_mps`` at ``noise_length_m``): references for what a
+steady field could reach, not strict lower bounds (both are held steady, and the random
+current also carries some of the flow's change; docs/flowfit.md).
 Per truth and method: validation velocity RMSE, the validation drifters' position
 error after 10 and 60 min (integrated from their true position at t through the steady
 field, against the truth), the far-field error (RMS against the truth over the sea
