@@ -189,13 +189,18 @@ class SeaTruthModel:
         land = self.on_land(x, y)
         return np.where(land, 0.0, u), np.where(land, 0.0, v)
 
+    def _noise_phase(self, t) -> tuple[float, float]:
+        """(cos, sin) of the random small-scale current's phase at t: its two static
+        patterns rotate over ``noise_period_s``."""
+        a = self._noise_phase0 + 2 * math.pi * (t - self.t_ref_s) / self.params.noise_period_s
+        return np.cos(a), np.sin(a)
+
     def _compose(self, x: np.ndarray, y: np.ndarray, t, fields) -> tuple[np.ndarray, np.ndarray]:
         """Sum of the components from the static fields' values at the points."""
         p = self.params
         um, vm, un1, vn1, un2, vn2, ec, ecx, ecy, tc = fields
         tau = t - self.t_ref_s
-        a = self._noise_phase0 + 2 * math.pi * tau / p.noise_period_s
-        ca, sa = np.cos(a), np.sin(a)
+        ca, sa = self._noise_phase(t)
         u = um + ca * un1 + sa * un2  # new arrays: the fields are never written
         v = vm + ca * vn1 + sa * vn2
         # eddy: velocity of c * psi_e = c * grad-perp(psi_e) + psi_e * grad-perp(c)
@@ -221,12 +226,9 @@ class SeaTruthModel:
         """The random small-scale part of ``velocity_on_grid(t_s)`` alone (u, v) [ny, nx]
         (m/s): what no estimator from drifters a few hundred metres apart can resolve. The
         flow-fit bench subtracts it for its bound "truth without the random current"."""
-        p = self.params
-        a = self._noise_phase0 + 2 * math.pi * (float(t_s) - self.t_ref_s) / p.noise_period_s
+        ca, sa = self._noise_phase(float(t_s))
         f = self._fields
-        u = math.cos(a) * f[2] + math.sin(a) * f[4]
-        v = math.cos(a) * f[3] + math.sin(a) * f[5]
-        return np.where(self._land, 0.0, u), np.where(self._land, 0.0, v)
+        return np.where(self._land, 0.0, ca * f[2] + sa * f[4]), np.where(self._land, 0.0, ca * f[3] + sa * f[5])
 
     def leeway_mps(self) -> tuple[float, float]:
         """Wind-driven drift of a floating target (windage x wind), m/s east/north."""
