@@ -92,18 +92,32 @@ def rk4_step(f: VelocityFn, xy_m: np.ndarray, h_s, t_s=0.0) -> np.ndarray:
     return xy_m + h_s / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def gridded_velocity(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray) -> VelocityFn:
-    """The steady cell-centred field (u, v) [ny, nx] on ``grid`` as a VelocityFn:
-    bilinear, clamped at the box edge; the time argument is ignored."""
-    def f(p: np.ndarray, _t_s=None) -> np.ndarray:
-        return np.stack([grid.bilinear(u_mps, p[:, 0], p[:, 1]), grid.bilinear(v_mps, p[:, 0], p[:, 1])], axis=1)
-    return f
+def gridded_velocity(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray,
+                     trend_mps2: tuple[np.ndarray, np.ndarray] | None = None) -> VelocityFn:
+    """The cell-centred field (u, v) [ny, nx] on ``grid`` as a VelocityFn: bilinear,
+    clamped at the box edge. Steady (the time argument ignored) unless ``trend_mps2``
+    (du/dt, dv/dt [ny, nx], m/s^2) is given: then (u, v) + t (du/dt, dv/dt), t the time
+    argument in seconds from the field's validity."""
+    if trend_mps2 is None:
+        def f(p: np.ndarray, _t_s=None) -> np.ndarray:
+            return np.stack([grid.bilinear(u_mps, p[:, 0], p[:, 1]), grid.bilinear(v_mps, p[:, 0], p[:, 1])], axis=1)
+        return f
+    du, dv = trend_mps2
+
+    def g(p: np.ndarray, t_s=0.0) -> np.ndarray:
+        t = np.asarray(t_s, float).reshape(-1)[:, None] if np.ndim(t_s) else float(t_s)
+        a = np.stack([grid.bilinear(u_mps, p[:, 0], p[:, 1]), grid.bilinear(v_mps, p[:, 0], p[:, 1])], axis=1)
+        b = np.stack([grid.bilinear(du, p[:, 0], p[:, 1]), grid.bilinear(dv, p[:, 0], p[:, 1])], axis=1)
+        return a + t * b
+    return g
 
 
 def advect_rk4(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, xy_m: np.ndarray, duration_s,
-               max_step_s: float = 30.0, strand: bool = True) -> np.ndarray:
+               max_step_s: float = 30.0, strand: bool = True,
+               trend_mps2: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Positions [n, 2] after drifting for ``duration_s`` (scalar or [n], >= 0) in the
-    steady cell-centred field (u, v) on ``grid`` (bilinear, clamped at the box edge).
+    steady cell-centred field (u, v) on ``grid`` (bilinear, clamped at the box edge), or
+    with ``trend_mps2`` in the field changing linearly from t = 0 (``gridded_velocity``).
     RK4 with equal steps of at most ``max_step_s``; with ``strand`` a point whose step
     ends on land stays where it was (stranded)."""
     xy = np.array(xy_m, float).reshape(-1, 2)
@@ -114,9 +128,9 @@ def advect_rk4(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, xy_m: np.nda
         return xy
     n_steps = max(1, int(math.ceil(dur.max() / max_step_s))) if dur.max() > 0 else 0
     hh = (dur / max(n_steps, 1))[:, None]
-    f = gridded_velocity(grid, u_mps, v_mps)
-    for _ in range(n_steps):
-        nxt = rk4_step(f, xy, hh)
+    f = gridded_velocity(grid, u_mps, v_mps, trend_mps2)
+    for k in range(n_steps):
+        nxt = rk4_step(f, xy, hh, hh * k)
         if strand:
             ok = (np.asarray(grid.is_sea(nxt[:, 0], nxt[:, 1]), bool)
                   | ~np.asarray(grid.inside(nxt[:, 0], nxt[:, 1]), bool))

@@ -210,15 +210,20 @@ class Scenario:
         return np.stack([cx + r * np.cos(angles), cy + r * np.sin(angles)], axis=1)
 
 
-def wilson_lower(successes: int, n: int, z: float = 1.96) -> float:
-    """Lower bound of the Wilson score interval of a binomial proportion."""
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval (lower, upper) of a binomial proportion (Wilson 1927)."""
     if n <= 0:
         raise ValueError("n must be positive")
     p = successes / n
     den = 1 + z * z / n
     centre = p + z * z / (2 * n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return (centre - half) / den
+    return (centre - half) / den, (centre + half) / den
+
+
+def wilson_lower(successes: int, n: int, z: float = 1.96) -> float:
+    """Lower bound of the Wilson score interval of a binomial proportion."""
+    return wilson_interval(successes, n, z)[0]
 
 
 def _latlon(d: LatLonConfig) -> LatLon:

@@ -39,6 +39,7 @@ def test_a_board_missed_in_one_image_is_still_found_per_object_and_a_lone_false_
     s = score_pass(CAM, frames, 0.5, recall=0.9)
     assert s["images"] == 3 and s["fp_image"] == 1
     assert s["n_objects"] == 2 and s["objects_found"] == 2          # board 0 seen only in the last image
+    assert s["objects_alerted"] == 1     # ... so its object is suspicious: the operator is not asked about it
     assert s["tp_image"] < s["n_gt_image"]                          # ... but missed per image
     assert s["false_objects"] == 1 and s["false_objects_not_suspicious"] == 0   # seen once, covered twice
     assert s["area_m2"] == pytest.approx(95.0 * 53.4, rel=0.02)
@@ -46,6 +47,11 @@ def test_a_board_missed_in_one_image_is_still_found_per_object_and_a_lone_false_
     frames[2] = _frame(PASS_SPACING_M, boards, {0, 1}, false_at=[(-30.0, -5.0)])
     s = score_pass(CAM, frames, 0.5, recall=0.9)
     assert s["fp_image"] == 2 and s["false_objects"] == 1 and s["false_objects_not_suspicious"] == 1
+    # a box off a board (IoU < 0.5) where that image missed the board joins the board's object: no false object
+    frames = [_frame(-PASS_SPACING_M, boards, {0, 1}), _frame(0.0, boards, {1}, false_at=[(0.4, 0.4)]),
+              _frame(PASS_SPACING_M, boards, {0, 1})]
+    s = score_pass(CAM, frames, 0.5, recall=0.9)
+    assert s["objects_alerted"] == 2 and s["false_objects"] == 0
 
 
 def test_declared_conditions():

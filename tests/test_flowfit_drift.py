@@ -26,6 +26,17 @@ def test_uniform_current_moves_drifters_by_u_t():
     assert np.allclose(xy, [[160.0, 470.0], [360.0, 670.0]])
 
 
+def test_a_field_with_a_trend_moves_drifters_by_u_t_plus_half_a_t_squared():
+    g = open_grid()
+    u, v = np.full(g.shape, 0.1), np.full(g.shape, -0.05)
+    du, dv = np.full(g.shape, 1e-4), np.full(g.shape, 2e-5)
+    dur = np.array([600.0, 300.0])                     # per point: the time argument is per point too
+    xy = advect_rk4(g, u, v, np.array([[100.0, 200.0], [300.0, 700.0]]), dur, trend_mps2=(du, dv))
+    expect = np.array([[100.0 + 0.1 * 600 + 0.5e-4 * 600 ** 2, 200.0 - 0.05 * 600 + 1e-5 * 600 ** 2],
+                       [300.0 + 0.1 * 300 + 0.5e-4 * 300 ** 2, 700.0 - 0.05 * 300 + 1e-5 * 300 ** 2]])
+    assert np.allclose(xy, expect, atol=1e-6)
+
+
 def test_rk4_follows_a_rotation_exactly_enough():
     # solid-body rotation about the grid centre: bilinear is exact for a linear field
     g = open_grid(100, 100, 10.0)

@@ -35,8 +35,10 @@ def test_time_trend_sample_is_the_velocity_at_the_last_fix(scenario):
         fixes.append(DrifterFix(1, 1, t, lat, lon, x0, y0, 0.0, 0.0, ve, vn))
     s = sample_drifters(scenario, fixes)
     assert s.ve_mps[0] == pytest.approx(0.05 + 0.06, abs=1e-9)       # at t = 1600, not the mean 0.08
+    assert s.dve_dt_mps2[0] == pytest.approx(1e-4, abs=1e-12) and s.dvn_dt_mps2[0] == pytest.approx(0.0, abs=1e-12)
     avg = sample_drifters(scenario, fixes, trend=False)                # the paper: the last 120 s averaged
     assert avg.ve_mps[0] == pytest.approx(0.05 + 1e-4 * 540, abs=1e-9)
+    assert avg.dve_dt_mps2[0] == 0.0 and len(avg.select(np.array([True])).dve_dt_mps2) == 1
 
 
 def test_residual_correction_interpolates_is_divergence_free_and_zero_on_land(scenario):

@@ -377,11 +377,12 @@ class PassFrame:
     dets: list
 
 
-def _matched_ids(fr: PassFrame, cls: str, threshold: float) -> tuple[set[int], list]:
-    """Greedy IoU >= 0.5 matching (as ``match``): the object ids found and the false detections."""
+def _matched_ids(fr: PassFrame, cls: str, threshold: float) -> tuple[dict[int, object], list]:
+    """Greedy IoU >= 0.5 matching (as ``match``): {object id found: its detection} and the
+    false detections."""
     gts = [l for l in fr.labels if l.cls == cls]
     ds = sorted((d for d in fr.dets if d.cls == cls and d.score >= threshold), key=lambda d: -d.score)
-    found, false = set(), []
+    found, false = {}, []
     if not ds:
         return found, false
     ious = iou(np.array([d.box for d in ds]), np.array([l.box for l in gts]).reshape(-1, 4)) if gts else None
@@ -393,7 +394,7 @@ def _matched_ids(fr: PassFrame, cls: str, threshold: float) -> tuple[set[int], l
             if cand[j] >= IOU_MIN:
                 used[j] = True
                 if gts[j].visible_frac >= 0.5:
-                    found.add(gts[j].object_id)
+                    found[gts[j].object_id] = d
                 continue            # a match on a don't-care object counts for nothing
         false.append(d)
     return found, false
@@ -406,18 +407,22 @@ def score_pass(camera: CameraSpec, frames: list[PassFrame], threshold: float, re
     The middle frame is the one scored per object: its boards (fully inside it) are
     covered by it and by the neighbours that overlap it, as in a pass (about 2.2 images
     per point at 24 m spacing and 53.4 m along track). Per image: every frame's boards
-    (box >= 50 % inside) and its false detections. Per object: a board is found when
-    any frame detected it; the false detections of all frames, georeferenced with the
-    exact pose, are fused into objects (``ObjectFuser`` with the per-image ``recall``)
-    and those lying inside the middle frame's footprint counted, with their state.
-    Returns counts; ``area_m2`` is the middle footprint's area."""
+    (box >= 50 % inside) and its false detections. Per object: every detection of all
+    frames, georeferenced with the exact pose, is fused into objects (``ObjectFuser``
+    with the per-image ``recall``), as the operator's panel fuses them. A board is found
+    when any frame detected it, and *alerted* when an object holding one of its
+    detections is not marked suspicious (what the operator is asked about); the objects
+    made only of false detections that lie inside the middle frame's footprint are the
+    false objects, counted with their state. Returns counts; ``area_m2`` is the middle
+    footprint's area."""
     from services.detector.objects import FusionConfig, ObjectFuser, _inside_convex
     from shared.camera import footprint_enu
 
     mid = frames[len(frames) // 2]
     fuser = ObjectFuser(FusionConfig(recall=min(max(recall, 0.01), 0.99)))
     n_gt_img = tp_img = fp_img = 0
-    found_any: set[int] = set()
+    true_dets: dict[int, list[str]] = {}          # board id -> its detections' ids
+    false_ids: set[str] = set()
     for k, fr in enumerate(frames):
         cid = f"f{k}"
         fuser.add_capture(cid, float(k), footprint_enu(camera, fr.x_m, fr.y_m, fr.alt_m, fr.q_wxyz))
@@ -425,18 +430,26 @@ def score_pass(camera: CameraSpec, frames: list[PassFrame], threshold: float, re
         n_gt_img += sum(1 for l in fr.labels if l.cls == cls and l.visible_frac >= 0.5)
         tp_img += len(found)
         fp_img += len(false)
-        found_any |= found
-        for j, d in enumerate(false):
+        dets = [(f"{cid}-t{oid}", d) for oid, d in found.items()] + [(f"{cid}-f{j}", d) for j, d in enumerate(false)]
+        for oid in found:
+            true_dets.setdefault(oid, []).append(f"{cid}-t{oid}")
+        false_ids |= {f"{cid}-f{j}" for j in range(len(false))}
+        for det_id, d in dets:
             u, v = d.center
             gx, gy = pixel_to_ground_enu(camera, u, v, fr.x_m, fr.y_m, fr.alt_m, fr.q_wxyz, image_w_px=fr.width_px)
-            fuser.add_detection(f"{cid}-{j}", cid, 1, float(k), cls, float(d.score), float(gx), float(gy))
+            fuser.add_detection(det_id, cid, 1, float(k), cls, float(d.score), float(gx), float(gy))
     objects = [l.object_id for l in mid.labels if l.cls == cls and l.visible_frac >= 1.0]
     mid_fp = footprint_enu(camera, mid.x_m, mid.y_m, mid.alt_m, mid.q_wxyz)
-    false_obj = [o for o in fuser.scored() if _inside_convex(mid_fp, o.x_m, o.y_m, 0.0)]
+    scored = {o.object_id: o for o in fuser.scored()}
+    alerted = {oid for oid, ids in true_dets.items()
+               if any(scored[fuser.object_of(i)].state != "suspicious" for i in ids)}
+    false_obj = [o for o in scored.values() if all(v.det_id in false_ids for v in o.views)
+                 and _inside_convex(mid_fp, o.x_m, o.y_m, 0.0)]
     x, y = mid_fp[:, 0], mid_fp[:, 1]
     area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
     return {"images": len(frames), "n_gt_image": n_gt_img, "tp_image": tp_img, "fp_image": fp_img,
-            "n_objects": len(objects), "objects_found": sum(1 for i in objects if i in found_any),
+            "n_objects": len(objects), "objects_found": sum(1 for i in objects if i in true_dets),
+            "objects_alerted": sum(1 for i in objects if i in alerted),
             "false_objects": len(false_obj),
             "false_objects_not_suspicious": sum(1 for o in false_obj if o.state != "suspicious"),
             "area_m2": area}
@@ -545,13 +558,19 @@ def measure_conditions(camera: CameraSpec, model, thresholds: dict[str, float], 
                "recall_per_object": r(a["objects_found"] / a["n_objects"]) if a.get("n_objects") else None,
                "recall_per_object_wilson_lower": r(wilson_lower(a["objects_found"], a["n_objects"]))
                if a.get("n_objects") else None,
+               # found as an object the operator is asked about (not marked suspicious)
+               "objects_alerted": a.get("objects_alerted", 0),
+               "recall_per_object_alerted": r(a["objects_alerted"] / a["n_objects"]) if a.get("n_objects") else None,
+               "recall_per_object_alerted_wilson_lower": r(wilson_lower(a["objects_alerted"], a["n_objects"]))
+               if a.get("n_objects") else None,
                "false_objects": f_obj, "false_objects_not_suspicious": f_ns,
                "false_objects_per_100_images": r(100.0 * f_obj / new_images),
                "false_objects_not_suspicious_per_100_images": r(100.0 * f_ns / new_images),
                "false_objects_per_km2": r(f_obj / area_km2) if area_km2 else None,
                "area_km2": r(area_km2), "wall_s": round(time.perf_counter() - t0, 1)}
         say(f"  {c}: recall/image {row['recall']} ({tp}/{n_gt}), /object {row['recall_per_object']} "
-            f"({row['objects_found']}/{row['objects']}), false/100 images {row['false_per_100_images']}, "
+            f"({row['objects_found']}/{row['objects']}; alerted {row['objects_alerted']}), "
+            f"false/100 images {row['false_per_100_images']}, "
             f"false objects/100 images {row['false_objects_per_100_images']} "
             f"(not suspicious {row['false_objects_not_suspicious_per_100_images']}) ({row['wall_s']} s)")
         rows.append(row)

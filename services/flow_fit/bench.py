@@ -13,12 +13,14 @@ noise from the scenario) up to the window end t (default: mission 1 start). Meth
 all on the same fixes: ``default`` (services.flow_fit.fit.fit_flow), ``paper`` (PSO on
 full solves, --paper-budget-s), ``ensemble_mean`` (the default's bootstrap mean),
 ``idw`` and ``rbf`` (their power / smoothing chosen by the same leave-one-drifter-out
-cross-validation on the fitting drifters, on the default's samples) and ``zero``; and
-two bounds that read the truth (not estimators): ``bound_truth_steady`` (the truth at t
-held steady) and ``bound_truth_without_random`` (that without the truth's random
-small-scale current, ``noise_speed_mps`` at ``noise_length_m``): references for what a
-steady field could reach, not strict lower bounds (both are held steady, and the random
-current also carries some of the flow's change; docs/flowfit.md).
+cross-validation on the fitting drifters, on the default's samples) and ``zero``;
+``idw_trend`` and ``default_trend`` (tried, not kept: those fields changing in time with
+the fitting drifters' velocity trend, interpolated by the same IDW); and three bounds
+that read the truth (not estimators): ``bound_truth_steady`` (the truth at t held
+steady), ``bound_truth_trend`` (the truth at t changing with its own local trend, a
+perfectly known linear change) and ``bound_truth_without_random`` (the steady truth
+without its random small-scale current, ``noise_speed_mps`` at ``noise_length_m``):
+references, not strict lower bounds (docs/flowfit.md).
 Per truth and method: validation velocity RMSE, the validation drifters' position
 error after 10 and 60 min (integrated from their true position at t through the steady
 field, against the truth), the far-field error (RMS against the truth over the sea
@@ -27,8 +29,9 @@ drifted point distributions (services.flow_fit.uncertainty) with the per-cell D 
 default (also with the scenario's D_min floor always applied, and with the cross-validated
 held-out error as a floor of the velocity variance) and with the paper's D = S^2/(4 T_u):
 the fraction of validation-drifter positions inside the 50 % and 90 % regions after
-10 and 60 min. Then mean and spread
-over the truths, the per-truth ratios to IDW and the issue's goals.
+10 and 60 min, with its Wilson 95 % interval (each case its own particle draw). Then
+mean and spread over the truths, the per-truth ratios to IDW, the ratio of the means to
+IDW's with a paired bootstrap 95 % interval over the truths, and the issue's goals.
 The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 
 A bench entry point, one of the declared exceptions to the layering (tests/test_layers.py):
@@ -41,10 +44,11 @@ import dataclasses
 import json
 import math
 import time
+import zlib
 
 import numpy as np
 
-from shared.scenario import load_scenario
+from shared.scenario import load_scenario, wilson_interval
 
 
 def _jsonable(o):
@@ -203,6 +207,19 @@ def _stats(vals) -> dict:
             "min": float(a.min()), "max": float(a.max()), "n": int(a.size)}
 
 
+def _paired_ratio_ci(a, b, n_boot: int = 2000, seed: int = 0) -> list[float] | None:
+    """95 % percentile-bootstrap interval of mean(a) / mean(b) over truths resampled in
+    pairs (the same truths for both methods)."""
+    a, b = np.asarray([np.nan if x is None else x for x in a], float), np.asarray(b, float)
+    ok = np.isfinite(a) & np.isfinite(b)
+    a, b = a[ok], b[ok]
+    if len(a) < 2:
+        return None
+    idx = np.random.default_rng(seed).integers(0, len(a), (n_boot, len(a)))
+    r = a[idx].mean(1) / np.maximum(b[idx].mean(1), 1e-12)
+    return [float(np.percentile(r, 2.5)), float(np.percentile(r, 97.5))]
+
+
 def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget_s: float, budget_s, seed: int,
               n_particles: int = 300, skip_paper: bool = False) -> dict:
     """Every method on one truth flow (module docstring); a dict of figures."""
@@ -241,12 +258,12 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     far = grid.sea & (dmin > 1000.0)
     tu, tv = truth.velocity_on_grid(t)
 
-    def score(u, v) -> dict:
+    def score(u, v, trend=None) -> dict:
         out = {"validation_velocity_rmse_mps": _velocity_rms(grid, u, v, s.x_m[val_sel], s.y_m[val_sel],
                                                             s.ve_mps[val_sel], s.vn_mps[val_sel]),
                "far_field_rmse_mps": float(np.sqrt(np.mean((u - tu)[far] ** 2 + (v - tv)[far] ** 2)))}
         for h in horizons:
-            pos = advect_rk4(grid, u, v, z0, h)
+            pos = advect_rk4(grid, u, v, z0, h, trend_mps2=trend)
             out[f"position_error_{int(h // 60)}min_m"] = float(np.hypot(*(pos - z_h[h]).T).mean())
         return out
 
@@ -264,9 +281,9 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
                          b_xy[fit_ids], dur[fit_ids])
         return de.error_m, a_xy[fit_ids]
 
-    rng = np.random.default_rng(seed + 17)
-
-    def calibration(u, v, D) -> dict:
+    def calibration(case: str, u, v, D) -> dict:
+        # each case its own particle draw: adding or reordering a case changes no other's
+        rng = np.random.default_rng([seed, 17, zlib.crc32(case.encode())])
         clouds = drift_particles(grid, u, v, D, z0, horizons, T_u, n_particles, rng)
         out = {}
         for h in horizons:
@@ -300,24 +317,36 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     res["uncertainty"] = {
         "S_m": S, "D_paper_m2s": D_paper, "D_res_m2s": D_res,
         "D_field_m2s": _stats(Dfield[grid.sea]), "spread_far_mps": far_std, "spread_near_drifters_mps": near_std,
-        "default_field_D_field": calibration(r.u_mps, r.v_mps, Dfield),
+        "default_field_D_field": calibration("default_field_D_field", r.u_mps, r.v_mps, Dfield),
         "default_field_D_field_floored": calibration(
-            r.u_mps, r.v_mps, diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, floor_always=True)[0]),
+            "default_field_D_field_floored", r.u_mps, r.v_mps,
+            diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, floor_always=True)[0]),
         "default_field_D_field_held_out_floor": calibration(
-            r.u_mps, r.v_mps, diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, held_out=True)[0]),
-        "default_field_D_paper": calibration(r.u_mps, r.v_mps, D_paper)}
+            "default_field_D_field_held_out_floor", r.u_mps, r.v_mps,
+            diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, held_out=True)[0]),
+        "default_field_D_paper": calibration("default_field_D_paper", r.u_mps, r.v_mps, D_paper)}
     if not skip_paper:
         p = fit_plain_pso(sc, fit_fixes, budget_s=paper_budget_s, seed=seed)
         methods["paper"] = {**score(p.u_mps, p.v_mps), "wall_s": p.wall_s, "evaluations": p.evaluations,
                             "E_d_mps": p.E_d_mps}
         perr, _ = hindcast(p.u_mps, p.v_mps)
         pD = diffusion_from_scenario(sc, float(np.mean(perr)) if len(perr) else math.nan, T_u)
-        res["uncertainty"]["paper_field_D_paper"] = calibration(p.u_mps, p.v_mps, pD)
+        res["uncertainty"]["paper_field_D_paper"] = calibration("paper_field_D_paper", p.u_mps, p.v_mps, pD)
     t0 = time.perf_counter()
     power, sc_idw = _loo_choice(xs, ys, us, vs, _idw_points, (1.0, 1.5, 2.0, 3.0, 4.0))
     iu, iv = _idw_points(xs, ys, us, vs, power, X, Y)
     methods["idw"] = {**score(np.where(grid.sea, iu, 0.0), np.where(grid.sea, iv, 0.0)),
                       "wall_s": time.perf_counter() - t0, "cv_power": power, "cv_score_mps": sc_idw}
+    # Tried, not kept: a field that changes in time with the drifters' velocity trend
+    # (the slope of the samples' straight lines, interpolated by the same IDW) added to
+    # IDW and to the default. The slope is Lagrangian (Du/Dt along each drifter's path),
+    # not the field's local change dU/dt, and the eddy's motion changes the flow on a
+    # scale the drifters do not resolve: see the bound with the truth's own trend.
+    su, sv = _idw_points(xs, ys, s.dve_dt_mps2[fit_sel], s.dvn_dt_mps2[fit_sel], power, X, Y)
+    trend_drifters = (np.where(grid.sea, su, 0.0), np.where(grid.sea, sv, 0.0))
+    methods["idw_trend"] = {**score(np.where(grid.sea, iu, 0.0), np.where(grid.sea, iv, 0.0), trend_drifters),
+                            "cv_power": power}
+    methods["default_trend"] = {**score(r.u_mps, r.v_mps, trend_drifters), "wall_s": r.wall_s}
     t0 = time.perf_counter()
     smooth, sc_rbf = _loo_choice(xs, ys, us, vs, _rbf_points, (0.0, 1e-3, 1e-2, 1e-1, 1.0))
     ru, rv = _rbf_points(xs, ys, us, vs, smooth, X, Y)
@@ -329,6 +358,10 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     # but the part drifters ~500 m apart cannot see)
     nu, nv = truth.noise_velocity_on_grid(t)
     methods["bound_truth_steady"] = score(tu, tv)
+    # the truth at t changing with its own local trend dU/dt (centred over +-300 s): what a
+    # perfectly known linear change of the field would reach
+    (ua, va), (ub, vb) = truth.velocity_on_grid(t - 300.0), truth.velocity_on_grid(t + 300.0)
+    methods["bound_truth_trend"] = score(tu, tv, ((ub - ua) / 600.0, (vb - va) / 600.0))
     methods["bound_truth_without_random"] = score(np.where(grid.sea, tu - nu, 0.0), np.where(grid.sea, tv - nv, 0.0))
     res["methods"] = methods
     return res
@@ -372,7 +405,9 @@ def main(argv: list[str]) -> int:
                   "validation_velocity_rmse_mps"):
             rr = [p["methods"][m][k] / p["methods"]["idw"][k] for p in per if p["methods"]["idw"][k]]
             ratios[m][k] = {"ratio_of_means": (summary[m][k]["mean"] / summary["idw"][k]["mean"])
-                            if summary["idw"][k]["mean"] else None, **_stats(rr)}
+                            if summary["idw"][k]["mean"] else None, **_stats(rr),
+                            "ratio_of_means_boot95": _paired_ratio_ci([p["methods"][m].get(k) for p in per],
+                                                                      [p["methods"]["idw"][k] for p in per])}
     calib = {}
     for case in ("default_field_D_field", "default_field_D_field_floored", "default_field_D_field_held_out_floor",
                  "default_field_D_paper", "paper_field_D_paper"):
@@ -383,7 +418,9 @@ def main(argv: list[str]) -> int:
         for h in ("10min", "60min"):
             for q in ("50", "90"):
                 ranks = [x for row in rows for x in row[f"ranks_{h}"]]
-                calib[case][f"inside_{q}_{h}"] = float(np.mean([x <= int(q) / 100 for x in ranks]))
+                k = sum(x <= int(q) / 100 for x in ranks)
+                calib[case][f"inside_{q}_{h}"] = k / len(ranks)
+                calib[case][f"inside_{q}_{h}_wilson95"] = list(wilson_interval(k, len(ranks)))
                 calib[case]["samples"] = len(ranks)
     out["summary"] = summary
     out["ratio_to_idw"] = ratios

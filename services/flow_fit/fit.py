@@ -79,15 +79,23 @@ class DrifterSamples:
     t_s: np.ndarray            # time of the sample (the latest fix of each drifter)
     rejected: dict[int, str] = field(default_factory=dict)   # drifter id -> reason
     se_mps: np.ndarray | None = None   # standard error of each sample's velocity (per component)
+    # the trend's slope (m/s^2, east / north): the Lagrangian change of the velocity along
+    # the drifter's path (Du/Dt, not the field's local dU/dt); 0 for averaged samples
+    dve_dt_mps2: np.ndarray | None = None
+    dvn_dt_mps2: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.se_mps is None:
             self.se_mps = np.zeros(len(self.ids))
+        if self.dve_dt_mps2 is None:
+            self.dve_dt_mps2 = np.zeros(len(self.ids))
+        if self.dvn_dt_mps2 is None:
+            self.dvn_dt_mps2 = np.zeros(len(self.ids))
 
     def select(self, mask: np.ndarray) -> "DrifterSamples":
         return DrifterSamples(self.ids[mask], self.roles[mask], self.x_m[mask], self.y_m[mask],
                               self.ve_mps[mask], self.vn_mps[mask], self.t_s[mask], dict(self.rejected),
-                              self.se_mps[mask])
+                              self.se_mps[mask], self.dve_dt_mps2[mask], self.dvn_dt_mps2[mask])
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -104,9 +112,10 @@ def sample_window_s(scenario, trend: bool | None = None) -> float:
     return float(fl.averaging_window_s)
 
 
-def _trend(t: np.ndarray, vals: list[np.ndarray], t_eval: float) -> tuple[list[float], float]:
-    """Least-squares line through each of ``vals`` against t, evaluated at t_eval, and
-    the standard error of the first one's value there (from its scatter about the line)."""
+def _trend(t: np.ndarray, vals: list[np.ndarray], t_eval: float) -> tuple[list[float], float, list[float]]:
+    """Least-squares line through each of ``vals`` against t: its value at t_eval, the
+    standard error of the first one's value there (from its scatter about the line), and
+    each line's slope (per second)."""
     A = np.column_stack([np.ones_like(t), t - t_eval])
     coef, *_ = np.linalg.lstsq(A, np.column_stack(vals), rcond=None)
     res = np.column_stack(vals) - A @ coef
@@ -114,7 +123,7 @@ def _trend(t: np.ndarray, vals: list[np.ndarray], t_eval: float) -> tuple[list[f
     s2 = (float(np.mean(np.sum(res[:, :2] ** 2, axis=0) / dof)) if len(vals) >= 2
           else float(np.sum(res[:, 0] ** 2) / dof))
     cov00 = float(np.linalg.inv(A.T @ A)[0, 0])
-    return [float(c) for c in coef[0]], math.sqrt(max(s2 * cov00, 0.0))
+    return [float(c) for c in coef[0]], math.sqrt(max(s2 * cov00, 0.0)), [float(c) for c in coef[1]]
 
 
 def sample_drifters(scenario, fixes: list[DrifterFix], t_end_s: float | None = None,
@@ -157,9 +166,10 @@ def sample_drifters(scenario, fixes: list[DrifterFix], t_end_s: float | None = N
             continue
         t_last = float(t[ok].max())
         if trend and ok.sum() >= 3 and np.ptp(t[ok]) >= 30.0:
-            (ve_s, vn_s, xm, ym), se = _trend(t[ok], [ve[ok], vn[ok], x[ok], y[ok]], t_last)
+            (ve_s, vn_s, xm, ym), se, (dve, dvn, _, _) = _trend(t[ok], [ve[ok], vn[ok], x[ok], y[ok]], t_last)
         else:
             xm, ym, ve_s, vn_s = float(x[ok].mean()), float(y[ok].mean()), float(ve[ok].mean()), float(vn[ok].mean())
+            dve = dvn = 0.0
             n = int(ok.sum())
             se = float(np.sqrt(0.5 * (np.var(ve[ok]) + np.var(vn[ok])) / max(n - 1, 1))) if n > 1 else 0.0
         if not bool(grid.inside(xm, ym)):
@@ -169,12 +179,12 @@ def sample_drifters(scenario, fixes: list[DrifterFix], t_end_s: float | None = N
             rejected[did] = "on land"
             continue
         role = fl[-1].role if fl[-1].role in (DrifterRole.FIT, DrifterRole.VALIDATION) else DrifterRole.FIT
-        rows.append((did, role, xm, ym, ve_s, vn_s, t_last, se))
+        rows.append((did, role, xm, ym, ve_s, vn_s, t_last, se, dve, dvn))
     if not rows:
         return DrifterSamples(np.zeros(0, int), np.zeros(0, "<U10"), *[np.zeros(0)] * 5, rejected=rejected)
-    ids, roles, xs, ys, ves, vns, ts, ses = zip(*rows)
+    ids, roles, xs, ys, ves, vns, ts, ses, dves, dvns = zip(*rows)
     return DrifterSamples(np.array(ids), np.array(roles), np.array(xs), np.array(ys), np.array(ves),
-                          np.array(vns), np.array(ts), rejected, np.array(ses))
+                          np.array(vns), np.array(ts), rejected, np.array(ses), np.array(dves), np.array(dvns))
 
 
 class FlowModel:
