@@ -114,6 +114,10 @@ class FlowConfig:
     D_min_m2s: float = opt(0.05, "m^2/s", "floor of the m-field diffusion (the scalar D always; the "
                                                  "per-cell D only before drift errors are measured)", lo=0.0, hi=1000.0)
     D_max_m2s: float = opt(20.0, "m^2/s", "cap of the m-field diffusion", lo=0.0, hi=10000.0)
+    growth_lag_s: float = opt(3600.0, "s", "lag of the second drift error (the field published this long ago, "
+                                           "advected to now) that measures how D grows with a field's age past "
+                                           "T_u (shared.drift.growth_exponent); 0: ballistic growth always",
+                              lo=0.0, hi=86400.0)
 
 
 @dataclass(frozen=True, kw_only=True)

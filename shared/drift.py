@@ -57,16 +57,42 @@ def diffusion_coefficient(S_m: float, T_u_s: float, estimator: str, D_min_m2s: f
     return float(min(max(D, D_min_m2s), D_max_m2s))
 
 
-def diffusion_growth(age_s: float, T_u_s: float) -> float:
+# The growth exponent p of a steady estimate's squared position error, <r^2> ~ age^p past
+# T_u: 2 is ballistic [Taylor] (a persisting velocity error); a flow that changes after
+# the fit adds an error growing in time (p up to 4: a linearly growing velocity error);
+# below 1 would shrink D. The default when no lagged drift error has been measured yet.
+BALLISTIC_EXPONENT = 2.0
+GROWTH_EXPONENT_RANGE = (1.0, 4.0)
+
+
+def diffusion_growth(age_s: float, T_u_s: float, exponent: float = BALLISTIC_EXPONENT) -> float:
     """D(t) / D of a flow estimate of age t - t_valid (s), the one growth law of the m
     field's diffusion (GCS timeline, flow-fit calibration): 1 within the estimate's own
     update period (D is that period's diffusion, the paper's S^2 = 4 D T_u), then
-    2 (t - t_valid) / T_u. The velocity error of a steady field persists, so the position
-    error grows ballistically [Taylor]: <r^2>(t) = 4 D T_u ((t - t_valid) / T_u)^2 for
-    t - t_valid >= T_u, whose rate d<r^2>/dt = 4 D(t) gives the factor (the GCS holds a
-    field past its period only when no newer one arrives)."""
+    p ((t - t_valid) / T_u)^(p - 1), so that the cloud's spread is <r^2>(t) =
+    4 D T_u ((t - t_valid) / T_u)^p (its rate d<r^2>/dt = 4 D(t) gives the factor). The
+    default p = 2 is ballistic [Taylor]: a steady field's velocity error persists; the flow
+    fit measures p per window from its drifters' lagged drift errors
+    (``growth_exponent``). The GCS holds a field past its period only when no newer one
+    arrives."""
     a = float(age_s) / float(T_u_s)
-    return 1.0 if a <= 1.0 else 2.0 * a
+    p = float(exponent)
+    return 1.0 if a <= 1.0 else p * a ** (p - 1.0)
+
+
+def growth_exponent(S_short_m: float, S_long_m: float, lag_short_s: float, lag_long_s: float) -> float:
+    """The exponent p of <r^2> ~ lag^p through two measured RMS drift errors: S_short of
+    the field fitted lag_short before now (normally T_u), S_long of the one fitted
+    lag_long before, each advected from its own time to now, p = 2 ln(S_long / S_short) /
+    ln(lag_long / lag_short), clipped to GROWTH_EXPONENT_RANGE; BALLISTIC_EXPONENT when
+    either is missing or not positive (the power law through both points: exact at both
+    lags, interpolating between)."""
+    vals = (S_short_m, S_long_m, lag_short_s, lag_long_s)
+    if not all(math.isfinite(float(x)) and float(x) > 0 for x in vals) or lag_long_s <= lag_short_s:
+        return BALLISTIC_EXPONENT
+    p = 2.0 * math.log(float(S_long_m) / float(S_short_m)) / math.log(float(lag_long_s) / float(lag_short_s))
+    lo, hi = GROWTH_EXPONENT_RANGE
+    return float(min(max(p, lo), hi))
 
 
 def diffusion_from_scenario(scenario, S_m: float, T_u_s: float | None = None) -> float:

@@ -279,22 +279,90 @@ def test_station_takes_the_per_cell_D_of_a_flow_field_and_restores_it(tmp_path, 
     D = np.where(X > 0, 2.0, 0.1).astype(np.float32)       # on the flow grid: interpolated to the m grid
     t0 = st.deployment.time_s
     msg = FlowField(t0, GridSpec(fg.x0_m, fg.y0_m, fg.cell_m, fg.nx, fg.ny), np.zeros(fg.shape, np.float32),
-                    np.zeros(fg.shape, np.float32), D_m2s=0.3, D_field_m2s=D)
+                    np.zeros(fg.shape, np.float32), D_m2s=0.3, D_field_m2s=D, D_growth_exponent=2.5)
     assert st.on_flow(msg)
     g = scenario.grid
     Dm = st.effective_D(t0 + 60.0)
     assert np.shape(Dm) == g.shape
     j, i = g.cell_index(np.array([-1500.0, 1500.0]), np.array([0.0, 0.0]))
     assert Dm[j[0], i[0]] == pytest.approx(0.1, abs=1e-6) and Dm[j[1], i[1]] == pytest.approx(2.0, abs=1e-6)
-    assert np.allclose(st.effective_D(t0 + 1800.0)[g.sea], np.minimum(6 * Dm, scenario.flow.D_max_m2s)[g.sea])
+    # the measured growth exponent p = 2.5: D p (t / T_u)^(p - 1) at 30 min (2 would give 6 D)
+    grow = 2.5 * 3 ** 1.5
+    assert np.allclose(st.effective_D(t0 + 1800.0)[g.sea], np.minimum(grow * Dm, scenario.flow.D_max_m2s)[g.sea])
     st.advance(t0 + 120.0)
     save_checkpoint(tmp_path, *st.checkpoint_parts())
     st2 = Station(scenario, StationConfig(1, "hedac"), potential)
     resume(st2, tmp_path)
     assert np.array_equal(st2.effective_D(t0 + 60.0), Dm)
+    assert np.array_equal(st2.effective_D(t0 + 1800.0), st.effective_D(t0 + 1800.0))
     st.advance(t0 + 240.0)
     st2.advance(t0 + 240.0)
     assert np.allclose(st2.field.m, st.field.m, atol=1e-15)
+    # an impossible growth exponent is logged, counted and replaced by the ballistic 2
+    assert st.on_flow(FlowField(t0 + 300.0, msg.grid, msg.u_mps, msg.v_mps, D_m2s=0.3, window=5,
+                                D_growth_exponent=float("nan")))
+    assert st.counters["flow_bad_growth_exponent"] == 1 and st.latest_flow.growth_exponent == 2.0
     # a scalar-only message still gives the scalar D
     assert st.on_flow(FlowField(t0 + 600.0, msg.grid, msg.u_mps, msg.v_mps, D_m2s=0.3, window=2))
     assert st.effective_D(t0 + 700.0) == pytest.approx(0.3)
+
+
+def test_growth_past_the_update_period_follows_the_measured_exponent(scenario):
+    """D(t) = D p (t / T_u)^(p - 1) past T_u: <r^2> = 4 D T_u (t / T_u)^p; p from two drift errors."""
+    from shared.drift import BALLISTIC_EXPONENT, diffusion_growth, growth_exponent
+
+    assert diffusion_growth(1800.0, 600.0, 2.0) == diffusion_growth(1800.0, 600.0) == pytest.approx(6.0)
+    assert diffusion_growth(1800.0, 600.0, 1.0) == pytest.approx(1.0)            # diffusive: D constant
+    assert diffusion_growth(300.0, 600.0, 3.0) == 1.0
+    # a persisting velocity error: S grows linearly with the lag, p = 2
+    assert growth_exponent(6.0, 36.0, 600.0, 3600.0) == pytest.approx(2.0)
+    # an error that grows faster (the flow changing after the fit): S ~ lag^1.25, p = 2.5
+    assert growth_exponent(6.0, 6.0 * 6 ** 1.25, 600.0, 3600.0) == pytest.approx(2.5)
+    assert growth_exponent(6.0, 6.0 * 6 ** 3, 600.0, 3600.0) == 4.0              # clipped
+    assert growth_exponent(6.0, 1.0, 600.0, 3600.0) == 1.0
+    for bad in ((math.nan, 30.0), (6.0, math.nan), (0.0, 30.0)):
+        assert growth_exponent(*bad, 600.0, 3600.0) == BALLISTIC_EXPONENT
+    g = scenario.grid
+    clouds = drift_particles(g, np.zeros(g.shape), np.zeros(g.shape), 0.5, np.array([[0.0, 0.0]]), (600.0, 1800.0),
+                             600.0, 1000, np.random.default_rng(1), growth_exponent=2.5)
+    r2 = {h: float(np.mean(np.sum((c[0] - c[0].mean(0)) ** 2, axis=1))) for h, c in clouds.items()}
+    assert r2[1800.0] == pytest.approx(4 * 0.5 * 600.0 * 3 ** 2.5, rel=0.15)
+    from services.gcs.timeline import FlowEpoch
+
+    ep = FlowEpoch(0, 0.0, 1, 0.5, np.zeros((g.ny, g.nx + 1)), np.zeros((g.ny + 1, g.nx)), growth_exponent=2.5)
+    assert ep.D_at(1800.0, 600.0, 100.0) == pytest.approx(0.5 * 2.5 * 3 ** 1.5)
+
+
+def test_flow_fit_service_measures_the_growth_exponent_from_its_own_published_fields(tmp_path, scenario):
+    """The service's lagged drift error: fields it published T_u and growth_lag_s ago
+    (here zero current) against drifters that moved at 5 cm/s: S grows with the lag, p = 2."""
+    import argparse
+
+    from services.flow_fit.service import FlowFitService
+    from shared.clock import MissionClock
+
+    args = argparse.Namespace(t_u_s=None, method="tr-lsq", averaging_window_s=None, state_dir=str(tmp_path),
+                              instance="1", budget_s=None, min_fit=None)
+    svc = FlowFitService(args, scenario, None, MissionClock(scenario.missions[0].start_s))
+    T_u, lag = svc.T_u, svc.growth_lag_s
+    assert lag == 3600.0 and svc._keep_s >= lag + T_u
+    t = scenario.missions[0].start_s
+    x0, y0 = 0.0, 0.0
+    snap = {}
+    for k, (dx, dy) in enumerate(((0, 0), (120, 0), (0, 150))):
+        fl = []
+        for j in range(0, int(lag) + 1, 10):
+            tt = t - lag + j
+            x, y = x0 + dx + 0.05 * j, y0 + dy
+            lat, lon = scenario.frame.to_latlon(x, y)
+            fl.append(DrifterFix(k + 1, k + 1, tt, lat, lon, x, y, 0.05, 90.0, 0.05, 0.0, role="fit"))
+        snap[k + 1] = fl
+    for x, y in [(f.x_m, f.y_m) for fl in snap.values() for f in fl]:
+        assert scenario.grid.is_sea(x, y)
+    # no field that old yet: ballistic, nothing measured
+    p, S_lag = svc._growth(snap, t, np.full(3, 0.05 * T_u))
+    assert p == 2.0 and math.isnan(S_lag)
+    zero = np.zeros(scenario.grid.shape)
+    svc.published.extend([(t - lag, zero, zero), (t - T_u, zero, zero)])
+    p, S_lag = svc._growth(snap, t, np.full(3, 0.05 * T_u))
+    assert S_lag == pytest.approx(0.05 * lag, rel=1e-6) and p == pytest.approx(2.0, abs=1e-6)

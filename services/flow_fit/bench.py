@@ -227,8 +227,8 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
 
     from simulators.sea.truth import SeaTruthModel
 
-    from shared.drift import advect_rk4, diffusion_from_scenario
-    from services.flow_fit.drift import drift_error, endpoints
+    from shared.drift import BALLISTIC_EXPONENT, advect_rk4, diffusion_from_scenario, growth_exponent
+    from services.flow_fit.drift import drift_error, endpoints, lagged_drift_error
     from services.flow_fit.fit import fit_flow, fit_plain_pso, sample_drifters
     from services.flow_fit.synthetic import truth_fixes
     from services.flow_fit.uncertainty import diffusion_for_fit, drift_particles, region_rank
@@ -239,7 +239,8 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     D_min, D_max = float(fl.D_min_m2s), float(fl.D_max_m2s)
     horizons = (600.0, 3600.0)
     truth = SeaTruthModel(sc)
-    fixes, tracks = truth_fixes(sc, truth, deployment, t - T_u - 60.0, t + max(horizons), seed=seed)
+    lag = float(fl.growth_lag_s)
+    fixes, tracks = truth_fixes(sc, truth, deployment, t - max(T_u, lag) - T_u - 60.0, t + max(horizons), seed=seed)
     fit_fixes = [f for f in fixes if f.t_s <= t]
     grid = sc.grid
     s = sample_drifters(sc, fit_fixes)
@@ -281,10 +282,10 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
                          b_xy[fit_ids], dur[fit_ids])
         return de.error_m, a_xy[fit_ids]
 
-    def calibration(case: str, u, v, D) -> dict:
+    def calibration(case: str, u, v, D, p: float = BALLISTIC_EXPONENT) -> dict:
         # each case its own particle draw: adding or reordering a case changes no other's
         rng = np.random.default_rng([seed, 17, zlib.crc32(case.encode())])
-        clouds = drift_particles(grid, u, v, D, z0, horizons, T_u, n_particles, rng)
+        clouds = drift_particles(grid, u, v, D, z0, horizons, T_u, n_particles, rng, growth_exponent=p)
         out = {}
         for h in horizons:
             ranks = [region_rank(clouds[h][k], z_h[h][k]) for k in range(len(z0))]
@@ -311,19 +312,33 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     Dfield, D_res = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max)
     S = float(np.mean(err)) if len(err) else math.nan
     D_paper = diffusion_from_scenario(sc, S, T_u)
+    # D's growth past T_u, as the service measures it (services.flow_fit.service._growth):
+    # the fields of the windows ending T_u and growth_lag_s before t, each advected from
+    # then to t at the fitting drifters, RMS errors -> shared.drift.growth_exponent
+    p_grow, S_short, S_lag = BALLISTIC_EXPONENT, math.nan, math.nan
+    if lag > T_u:
+        S_of = {}
+        for L in (T_u, lag):
+            old = fit_flow(sc, [f for f in fit_fixes if f.t_s <= t - L], budget_s=budget_s, seed=seed)
+            de = lagged_drift_error(grid, old.u_mps, old.v_mps, hist, roles, t, L)
+            S_of[L] = de.rms("fit") if de is not None else math.nan
+        S_short, S_lag = S_of[T_u], S_of[lag]
+        p_grow = growth_exponent(S_short, S_lag, T_u, lag)
     far_std = float(np.sqrt(np.mean(r.u_std_mps[far] ** 2 + r.v_std_mps[far] ** 2)))
     near = grid.sea & (dmin < 200.0)
     near_std = float(np.sqrt(np.mean(r.u_std_mps[near] ** 2 + r.v_std_mps[near] ** 2))) if near.any() else None
     res["uncertainty"] = {
-        "S_m": S, "D_paper_m2s": D_paper, "D_res_m2s": D_res,
+        "S_m": S, "D_paper_m2s": D_paper, "D_res_m2s": D_res, "growth_exponent": p_grow,
+        "S_T_u_rms_m": S_short, "S_lag_rms_m": S_lag, "growth_lag_s": lag,
         "D_field_m2s": _stats(Dfield[grid.sea]), "spread_far_mps": far_std, "spread_near_drifters_mps": near_std,
-        "default_field_D_field": calibration("default_field_D_field", r.u_mps, r.v_mps, Dfield),
+        "default_field_D_field": calibration("default_field_D_field", r.u_mps, r.v_mps, Dfield, p_grow),
+        "default_field_D_field_ballistic": calibration("default_field_D_field_ballistic", r.u_mps, r.v_mps, Dfield),
         "default_field_D_field_floored": calibration(
             "default_field_D_field_floored", r.u_mps, r.v_mps,
-            diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, floor_always=True)[0]),
+            diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, floor_always=True)[0], p_grow),
         "default_field_D_field_held_out_floor": calibration(
             "default_field_D_field_held_out_floor", r.u_mps, r.v_mps,
-            diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, held_out=True)[0]),
+            diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, held_out=True)[0], p_grow),
         "default_field_D_paper": calibration("default_field_D_paper", r.u_mps, r.v_mps, D_paper)}
     if not skip_paper:
         p = fit_plain_pso(sc, fit_fixes, budget_s=paper_budget_s, seed=seed)
@@ -409,8 +424,8 @@ def main(argv: list[str]) -> int:
                             "ratio_of_means_boot95": _paired_ratio_ci([p["methods"][m].get(k) for p in per],
                                                                       [p["methods"]["idw"][k] for p in per])}
     calib = {}
-    for case in ("default_field_D_field", "default_field_D_field_floored", "default_field_D_field_held_out_floor",
-                 "default_field_D_paper", "paper_field_D_paper"):
+    for case in ("default_field_D_field", "default_field_D_field_ballistic", "default_field_D_field_floored",
+                 "default_field_D_field_held_out_floor", "default_field_D_paper", "paper_field_D_paper"):
         rows = [p["uncertainty"][case] for p in per if case in p["uncertainty"]]
         if not rows:
             continue

@@ -30,6 +30,11 @@ class DriftError:
         sel = np.ones(len(self.ids), bool) if role is None else self.roles == role
         return float(self.error_m[sel].mean()) if sel.any() else math.nan
 
+    def rms(self, role: str | None = None) -> float:
+        """RMS distance (m) over all drifters or those of ``role``; NaN if none."""
+        sel = np.ones(len(self.ids), bool) if role is None else self.roles == role
+        return float(np.sqrt(np.mean(self.error_m[sel] ** 2))) if sel.any() else math.nan
+
 
 def drift_error(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, ids, roles, xy_start_m, xy_end_m,
                 duration_s) -> DriftError:
@@ -63,3 +68,18 @@ def endpoints(history: dict[int, list[tuple[float, float, float]]], t_s: float, 
         b.append(before[-1, 1:3])
         d.append(before[-1, 0] - arr[k, 0])
     return ids, np.array(a).reshape(-1, 2), np.array(b).reshape(-1, 2), np.array(d)
+
+
+def lagged_drift_error(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray,
+                       history: dict[int, list[tuple[float, float, float]]], roles: dict[int, str], t_s: float,
+                       lag_s: float, tol_s: float = 60.0) -> DriftError | None:
+    """The drift error at t of a field valid from t - lag_s: every drifter with fixes at
+    both ends (``endpoints``) advected from its position at t - lag through the steady
+    field (``drift_error``); ``roles`` {id: fit | validation}. None when no drifter has
+    both ends. With lag T_u and the previous window's field this is the paper's S; with a
+    longer lag and an older field it measures how the error grows with a field's age
+    (shared.drift.growth_exponent)."""
+    ids, a, b, d = endpoints(history, t_s, lag_s, tol_s=tol_s)
+    if not ids:
+        return None
+    return drift_error(grid, u_mps, v_mps, ids, np.array([roles.get(i, "fit") for i in ids]), a, b, d)

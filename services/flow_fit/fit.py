@@ -46,6 +46,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.optimize import lsq_linear
 
+from shared.drift import BALLISTIC_EXPONENT
 from shared.messages import DrifterFix, DrifterRole, FlowField, GridSpec
 from services.flow_fit.models import BaseModel, bounded_model, open_model
 from services.flow_fit.ns import NotConverged, Solution
@@ -331,7 +332,8 @@ class FitResult:
     def to_message(self, t_valid_s: float, grid: GridSpec | None = None, S_m: float = math.nan,
                    S_validation_m: float = math.nan, D_m2s: float = math.nan, window: int = 0,
                    status: str | None = None, detail: str | None = None,
-                   D_field_m2s: np.ndarray | None = None) -> FlowField:
+                   D_field_m2s: np.ndarray | None = None, D_growth_exponent: float = BALLISTIC_EXPONENT,
+                   S_lag_s: float = math.nan, S_lag_rms_m: float = math.nan) -> FlowField:
         if grid is None:
             raise ValueError("grid (GridSpec of scenario.grid) is required")
         f32 = (lambda a: np.zeros((0, 0), np.float32) if a is None else np.asarray(a, np.float32))
@@ -343,7 +345,8 @@ class FitResult:
             S_validation_m=float(S_validation_m), D_m2s=float(D_m2s), evaluations=int(self.evaluations),
             wall_s=float(self.wall_s), n_fit=int(self.n_fit), n_validation=int(self.n_validation),
             b=np.asarray(self.b, np.float64), window=int(window), u_std_mps=f32(self.u_std_mps),
-            v_std_mps=f32(self.v_std_mps), D_field_m2s=f32(D_field_m2s))
+            v_std_mps=f32(self.v_std_mps), D_field_m2s=f32(D_field_m2s),
+            D_growth_exponent=float(D_growth_exponent), S_lag_s=float(S_lag_s), S_lag_rms_m=float(S_lag_rms_m))
 
 
 def grid_spec(scenario) -> GridSpec:

@@ -11,9 +11,13 @@
   sample window (``sample_window_s``), warm-started from the previous window, measures
   the drift error S of the previous field (drifters integrated from their positions at
   t - T_u), the paper's scalar D and the per-cell D field (services.flow_fit
-  .uncertainty.diffusion_for_fit, from the spread and the drift errors), and publishes
-  the FlowField (with u_std_mps / v_std_mps / D_field_m2s) on ``keys.flow_field`` on
-  scenario.grid with ``publish_state`` (late joiners get it).
+  .uncertainty.diffusion_for_fit, from the spread and the drift errors), the growth
+  exponent of D past T_u (the field it published flow.growth_lag_s ago, its fitting
+  drifters advected from then to t, against the previous field's over T_u:
+  shared.drift.growth_exponent; ballistic 2 until it has published a field that old),
+  and publishes the FlowField (with u_std_mps / v_std_mps / D_field_m2s /
+  D_growth_exponent) on ``keys.flow_field`` on scenario.grid with ``publish_state``
+  (late joiners get it).
 - Bad windows (too few usable fitting drifters, drifters on land/outside, NaN or absurd
   velocities, a fit that fails) are reported: the last good field is re-published with
   the window's status and detail in FlowField.status/detail, and in the ServiceStatus;
@@ -40,12 +44,12 @@ import numpy as np
 
 from shared.bus import Bus
 from shared.clock import MissionClock, follow_clock
-from shared.drift import diffusion_from_scenario
+from shared.drift import BALLISTIC_EXPONENT, diffusion_from_scenario, growth_exponent
 from shared.keys import Keys
 from shared.messages import DrifterFix, FlowField, FlowStatus, ServiceState, ServiceStatus
 from shared.scenario import load_scenario
 
-from services.flow_fit.drift import drift_error, endpoints
+from services.flow_fit.drift import drift_error, endpoints, lagged_drift_error
 from services.flow_fit.fit import (METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec,
                                    sample_window_s)
 from services.flow_fit.uncertainty import diffusion_for_fit
@@ -84,8 +88,12 @@ class FlowFitService:
         self.counters: Counter[str] = Counter()
         self.lock = threading.Lock()
         self.fixes: dict[int, deque[DrifterFix]] = {}
-        # history long enough for the drift error over T_u and the averaging window
-        self._keep_s = self.T_u + self.window_s + 120.0
+        # the lag of the second drift error (how D grows past T_u), 0: none
+        self.growth_lag_s = float(fl.growth_lag_s)
+        # history long enough for the drift errors over T_u and the growth lag, and the averaging window
+        self._keep_s = max(self.T_u, self.growth_lag_s) + self.window_s + 120.0
+        # good fields published (t_valid, u, v), as old as the growth lag
+        self.published: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
         self._maxlen = 10_000
         self.last_good: FitState | None = None
         self.last_window: dict = {}
@@ -127,6 +135,7 @@ class FlowFitService:
         fixes = [f for fl in snap.values() for f in fl if t - self.window_s <= f.t_s <= t]
         S_all, S_val, errs, starts = self._drift_error(snap, t)
         D = diffusion_from_scenario(self.scenario, S_all, self.T_u)
+        p, S_lag = self._growth(snap, t, errs)
         prev = self.last_good.result if self.last_good else None
         status, detail = "ok", ""
         res: FitResult | None = None
@@ -148,20 +157,26 @@ class FlowFitService:
             status, detail = "failed", f"{type(exc).__name__}: {exc}"
         self.counters["windows"] += 1
         self.last_window = {"window": self.window, "t_s": t, "status": status, "detail": detail,
-                            "n_fixes": len(fixes), "S_m": S_all, "S_validation_m": S_val, "D_m2s": D}
+                            "n_fixes": len(fixes), "S_m": S_all, "S_validation_m": S_val, "D_m2s": D,
+                            "D_growth_exponent": p, "S_lag_rms_m": S_lag}
         if status == FlowStatus.OK and res is not None:
             self.counters["fits_ok"] += 1
             fl = self.scenario.flow
             D_field, _ = diffusion_for_fit(self.scenario.grid, res, self.T_u, errs, starts, float(fl.D_min_m2s),
                                            float(fl.D_max_m2s))
             msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail,
-                                 D_field_m2s=D_field)
+                                 D_field_m2s=D_field, D_growth_exponent=p, S_lag_s=self.growth_lag_s,
+                                 S_lag_rms_m=S_lag)
             self.last_good = FitState(res, msg)
+            self.published.append((t, msg.u_mps.astype(float), msg.v_mps.astype(float)))
+            while self.published and self.published[0][0] < t - self.growth_lag_s - self.T_u:
+                self.published.popleft()
             self.last_window.update(E_d_mps=res.E_d_mps, validation_error_mps=res.validation_error_mps,
                                     evaluations=res.evaluations, wall_s=res.wall_s)
             log.info("window %d t=%s: E_d %.4f m/s, validation %.4f m/s, S %.1f m (validation %.1f m), D %.3f m2/s, "
-                     "%d evaluations, %.1f s", self.window, self.scenario.unix_to_clock(t), res.E_d_mps,
-                     res.validation_error_mps, S_all, S_val, D, res.evaluations, res.wall_s)
+                     "growth exponent %.2f (S over %.0f s %.1f m RMS), %d evaluations, %.1f s", self.window,
+                     self.scenario.unix_to_clock(t), res.E_d_mps, res.validation_error_mps, S_all, S_val, D, p,
+                     self.growth_lag_s, S_lag, res.evaluations, res.wall_s)
             self.bus.publish_state(self.keys.flow_field, msg)
             self._checkpoint()
             return msg
@@ -194,6 +209,28 @@ class FlowFitService:
         fit_k = np.array([roles[i] != "validation" for i in ids], bool)
         return de.S(), de.S("validation"), de.error_m[fit_k], a[fit_k]
 
+    def _growth(self, snap: dict[int, list[DrifterFix]], t: float, errs_short: np.ndarray) -> tuple[float, float]:
+        """(growth exponent p, RMS drift error at the growth lag m): the field published
+        flow.growth_lag_s before t (within T_u / 2), its fitting drifters advected from
+        their positions then to t, against the previous field's over T_u
+        (shared.drift.growth_exponent); (2, NaN) until a field that old exists."""
+        if self.growth_lag_s <= self.T_u or not len(errs_short):
+            return BALLISTIC_EXPONENT, math.nan
+        t_lag = t - self.growth_lag_s
+        old = [e for e in self.published if abs(e[0] - t_lag) <= 0.5 * self.T_u]
+        if not old:
+            return BALLISTIC_EXPONENT, math.nan
+        _, u, v = min(old, key=lambda e: abs(e[0] - t_lag))
+        hist = {k: [(f.t_s, f.x_m, f.y_m) for f in fl] for k, fl in snap.items()}
+        roles = {k: (fl[-1].role if fl else "fit") for k, fl in snap.items()}
+        de = lagged_drift_error(self.scenario.grid, u, v, hist, roles, t, self.growth_lag_s,
+                                tol_s=max(60.0, float(self.scenario.flow.averaging_window_s)))
+        if de is None:
+            return BALLISTIC_EXPONENT, math.nan
+        S_lag = de.rms("fit")
+        S_short = float(np.sqrt(np.mean(np.asarray(errs_short, float) ** 2)))
+        return growth_exponent(S_short, S_lag, self.T_u, self.growth_lag_s), S_lag
+
     # --- checkpoint -------------------------------------------------------------------------
     def _checkpoint(self) -> None:
         st = self.last_good
@@ -202,7 +239,7 @@ class FlowFitService:
         r, m = st.result, st.message
         meta = {k: getattr(m, k) for k in ("t_valid_s", "E_d_mps", "validation_error_mps", "S_m", "S_validation_m",
                                             "D_m2s", "evaluations", "wall_s", "n_fit", "n_validation", "window",
-                                            "detail")}
+                                            "detail", "D_growth_exponent", "S_lag_s", "S_lag_rms_m")}
         tmp = self.state_dir / (CHECKPOINT + ".tmp.npz")
         try:
             np.savez(tmp, b=r.b, u=m.u_mps, v=m.v_mps, x_bounded=r.x_bounded, x_open=r.x_open,
@@ -237,7 +274,8 @@ class FlowFitService:
                         "ok", "restored from checkpoint", float(meta["E_d_mps"]), float(meta["validation_error_mps"]),
                         float(meta["S_m"]), float(meta["S_validation_m"]), float(meta["D_m2s"]),
                         int(meta["evaluations"]), float(meta["wall_s"]), int(meta["n_fit"]),
-                        int(meta["n_validation"]), np.asarray(res.b, float), self.window, **extra)
+                        int(meta["n_validation"]), np.asarray(res.b, float), self.window, **extra,
+                        **{k: float(meta[k]) for k in ("D_growth_exponent", "S_lag_s", "S_lag_rms_m") if k in meta})
         self.last_good = FitState(res, msg)
         self.bus.publish_state(self.keys.flow_field, msg)
         self.counters["restored"] += 1

@@ -22,8 +22,10 @@ over T_u shows beyond what the spread at their start points predicts is a unifor
 remainder D_res = max(0, mean_i S_i^2 - T_u^2 mean_i var(x_i)) / (4 T_u) (unresolved
 time dependence, sub-grid motion). D(x) = clip(D_res + D_flow(x), D_lo, D_max), D_lo the
 scenario's floor D_min only without drift errors (the first window): D_res measures the
-dispersion the floor stands in for. Beyond T_u the GCS grows D ballistically
-(shared.drift.diffusion_growth).
+dispersion the floor stands in for. Beyond T_u the GCS grows D with the field's age
+(shared.drift.diffusion_growth) with the exponent the flow fit measures per window from
+its drifters' drift errors at T_u and at flow.growth_lag_s (shared.drift.growth_exponent;
+ballistic, 2, until a field that old exists).
 
 Held-out floor (an option, ``held_out_mps``; not the default): the leave-one-drifter-out
 cross-validation's RMS held-out vector error s_cv (m/s, ``fit.CvChoice.score_mps``, from
@@ -40,7 +42,8 @@ Calibration (``drift_particles``, ``region_rank``): particles from a start point
 through the steady field with the random walk of the m field's diffusion
 (dX = w dt + grad D dt + sqrt(2 D) dW: the Ito form of dm/dt = div(D grad m) - div(w m)
 that services.gcs.field solves), D growing after T_u as the GCS grows it
-(shared.drift.diffusion_growth: D(t) = D for t <= T_u, 2 D t / T_u beyond). A true position is inside the cloud's q-region when the
+(shared.drift.diffusion_growth: D(t) = D for t <= T_u, p D (t / T_u)^(p - 1) beyond, p
+the measured growth exponent). A true position is inside the cloud's q-region when the
 fraction of particles nearer to the cloud's mean (Mahalanobis distance in the cloud's
 covariance) is at most q.
 """
@@ -54,7 +57,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from shared.domain import SeaGrid
-from shared.drift import diffusion_growth, gridded_velocity, rk4_step
+from shared.drift import BALLISTIC_EXPONENT, diffusion_growth, gridded_velocity, rk4_step
 
 
 @dataclass
@@ -163,10 +166,11 @@ def diffusion_for_fit(grid: SeaGrid, res, T_u_s: float, drift_errors_m=None, sta
 
 def drift_particles(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, D_m2s, xy0_m: np.ndarray,
                     horizons_s, T_u_s: float, n_particles: int, rng: np.random.Generator,
-                    dt_s: float = 30.0) -> dict[float, np.ndarray]:
+                    dt_s: float = 30.0, growth_exponent: float = BALLISTIC_EXPONENT) -> dict[float, np.ndarray]:
     """Clouds {horizon s: [n_starts, n_particles, 2]} of particles released at each start
-    point (module docstring). ``D_m2s``: scalar or [ny, nx] on ``grid``. Particles whose
-    step ends on land stay (stranded), as drifters do in services.flow_fit.drift."""
+    point (module docstring). ``D_m2s``: scalar or [ny, nx] on ``grid``, grown past T_u
+    with ``growth_exponent`` (shared.drift.diffusion_growth). Particles whose step ends on
+    land stay (stranded), as drifters do in services.flow_fit.drift."""
     xy0 = np.asarray(xy0_m, float).reshape(-1, 2)
     horizons = sorted(float(h) for h in horizons_s)
     D = np.broadcast_to(np.asarray(D_m2s, float), grid.shape).astype(float)
@@ -178,7 +182,7 @@ def drift_particles(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, D_m2s, 
     for h in horizons:
         while t < h - 1e-9:
             step = min(dt_s, h - t)
-            grow = diffusion_growth(t + 0.5 * step, T_u_s)
+            grow = diffusion_growth(t + 0.5 * step, T_u_s, growth_exponent)
             x, y = p[:, 0], p[:, 1]
             Dp = np.maximum(grid.bilinear(D, x, y), 0.0) * grow
             drift = np.stack([grid.bilinear(Dx, x, y), grid.bilinear(Dy, x, y)], axis=1) * grow

@@ -19,9 +19,11 @@ positions ENU metres (lat/lon only at the message boundary).
   one (default none). The GCS is never told the truth windage.
   It drives m from its t_valid_s on. If no newer flow arrives, the last one is kept and
   D grows with the time since it became valid beyond one T_u:
-  D(t) = D * 2 (t - t_valid) / T_u, capped at D_max (shared.drift.diffusion_growth:
-  the steady field's velocity error persists, so the position error grows linearly
-  with time, <r^2> = 4 D T_u ((t - t_valid) / T_u)^2).
+  D(t) = D * p ((t - t_valid) / T_u)^(p - 1), capped at D_max (shared.drift.diffusion_growth:
+  <r^2> = 4 D T_u ((t - t_valid) / T_u)^p; p is the message's D_growth_exponent, measured
+  by the flow fit from its drifters' drift errors at T_u and at flow.growth_lag_s, 2
+  (ballistic: a steady field's persisting velocity error) until measured; a value
+  outside shared.drift.GROWTH_EXPONENT_RANGE is logged, counted and replaced by 2).
 - Captures: de-duplicated by capture_id; a failed one changes nothing; the footprint is
   the message's footprint_latlon when it has 4 corners, else the camera model at the
   capture pose; it is applied at the first lattice time at or after its t_s.
@@ -52,7 +54,7 @@ from services.gcs.field import ProbabilityField, face_velocities, initial_unifor
 from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, clearance_guard, m_centroid
 from services.gcs.sensing import Sensor, capture_footprint
 from services.gcs.timeline import CaptureEvent, FieldTimeline, FlowEpoch, LeewayEpoch
-from shared.drift import diffusion_from_scenario
+from shared.drift import BALLISTIC_EXPONENT, GROWTH_EXPONENT_RANGE, diffusion_from_scenario
 from shared.domain import SeaGrid
 from shared.geo import valid_latlon
 from shared.messages import (ActionAck, FieldSnapshot, FlowField, GridSpec, ImageCapture, OperatorAction, UavCommand,
@@ -159,10 +161,10 @@ class Station:
         self.capture_outcomes: dict[int, list[bool]] = {}   # recent capture success per UAV
 
     def _timeline(self, fld: ProbabilityField, t_valid_s: float | None, window: int, D_base_m2s: float,
-                  detail: str, leeway: LeewayEpoch) -> FieldTimeline:
+                  detail: str, leeway: LeewayEpoch, growth_exponent: float = BALLISTIC_EXPONENT) -> FieldTimeline:
         """m on the mission-time lattice of the control period, anchored at the deployment."""
         uf, vf = fld.faces()
-        start = FlowEpoch(0, t_valid_s, window, D_base_m2s, uf, vf, detail)
+        start = FlowEpoch(0, t_valid_s, window, D_base_m2s, uf, vf, detail, growth_exponent)
         return FieldTimeline(fld, self.sensor, self.deployment.time_s, self.guidance.control_dt_s, start,
                              T_u_s=self.T_u, D_max_m2s=self.D_max, counters=self.counters,
                              horizon_s=float(self.scenario.hedac.replay_horizon_s), leeway=leeway)
@@ -231,8 +233,15 @@ class Station:
         ident = self.flow_identity(msg)
         if self.flow_cells is None or ident > self.flow_cells[:2]:
             self.flow_cells = (ident[0], ident[1], uu, vv)
+        p = float(getattr(msg, "D_growth_exponent", BALLISTIC_EXPONENT))
+        lo, hi = GROWTH_EXPONENT_RANGE
+        if not (math.isfinite(p) and lo <= p <= hi):
+            self.counters["flow_bad_growth_exponent"] += 1
+            log.error("flow field growth exponent %r outside %s..%s: ballistic (%s) instead", p, lo, hi,
+                      BALLISTIC_EXPONENT)
+            p = BALLISTIC_EXPONENT
         self.timeline.add_flow(float(msg.t_valid_s), int(msg.window), D_base, uf, vf,
-                               f"{msg.status} window {msg.window}")
+                               f"{msg.status} window {msg.window}", p)
         self.counters["flows"] += 1
         return True
 
@@ -485,7 +494,8 @@ class Station:
         meta["timeline"] = {
             "base_k": base, "head_k": tl.k,
             "flows": [{"k_from": e.k_from, "t_valid_s": e.t_valid_s, "window": e.window,
-                       "D_base_m2s": e.D_base_m2s if np.ndim(e.D_base_m2s) == 0 else None, "detail": e.detail}
+                       "D_base_m2s": e.D_base_m2s if np.ndim(e.D_base_m2s) == 0 else None, "detail": e.detail,
+                       "growth_exponent": e.growth_exponent}
                       for e in epochs],
             "captures": [{"k": c.k, "t_s": c.t_s, "capture_id": c.capture_id, "uav_id": c.uav_id,
                           "corners_m": np.asarray(c.corners_m).tolist()} for c in caps],
@@ -537,7 +547,8 @@ class Station:
                                         d["north_mps"], d["D_add_m2s"], str(d["detail"]), int(d["k_from"]))
                      for d in lws]
         self.timeline = self._timeline(fld, None if e0["t_valid_s"] is None else float(e0["t_valid_s"]),
-                                       int(e0["window"]), D_of(0, e0), str(e0["detail"]), lw_epochs[0])
+                                       int(e0["window"]), D_of(0, e0), str(e0["detail"]), lw_epochs[0],
+                                       float(e0.get("growth_exponent", BALLISTIC_EXPONENT)))
         for e in lw_epochs[1:]:
             self.timeline.insert_leeway(e)
         fc = tlm.get("flow_cells")
@@ -547,7 +558,8 @@ class Station:
         for n, e in enumerate(flows[1:], 1):
             self.timeline.insert_flow(FlowEpoch(int(e["k_from"]), float(e["t_valid_s"]), int(e["window"]),
                                                 D_of(n, e), np.asarray(arrays[f"flow{n}_uf"], float),
-                                                np.asarray(arrays[f"flow{n}_vf"], float), str(e["detail"])))
+                                                np.asarray(arrays[f"flow{n}_vf"], float), str(e["detail"]),
+                                                float(e.get("growth_exponent", BALLISTIC_EXPONENT))))
         for c in tlm["captures"]:
             self.timeline.insert_capture(CaptureEvent(int(c["k"]), float(c["t_s"]), str(c["capture_id"]),
                                                       int(c["uav_id"]), np.asarray(c["corners_m"], float)))

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.drift import diffusion_growth
+from shared.drift import BALLISTIC_EXPONENT, diffusion_growth
 from services.gcs.field import ProbabilityField
 from services.gcs.sensing import Sensor
 
@@ -52,6 +52,7 @@ class FlowEpoch:
     uf_mps: np.ndarray = field(repr=False)
     vf_mps: np.ndarray = field(repr=False)
     detail: str = ""
+    growth_exponent: float = BALLISTIC_EXPONENT   # p of D's growth past T_u (FlowField.D_growth_exponent)
 
     @property
     def identity(self) -> tuple[float, int]:
@@ -62,16 +63,19 @@ class FlowEpoch:
         return (self.k_from, *self.identity)
 
     def D_at(self, t_s: float, T_u_s: float, D_max_m2s: float) -> float | np.ndarray:
-        """D(t) = D_base * shared.drift.diffusion_growth(t - t_valid, T_u) (1 within T_u,
-        2 (t - t_valid) / T_u beyond: ballistic growth of a steady field's error), capped
-        at D_max (m^2/s), per cell when D_base is."""
+        """D(t) = D_base * shared.drift.diffusion_growth(t - t_valid, T_u, p) (1 within T_u,
+        p ((t - t_valid) / T_u)^(p - 1) beyond: p = 2 is the ballistic growth of a steady
+        field's error, the flow fit measures p per window), capped at D_max (m^2/s), per
+        cell when D_base is."""
         if self.t_valid_s is None:
             return self.D_base_m2s
-        D = np.minimum(D_max_m2s, self.D_base_m2s * diffusion_growth(t_s - self.t_valid_s, T_u_s))
+        D = np.minimum(D_max_m2s, self.D_base_m2s * diffusion_growth(t_s - self.t_valid_s, T_u_s,
+                                                                     self.growth_exponent))
         return float(D) if np.ndim(D) == 0 else D
 
     def same_as(self, other: "FlowEpoch") -> bool:
         return (self.identity == other.identity and np.array_equal(self.D_base_m2s, other.D_base_m2s)
+                and self.growth_exponent == other.growth_exponent
                 and np.array_equal(self.uf_mps, other.uf_mps) and np.array_equal(self.vf_mps, other.vf_mps))
 
 
@@ -145,7 +149,7 @@ class FieldTimeline:
         self.k = self.index_at(fld.t_s, "nearest")
         fld.t_s = self.t_at(self.k)
         self.flows: list[FlowEpoch] = [FlowEpoch(self.k, start.t_valid_s, start.window, start.D_base_m2s,
-                                                 start.uf_mps, start.vf_mps, start.detail)]
+                                                 start.uf_mps, start.vf_mps, start.detail, start.growth_exponent)]
         self.captures: dict[int, list[CaptureEvent]] = {}
         self.kept: dict[int, _Kept] = {}
         self._kept_order: list[int] = []
@@ -179,7 +183,7 @@ class FieldTimeline:
 
     # --- inputs -------------------------------------------------------------------------
     def add_flow(self, t_valid_s: float, window: int, D_base_m2s: float, uf_mps: np.ndarray, vf_mps: np.ndarray,
-                 detail: str = "") -> int:
+                 detail: str = "", growth_exponent: float = BALLISTIC_EXPONENT) -> int:
         """Put a flow epoch in force from the lattice time at or after t_valid_s; returns
         the lattice index it starts at."""
         natural = max(self.index_at(t_valid_s, "ceil"), 0)
@@ -187,7 +191,7 @@ class FieldTimeline:
         if k_from > natural:
             self.counters["flows_beyond_replay"] += 1
         D = float(D_base_m2s) if np.ndim(D_base_m2s) == 0 else np.asarray(D_base_m2s, float)
-        new = FlowEpoch(k_from, float(t_valid_s), int(window), D, uf_mps, vf_mps, detail)
+        new = FlowEpoch(k_from, float(t_valid_s), int(window), D, uf_mps, vf_mps, detail, float(growth_exponent))
         old = next((e for e in self.flows if e.identity == new.identity), None)
         if old is not None:
             if old.same_as(new):
