@@ -86,8 +86,10 @@ def test_flow_fit_unreachable_for_two_windows_gcs_grows_D_then_fits_resume(tmp_p
     # the last fit may be older than T_u at the cut already (a fit's wall time is many mission
     # seconds at 100x), so the growth over the outage is (age_last / age_first), at least 1.5x here
     assert D_last > 1.5 * D_first, snaps
-    assert D_last == pytest.approx(D_first * diffusion_growth(age_last, T_u) / diffusion_growth(age_first, T_u),
-                                   rel=0.1), snaps
+    # with the last good field's measured growth exponent (2 until a field 60 min old exists)
+    p = next(f.D_growth_exponent for f in s["flows"] if f.status == "ok" and f.t_valid_s == s["last_fit"])
+    assert D_last == pytest.approx(D_first * diffusion_growth(age_last, T_u, p) / diffusion_growth(age_first, T_u, p),
+                                   rel=0.1), (p, snaps)
     assert all(b[1] >= a[1] - 1e-12 for a, b in zip(snaps, snaps[1:])), snaps   # never shrinks meanwhile
     flips = [(round(t - stop), a) for (t, a), (_, b) in zip(s["alive"][1:], s["alive"]) if a != b]
     print(f"outage {s['cont_wall'] - s['stop_wall']:.1f} s wall; flow-fit alive changes (mission s from cut): {flips}")
