@@ -75,3 +75,24 @@ def test_bench_keeps_up_with_two_uavs_when_a_frame_takes_at_most_half_the_interv
 
     assert keeps_up(1.5, 2, 3.0) == {"s_per_frame": 1.5, "utilisation": 1.0, "keeps_up": True, "max_s_per_frame": 1.5}
     assert not keeps_up(1.6, 2, 3.0)["keeps_up"] and keeps_up(1.6, 1, 3.0)["keeps_up"]
+
+
+def test_inference_model_folds_batchnorm_without_changing_the_outputs():
+    import torch
+
+    from services.detector.model import CenterNetSmall
+    from services.detector.tiling import inference_model
+
+    torch.manual_seed(0)
+    model = CenterNetSmall()
+    model.train()
+    model(torch.rand(2, 3, 128, 128))          # running statistics that are not the identity
+    model.eval()
+    fused = inference_model(model)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())   # the model itself is untouched
+    x = torch.rand(1, 3, 160, 96)
+    with torch.inference_mode():
+        a, b = model(x), fused(x)
+    for k in ("heatmap", "size", "offset"):
+        assert torch.allclose(a[k], b[k], atol=1e-4, rtol=1e-4)

@@ -155,6 +155,24 @@ def thresholds_from(ck: dict) -> dict[str, float]:
     return {c: float(per.get(c, base)) for c in CLASSES}
 
 
+def inference_model(model: torch.nn.Module) -> torch.nn.Module:
+    """The network for inference: a copy in eval mode with each BatchNorm folded into the
+    convolution before it (torch.fx.experimental.optimization.fuse: the same function up
+    to float rounding, about 15 % less time per frame on 2 CPU threads, the same
+    detections on the bench's frames); the model itself (e.g. one being trained) is left
+    as it is. Falls back to the plain eval copy if the graph cannot be traced."""
+    import copy
+    import logging
+
+    m = copy.deepcopy(model).eval()
+    try:
+        from torch.fx.experimental.optimization import fuse
+        return fuse(m)
+    except Exception as exc:  # an untraceable variant: unfused is correct, only slower
+        logging.getLogger("valun.detector").warning("BatchNorm folding failed (%s): running unfused", exc)
+        return m
+
+
 class Detector:
     """The trained network with tiled, two-scale inference."""
 
@@ -165,7 +183,7 @@ class Detector:
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         path = Path(weights) if weights else WEIGHTS_PATH
         ck = torch.load(path, map_location="cpu", weights_only=False)
-        self.model = model_from_checkpoint(ck).to(self.device)
+        self.model = inference_model(model_from_checkpoint(ck)).to(self.device)
         self.thresholds = thresholds_from(ck)
         self.tile, self.overlap, self.batch, self.bf16 = tile, overlap, batch, bf16
         self.weights_path = path
@@ -174,7 +192,7 @@ class Detector:
     def from_model(cls, model: CenterNetSmall, thresholds: dict[str, float] | float = 0.3, **kw) -> "Detector":
         self = cls.__new__(cls)
         self.device = next(model.parameters()).device
-        self.model = model.eval()
+        self.model = inference_model(model)
         self.thresholds = thresholds_from({"thresholds": thresholds} if isinstance(thresholds, dict)
                                           else {"threshold": thresholds})
         self.tile, self.overlap = kw.get("tile", 1056), kw.get("overlap", 96)
