@@ -173,9 +173,9 @@ class FlowField:
     v_std_mps: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     D_field_m2s: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     # how D grows with the field's age past T_u (shared.drift.diffusion_growth): the
-    # exponent p of <r^2> ~ age^p measured from the RMS drift errors at T_u and at
-    # S_lag_s (S_lag_rms_m: of the field published S_lag_s ago); 2 (ballistic) and NaN
-    # until a field that old exists
+    # exponent p of <r^2> ~ age^p measured from the RMS drift errors at T_u and at the lag
+    # S_lag_s (S_lag_rms_m: of the field published S_lag_s ago, about flow.growth_lag_s);
+    # 2 (ballistic) and NaN until a field that old exists
     D_growth_exponent: float = 2.0
     S_lag_s: float = math.nan
     S_lag_rms_m: float = math.nan

@@ -105,8 +105,7 @@ def test_sea_sim_gateway_flow_fit_fields_scored_against_truth(services, bus, tmp
     assert err < 0.6 * ref     # measured 0.39; a zero field scores 1
     assert second.u_std_mps.shape == g.shape and second.D_field_m2s.shape == g.shape
     # no field flow.growth_lag_s (60 min) old yet: D grows ballistically past T_u, nothing measured
-    assert second.D_growth_exponent == 2.0 and second.S_lag_s == SCENARIO.flow.growth_lag_s
-    assert math.isnan(second.S_lag_rms_m)
+    assert second.D_growth_exponent == 2.0 and math.isnan(second.S_lag_s) and math.isnan(second.S_lag_rms_m)
     sd = np.hypot(second.u_std_mps, second.v_std_mps)
     assert np.median(sd[far]) > 1.5 * np.median(sd[near])
     D = second.D_field_m2s[g.sea]

@@ -135,7 +135,7 @@ class FlowFitService:
         fixes = [f for fl in snap.values() for f in fl if t - self.window_s <= f.t_s <= t]
         S_all, S_val, errs, starts = self._drift_error(snap, t)
         D = diffusion_from_scenario(self.scenario, S_all, self.T_u)
-        p, S_lag = self._growth(snap, t, errs)
+        p, lag, S_lag = self._growth(snap, t, errs)
         prev = self.last_good.result if self.last_good else None
         status, detail = "ok", ""
         res: FitResult | None = None
@@ -158,15 +158,14 @@ class FlowFitService:
         self.counters["windows"] += 1
         self.last_window = {"window": self.window, "t_s": t, "status": status, "detail": detail,
                             "n_fixes": len(fixes), "S_m": S_all, "S_validation_m": S_val, "D_m2s": D,
-                            "D_growth_exponent": p, "S_lag_rms_m": S_lag}
+                            "D_growth_exponent": p, "S_lag_s": lag, "S_lag_rms_m": S_lag}
         if status == FlowStatus.OK and res is not None:
             self.counters["fits_ok"] += 1
             fl = self.scenario.flow
             D_field, _ = diffusion_for_fit(self.scenario.grid, res, self.T_u, errs, starts, float(fl.D_min_m2s),
                                            float(fl.D_max_m2s))
             msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail,
-                                 D_field_m2s=D_field, D_growth_exponent=p, S_lag_s=self.growth_lag_s,
-                                 S_lag_rms_m=S_lag)
+                                 D_field_m2s=D_field, D_growth_exponent=p, S_lag_s=lag, S_lag_rms_m=S_lag)
             self.last_good = FitState(res, msg)
             self.published.append((t, msg.u_mps.astype(float), msg.v_mps.astype(float)))
             while self.published and self.published[0][0] < t - self.growth_lag_s - self.T_u:
@@ -176,7 +175,7 @@ class FlowFitService:
             log.info("window %d t=%s: E_d %.4f m/s, validation %.4f m/s, S %.1f m (validation %.1f m), D %.3f m2/s, "
                      "growth exponent %.2f (S over %.0f s %.1f m RMS), %d evaluations, %.1f s", self.window,
                      self.scenario.unix_to_clock(t), res.E_d_mps, res.validation_error_mps, S_all, S_val, D, p,
-                     self.growth_lag_s, S_lag, res.evaluations, res.wall_s)
+                     lag, S_lag, res.evaluations, res.wall_s)
             self.bus.publish_state(self.keys.flow_field, msg)
             self._checkpoint()
             return msg
@@ -209,27 +208,33 @@ class FlowFitService:
         fit_k = np.array([roles[i] != "validation" for i in ids], bool)
         return de.S(), de.S("validation"), de.error_m[fit_k], a[fit_k]
 
-    def _growth(self, snap: dict[int, list[DrifterFix]], t: float, errs_short: np.ndarray) -> tuple[float, float]:
-        """(growth exponent p, RMS drift error at the growth lag m): the field published
-        flow.growth_lag_s before t (within T_u / 2), its fitting drifters advected from
+    def _growth(self, snap: dict[int, list[DrifterFix]], t: float, errs_short: np.ndarray
+                ) -> tuple[float, float, float]:
+        """(growth exponent p, its lag s, RMS drift error at that lag m): of the fields it
+        published between half of flow.growth_lag_s (at least 2 T_u) and growth_lag_s +
+        T_u / 2 before t, the one nearest growth_lag_s, its fitting drifters advected from
         their positions then to t, against the previous field's over T_u
-        (shared.drift.growth_exponent); (2, NaN) until a field that old exists."""
+        (shared.drift.growth_exponent, with the field's actual age as the lag: windows a
+        slow fit skipped do not stop the measurement); (2, NaN, NaN) until such a field
+        exists."""
+        none = (BALLISTIC_EXPONENT, math.nan, math.nan)
         if self.growth_lag_s <= self.T_u or not len(errs_short):
-            return BALLISTIC_EXPONENT, math.nan
-        t_lag = t - self.growth_lag_s
-        old = [e for e in self.published if abs(e[0] - t_lag) <= 0.5 * self.T_u]
+            return none
+        lo, hi = max(2.0 * self.T_u, 0.5 * self.growth_lag_s), self.growth_lag_s + 0.5 * self.T_u
+        old = [e for e in self.published if lo <= t - e[0] <= hi]
         if not old:
-            return BALLISTIC_EXPONENT, math.nan
-        _, u, v = min(old, key=lambda e: abs(e[0] - t_lag))
+            return none
+        t_old, u, v = min(old, key=lambda e: abs(t - e[0] - self.growth_lag_s))
+        lag = t - t_old
         hist = {k: [(f.t_s, f.x_m, f.y_m) for f in fl] for k, fl in snap.items()}
         roles = {k: (fl[-1].role if fl else "fit") for k, fl in snap.items()}
-        de = lagged_drift_error(self.scenario.grid, u, v, hist, roles, t, self.growth_lag_s,
+        de = lagged_drift_error(self.scenario.grid, u, v, hist, roles, t, lag,
                                 tol_s=max(60.0, float(self.scenario.flow.averaging_window_s)))
-        if de is None:
-            return BALLISTIC_EXPONENT, math.nan
+        if de is None or not math.isfinite(de.rms("fit")):
+            return none
         S_lag = de.rms("fit")
         S_short = float(np.sqrt(np.mean(np.asarray(errs_short, float) ** 2)))
-        return growth_exponent(S_short, S_lag, self.T_u, self.growth_lag_s), S_lag
+        return growth_exponent(S_short, S_lag, self.T_u, lag), lag, S_lag
 
     # --- checkpoint -------------------------------------------------------------------------
     def _checkpoint(self) -> None:

@@ -131,7 +131,9 @@ def flow_windows(record: MissionRecord) -> list[dict[str, Any]]:
         return None if v is None or not math.isfinite(v) else round(float(v), 5)
     return [{"window": f.window, "t_valid_s": f.t_valid_s, "status": f.status, "E_d_mps": num(f.E_d_mps),
              "validation_error_mps": num(f.validation_error_mps), "S_m": num(f.S_m),
-             "S_validation_m": num(f.S_validation_m), "D_m2s": num(f.D_m2s), "fit_wall_s": num(f.wall_s),
+             "S_validation_m": num(f.S_validation_m), "D_m2s": num(f.D_m2s),
+             "D_growth_exponent": num(f.D_growth_exponent), "S_lag_s": num(f.S_lag_s), "S_lag_rms_m": num(f.S_lag_rms_m),
+             "fit_wall_s": num(f.wall_s),
              "evaluations": f.evaluations, "n_fit": f.n_fit, "n_validation": f.n_validation}
             for f in record.flows]
 
@@ -506,7 +508,8 @@ def build_html(scenario: Scenario, mission: MissionSpec, record: MissionRecord, 
     rows = "".join(f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(json.dumps(v))}</td></tr>"
                    for k, v in metrics.items() if k not in ("flow_windows", "message_counts", "uavs"))
     fw = "".join("<tr>" + "".join(f"<td>{html.escape(str(w.get(c)))}</td>" for c in
-                                  ("window", "status", "E_d_mps", "validation_error_mps", "S_m", "D_m2s", "fit_wall_s"))
+                                  ("window", "status", "E_d_mps", "validation_error_mps", "S_m", "D_m2s",
+                                   "D_growth_exponent", "fit_wall_s"))
                  + "</tr>" for w in metrics.get("flow_windows", []))
     body = "".join(f"<figure><img src='data:image/png;base64,{b64}'/><figcaption>{html.escape(cap)}</figcaption></figure>"
                    for cap, b64 in figs)
@@ -520,7 +523,7 @@ deployment {html.escape(mission.deployment)} at {scenario.unix_to_clock(dep.time
 the estimate is what the system computed from the drifters, captures and detections.</p>
 <h2>Metrics</h2><table>{rows}</table>
 <h2>Flow windows</h2><table><tr><th>window</th><th>status</th><th>E_d (m/s)</th><th>validation (m/s)</th>
-<th>S (m)</th><th>D (m²/s)</th><th>fit wall (s)</th></tr>{fw}</table>
+<th>S (m)</th><th>D (m²/s)</th><th>D growth exponent</th><th>fit wall (s)</th></tr>{fw}</table>
 {body}
 </body></html>"""
 
