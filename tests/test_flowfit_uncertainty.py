@@ -359,18 +359,20 @@ def test_flow_fit_service_measures_the_growth_exponent_from_its_own_published_fi
         snap[k + 1] = fl
     for x, y in [(f.x_m, f.y_m) for fl in snap.values() for f in fl]:
         assert scenario.grid.is_sea(x, y)
+    hist = {k: [(f.t_s, f.x_m, f.y_m) for f in fl] for k, fl in snap.items()}
+    roles = {k: fl[-1].role for k, fl in snap.items()}
     # no field that old yet: ballistic, nothing measured
-    p, lag_used, S_lag = svc._growth(snap, t, np.full(3, 0.05 * T_u))
+    p, lag_used, S_lag = svc._growth(hist, roles, t, np.full(3, 0.05 * T_u))
     assert p == 2.0 and math.isnan(S_lag) and math.isnan(lag_used)
     zero = np.zeros(scenario.grid.shape)
     # only a field 45 min old (a slow fit skipped windows): measured at its own age
     svc.published.extend([(t - 2700.0, zero, zero), (t - T_u, zero, zero)])
-    p, lag_used, S_lag = svc._growth(snap, t, np.full(3, 0.05 * T_u))
+    p, lag_used, S_lag = svc._growth(hist, roles, t, np.full(3, 0.05 * T_u))
     assert lag_used == 2700.0 and S_lag == pytest.approx(0.05 * 2700.0, rel=1e-6) and p == pytest.approx(2.0, abs=1e-6)
     # the one nearest the growth lag wins
     svc.published.appendleft((t - lag, zero, zero))
-    p, lag_used, S_lag = svc._growth(snap, t, np.full(3, 0.05 * T_u))
+    p, lag_used, S_lag = svc._growth(hist, roles, t, np.full(3, 0.05 * T_u))
     assert lag_used == lag and S_lag == pytest.approx(0.05 * lag, rel=1e-6) and p == pytest.approx(2.0, abs=1e-6)
     # with errors at T_u twice what a persisting error would give, S grows slower: p < 2
-    p, _, _ = svc._growth(snap, t, np.full(3, 0.10 * T_u))
+    p, _, _ = svc._growth(hist, roles, t, np.full(3, 0.10 * T_u))
     assert p == pytest.approx(2 * math.log(0.05 * lag / (0.10 * T_u)) / math.log(lag / T_u))

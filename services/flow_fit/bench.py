@@ -228,7 +228,7 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     from simulators.sea.truth import SeaTruthModel
 
     from shared.drift import BALLISTIC_EXPONENT, advect_rk4, diffusion_from_scenario, growth_exponent
-    from services.flow_fit.drift import drift_error, endpoints, lagged_drift_error
+    from services.flow_fit.drift import lagged_drift_error
     from services.flow_fit.fit import fit_flow, fit_plain_pso, sample_drifters
     from services.flow_fit.synthetic import truth_fixes
     from services.flow_fit.uncertainty import diffusion_for_fit, drift_particles, region_rank
@@ -274,13 +274,13 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     for f in fit_fixes:
         hist.setdefault(f.drifter_id, []).append((f.t_s, f.x_m, f.y_m))
         roles[f.drifter_id] = f.role
-    ids, a_xy, b_xy, dur = endpoints(hist, t, T_u)
-    fit_ids = [k for k, i in enumerate(ids) if roles[i] == "fit"]
 
     def hindcast(u, v):
-        de = drift_error(grid, u, v, [ids[k] for k in fit_ids], np.array(["fit"] * len(fit_ids)), a_xy[fit_ids],
-                         b_xy[fit_ids], dur[fit_ids])
-        return de.error_m, a_xy[fit_ids]
+        de = lagged_drift_error(grid, u, v, hist, roles, t, T_u)
+        if de is None:
+            return np.zeros(0), np.zeros((0, 2))
+        k = de.roles == "fit"
+        return de.error_m[k], de.start_xy_m[k]
 
     def calibration(case: str, u, v, D, p: float = BALLISTIC_EXPONENT) -> dict:
         # each case its own particle draw: adding or reordering a case changes no other's

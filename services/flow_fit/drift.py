@@ -24,6 +24,7 @@ class DriftError:
     roles: np.ndarray
     error_m: np.ndarray          # per drifter |z_measured(t) - z_simulated(t)|
     predicted_xy_m: np.ndarray   # [n, 2]
+    start_xy_m: np.ndarray       # [n, 2] where each was advected from
 
     def S(self, role: str | None = None) -> float:
         """Mean distance (m) over all drifters or those of ``role``; NaN if none."""
@@ -44,7 +45,7 @@ def drift_error(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, ids, roles,
     xy_end = np.asarray(xy_end_m, float).reshape(-1, 2)
     pred = advect_rk4(grid, u_mps, v_mps, xy_start, duration_s)
     err = np.hypot(*(pred - xy_end).T) if len(pred) else np.zeros(0)
-    return DriftError(np.asarray(ids), np.asarray(roles), err, pred)
+    return DriftError(np.asarray(ids), np.asarray(roles), err, pred, xy_start)
 
 
 def endpoints(history: dict[int, list[tuple[float, float, float]]], t_s: float, T_u_s: float,

@@ -39,7 +39,7 @@ from shared.drift import diffusion_from_scenario
 from shared.messages import DrifterFix
 from shared.scenario import load_scenario
 
-from services.flow_fit.drift import drift_error, endpoints
+from services.flow_fit.drift import lagged_drift_error
 from services.flow_fit.fit import (METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec,
                                    sample_window_s)
 from services.flow_fit.uncertainty import diffusion_for_fit
@@ -130,15 +130,14 @@ def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_
         if f.t_s <= t_end:
             hist.setdefault(f.drifter_id, []).append((f.t_s, f.x_m, f.y_m))
             roles[f.drifter_id] = f.role
-    ids, a, b, d = endpoints(hist, t_end, T_u, tol_s=max(60.0, window_s))
+    de = lagged_drift_error(scenario.grid, res.u_mps, res.v_mps, hist, roles, t_end, T_u, tol_s=max(60.0, window_s))
     S = S_val = D = math.nan
     errs = starts = None
-    if ids:
-        de = drift_error(scenario.grid, res.u_mps, res.v_mps, ids, np.array([roles[i] for i in ids]), a, b, d)
+    if de is not None:
         S, S_val = de.S(), de.S("validation")
         D = diffusion_from_scenario(scenario, S, T_u)
-        fit_k = [k for k, i in enumerate(ids) if roles[i] != "validation"]
-        errs, starts = de.error_m[fit_k], a[fit_k]
+        fit_k = de.roles != "validation"
+        errs, starts = de.error_m[fit_k], de.start_xy_m[fit_k]
     D_field, D_res = diffusion_for_fit(scenario.grid, res, T_u, errs, starts, float(fl.D_min_m2s),
                                        float(fl.D_max_m2s))
     out.mkdir(parents=True, exist_ok=True)

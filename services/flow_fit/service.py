@@ -49,7 +49,7 @@ from shared.keys import Keys
 from shared.messages import DrifterFix, FlowField, FlowStatus, ServiceState, ServiceStatus
 from shared.scenario import load_scenario
 
-from services.flow_fit.drift import drift_error, endpoints, lagged_drift_error
+from services.flow_fit.drift import lagged_drift_error
 from services.flow_fit.fit import (METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec,
                                    sample_window_s)
 from services.flow_fit.uncertainty import diffusion_for_fit
@@ -92,8 +92,10 @@ class FlowFitService:
         self.growth_lag_s = float(fl.growth_lag_s)
         # history long enough for the drift errors over T_u and the growth lag, and the averaging window
         self._keep_s = max(self.T_u, self.growth_lag_s) + self.window_s + 120.0
-        # good fields published (t_valid, u, v), as old as the growth lag
+        # good fields published (t_valid, u, v float32), as old as the growth lag
         self.published: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
+        # a drift error's end points: fixes within this of t - lag and of t
+        self._tol_s = max(60.0, float(fl.averaging_window_s))
         self._maxlen = 10_000
         self.last_good: FitState | None = None
         self.last_window: dict = {}
@@ -133,9 +135,11 @@ class FlowFitService:
         self.window += 1
         snap = self._snapshot()
         fixes = [f for fl in snap.values() for f in fl if t - self.window_s <= f.t_s <= t]
-        S_all, S_val, errs, starts = self._drift_error(snap, t)
+        hist = {k: [(f.t_s, f.x_m, f.y_m) for f in v] for k, v in snap.items()}
+        roles = {k: (v[-1].role if v else "fit") for k, v in snap.items()}
+        S_all, S_val, errs, starts = self._drift_error(hist, roles, t)
         D = diffusion_from_scenario(self.scenario, S_all, self.T_u)
-        p, lag, S_lag = self._growth(snap, t, errs)
+        p, lag, S_lag = self._growth(hist, roles, t, errs)
         prev = self.last_good.result if self.last_good else None
         status, detail = "ok", ""
         res: FitResult | None = None
@@ -167,7 +171,7 @@ class FlowFitService:
             msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail,
                                  D_field_m2s=D_field, D_growth_exponent=p, S_lag_s=lag, S_lag_rms_m=S_lag)
             self.last_good = FitState(res, msg)
-            self.published.append((t, msg.u_mps.astype(float), msg.v_mps.astype(float)))
+            self.published.append((t, msg.u_mps, msg.v_mps))
             while self.published and self.published[0][0] < t - self.growth_lag_s - self.T_u:
                 self.published.popleft()
             self.last_window.update(E_d_mps=res.E_d_mps, validation_error_mps=res.validation_error_mps,
@@ -189,27 +193,24 @@ class FlowFitService:
         self.bus.publish_state(self.keys.flow_field, msg)
         return msg
 
-    def _drift_error(self, snap: dict[int, list[DrifterFix]], t: float
+    def _drift_error(self, hist: dict[int, list[tuple[float, float, float]]], roles: dict[int, str], t: float
                      ) -> tuple[float, float, np.ndarray, np.ndarray]:
         """S (all, validation) of the previous good field over [t - T_u, t], and the
-        fitting drifters' errors (m) with their start points [n, 2] (for the D field)."""
+        fitting drifters' errors (m) with their start points [n, 2] (for the D field).
+        ``hist`` {id: [(t, x, y)]}, ``roles`` {id: role}: the drifters' fixes."""
         none = (math.nan, math.nan, np.zeros(0), np.zeros((0, 2)))
         if self.last_good is None:
             return none
-        hist = {k: [(f.t_s, f.x_m, f.y_m) for f in v] for k, v in snap.items()}
-        roles = {k: (v[-1].role if v else "fit") for k, v in snap.items()}
-        ids, a, b, d = endpoints(hist, t, self.T_u,
-                                 tol_s=max(60.0, float(self.scenario.flow.averaging_window_s)))
-        if not ids:
-            return none
         msg = self.last_good.message
-        de = drift_error(self.scenario.grid, msg.u_mps.astype(float), msg.v_mps.astype(float), ids,
-                         np.array([roles[i] for i in ids]), a, b, d)
-        fit_k = np.array([roles[i] != "validation" for i in ids], bool)
-        return de.S(), de.S("validation"), de.error_m[fit_k], a[fit_k]
+        de = lagged_drift_error(self.scenario.grid, msg.u_mps.astype(float), msg.v_mps.astype(float), hist, roles,
+                                t, self.T_u, tol_s=self._tol_s)
+        if de is None:
+            return none
+        fit_k = de.roles != "validation"
+        return de.S(), de.S("validation"), de.error_m[fit_k], de.start_xy_m[fit_k]
 
-    def _growth(self, snap: dict[int, list[DrifterFix]], t: float, errs_short: np.ndarray
-                ) -> tuple[float, float, float]:
+    def _growth(self, hist: dict[int, list[tuple[float, float, float]]], roles: dict[int, str], t: float,
+                errs_short: np.ndarray) -> tuple[float, float, float]:
         """(growth exponent p, its lag s, RMS drift error at that lag m): of the fields it
         published between half of flow.growth_lag_s (at least 2 T_u) and growth_lag_s +
         T_u / 2 before t, the one nearest growth_lag_s, its fitting drifters advected from
@@ -226,10 +227,8 @@ class FlowFitService:
             return none
         t_old, u, v = min(old, key=lambda e: abs(t - e[0] - self.growth_lag_s))
         lag = t - t_old
-        hist = {k: [(f.t_s, f.x_m, f.y_m) for f in fl] for k, fl in snap.items()}
-        roles = {k: (fl[-1].role if fl else "fit") for k, fl in snap.items()}
-        de = lagged_drift_error(self.scenario.grid, u, v, hist, roles, t, lag,
-                                tol_s=max(60.0, float(self.scenario.flow.averaging_window_s)))
+        de = lagged_drift_error(self.scenario.grid, np.asarray(u, float), np.asarray(v, float), hist, roles, t, lag,
+                                tol_s=self._tol_s)
         if de is None or not math.isfinite(de.rms("fit")):
             return none
         S_lag = de.rms("fit")
