@@ -233,7 +233,7 @@ class Station:
         ident = self.flow_identity(msg)
         if self.flow_cells is None or ident > self.flow_cells[:2]:
             self.flow_cells = (ident[0], ident[1], uu, vv)
-        p = float(getattr(msg, "D_growth_exponent", BALLISTIC_EXPONENT))
+        p = float(msg.D_growth_exponent)
         lo, hi = GROWTH_EXPONENT_RANGE
         if not (math.isfinite(p) and lo <= p <= hi):
             self.counters["flow_bad_growth_exponent"] += 1
