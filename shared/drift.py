@@ -124,18 +124,15 @@ def gridded_velocity(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray,
     clamped at the box edge. Steady (the time argument ignored) unless ``trend_mps2``
     (du/dt, dv/dt [ny, nx], m/s^2) is given: then (u, v) + t (du/dt, dv/dt), t the time
     argument in seconds from the field's validity."""
-    if trend_mps2 is None:
-        def f(p: np.ndarray, _t_s=None) -> np.ndarray:
-            return np.stack([grid.bilinear(u_mps, p[:, 0], p[:, 1]), grid.bilinear(v_mps, p[:, 0], p[:, 1])], axis=1)
-        return f
-    du, dv = trend_mps2
+    def sample(a: np.ndarray, b: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        return lambda p: np.stack([grid.bilinear(a, p[:, 0], p[:, 1]), grid.bilinear(b, p[:, 0], p[:, 1])], axis=1)
 
-    def g(p: np.ndarray, t_s=0.0) -> np.ndarray:
-        t = np.asarray(t_s, float).reshape(-1)[:, None] if np.ndim(t_s) else float(t_s)
-        a = np.stack([grid.bilinear(u_mps, p[:, 0], p[:, 1]), grid.bilinear(v_mps, p[:, 0], p[:, 1])], axis=1)
-        b = np.stack([grid.bilinear(du, p[:, 0], p[:, 1]), grid.bilinear(dv, p[:, 0], p[:, 1])], axis=1)
-        return a + t * b
-    return g
+    steady = sample(u_mps, v_mps)
+    if trend_mps2 is None:
+        return lambda p, _t_s=None: steady(p)
+    slope = sample(*trend_mps2)
+    # the time is a scalar or per point ([n, 1], as advect_rk4 passes it)
+    return lambda p, t_s=0.0: steady(p) + (np.reshape(t_s, (-1, 1)) if np.ndim(t_s) else t_s) * slope(p)
 
 
 def advect_rk4(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, xy_m: np.ndarray, duration_s,

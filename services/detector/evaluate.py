@@ -430,14 +430,16 @@ def score_pass(camera: CameraSpec, frames: list[PassFrame], threshold: float, re
         n_gt_img += sum(1 for l in fr.labels if l.cls == cls and l.visible_frac >= 0.5)
         tp_img += len(found)
         fp_img += len(false)
-        dets = [(f"{cid}-t{oid}", d) for oid, d in found.items()] + [(f"{cid}-f{j}", d) for j, d in enumerate(false)]
-        for oid in found:
-            true_dets.setdefault(oid, []).append(f"{cid}-t{oid}")
-        false_ids |= {f"{cid}-f{j}" for j in range(len(false))}
-        for det_id, d in dets:
+
+        def add(det_id: str, d) -> str:
             u, v = d.center
             gx, gy = pixel_to_ground_enu(camera, u, v, fr.x_m, fr.y_m, fr.alt_m, fr.q_wxyz, image_w_px=fr.width_px)
             fuser.add_detection(det_id, cid, 1, float(k), cls, float(d.score), float(gx), float(gy))
+            return det_id
+
+        for oid, d in found.items():
+            true_dets.setdefault(oid, []).append(add(f"{cid}-t{oid}", d))
+        false_ids |= {add(f"{cid}-f{j}", d) for j, d in enumerate(false)}
     objects = [l.object_id for l in mid.labels if l.cls == cls and l.visible_frac >= 1.0]
     mid_fp = footprint_enu(camera, mid.x_m, mid.y_m, mid.alt_m, mid.q_wxyz)
     scored = {o.object_id: o for o in fuser.scored()}

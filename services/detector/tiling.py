@@ -15,6 +15,8 @@ at a coarse scale get one pass for every class.
 """
 from __future__ import annotations
 
+import copy
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,9 +25,11 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.fx.experimental.optimization import fuse
 
 from services.detector.model import CLASSES, STRIDE, CenterNetSmall, model_from_checkpoint
 
+log = logging.getLogger("valun.detector")
 WEIGHTS_PATH = Path(__file__).resolve().parent / "weights" / "detector.pt"
 METRICS_PATH = WEIGHTS_PATH.parent / "metrics.json"
 
@@ -161,15 +165,11 @@ def inference_model(model: torch.nn.Module) -> torch.nn.Module:
     to float rounding, about 15 % less time per frame on 2 CPU threads, the same
     detections on the bench's frames); the model itself (e.g. one being trained) is left
     as it is. Falls back to the plain eval copy if the graph cannot be traced."""
-    import copy
-    import logging
-
     m = copy.deepcopy(model).eval()
     try:
-        from torch.fx.experimental.optimization import fuse
         return fuse(m)
     except Exception as exc:  # an untraceable variant: unfused is correct, only slower
-        logging.getLogger("valun.detector").warning("BatchNorm folding failed (%s): running unfused", exc)
+        log.warning("BatchNorm folding failed (%s): running unfused", exc)
         return m
 
 

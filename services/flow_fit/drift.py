@@ -26,15 +26,18 @@ class DriftError:
     predicted_xy_m: np.ndarray   # [n, 2]
     start_xy_m: np.ndarray       # [n, 2] where each was advected from
 
+    def _errors(self, role: str | None) -> np.ndarray:
+        return self.error_m if role is None else self.error_m[self.roles == role]
+
     def S(self, role: str | None = None) -> float:
         """Mean distance (m) over all drifters or those of ``role``; NaN if none."""
-        sel = np.ones(len(self.ids), bool) if role is None else self.roles == role
-        return float(self.error_m[sel].mean()) if sel.any() else math.nan
+        e = self._errors(role)
+        return float(e.mean()) if e.size else math.nan
 
     def rms(self, role: str | None = None) -> float:
         """RMS distance (m) over all drifters or those of ``role``; NaN if none."""
-        sel = np.ones(len(self.ids), bool) if role is None else self.roles == role
-        return float(np.sqrt(np.mean(self.error_m[sel] ** 2))) if sel.any() else math.nan
+        e = self._errors(role)
+        return float(np.sqrt(np.mean(e ** 2))) if e.size else math.nan
 
 
 def drift_error(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, ids, roles, xy_start_m, xy_end_m,
