@@ -24,6 +24,16 @@ def test_tiles_cover_and_cores_partition(w, h, tile, ov):
     xs = sorted({t[0] for t in tiles})
     ends = sorted({t[2] for t in tiles})
     assert all(e - s >= ov for s, e in zip(xs[1:], ends[:-1]))
+    # no more tiles than tiles of the full length would take, and no longer than needed
+    for n_px, starts in ((w, xs), (h, sorted({t[1] for t in tiles}))):
+        assert len(starts) == (1 if n_px <= tile else -(-(n_px - ov) // (tile - ov)))
+
+
+def test_tiles_are_only_as_long_as_the_overlap_needs():
+    tiles = tile_grid(5280, 2970, 1056, 96)
+    assert {t[2] - t[0] for t in tiles} == {960} and {t[3] - t[1] for t in tiles} == {1056}
+    assert len(tiles) == 18
+    assert {t[2] - t[0] for t in tile_grid(1320, 742, 1056, 96)} == {720}
 
 
 def test_nms_merges_duplicates_only_within_a_class():
@@ -96,3 +106,31 @@ def test_inference_model_folds_batchnorm_without_changing_the_outputs():
         a, b = model(x), fused(x)
     for k in ("heatmap", "size", "offset"):
         assert torch.allclose(a[k], b[k], atol=1e-4, rtol=1e-4)
+    # B, G, R input: the first convolution and the colour mean permuted, the same function
+    bgr = inference_model(model, bgr_input=True)
+    with torch.inference_mode():
+        c = bgr(x.flip(1).contiguous(memory_format=torch.channels_last))
+    for k in ("heatmap", "size", "offset"):
+        assert torch.allclose(a[k], c[k], atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.skipif(not WEIGHTS_PATH.exists(), reason="no shipped weights")
+def test_tiles_on_worker_threads_give_the_same_detections():
+    import torch
+
+    from services.detector.evaluate import TEST_SEED0, render_heldout
+    from shared.scenario import load_scenario
+
+    cam = load_scenario("valun_bay").camera
+    img, _, gsd = render_heldout(cam, TEST_SEED0, cam.render_w_px)
+    threads = torch.get_num_threads()
+    one = Detector(workers=1, tile=320, overlap=64)
+    two = Detector(workers=2, tile=320, overlap=64)
+    try:
+        a, b = one.detect(img, gsd_m=gsd), two.detect(img, gsd_m=gsd)
+    finally:
+        two.close()
+    assert torch.get_num_threads() == threads     # the workers' one torch thread is theirs alone
+    assert len(a) == len(b) > 0
+    for d, e in zip(a, b):
+        assert d.cls == e.cls and abs(d.score - e.score) < 1e-3 and np.allclose(d.box, e.box, atol=0.1)

@@ -4,7 +4,10 @@ keeps up with the UAVs.
 Renders one 5280 x 2970 held-out frame and times ``Detector.detect`` on it (tiled fine
 pass + coarse boat pass, decoding and merging included, image loading excluded) on
 ``--threads`` CPU threads (default 2), in float32 and in bfloat16, and on CUDA when a
-GPU is present. Also times a frame at the simulator's rendering width and the renderer.
+GPU is present, with the tiles on ``--threads`` worker threads of one torch thread each
+(the detector's CPU default), and in float32 once more with the tiles in sequence on
+all the threads (``fp32_tiles_in_sequence``, the earlier default). Also times a frame
+at the simulator's rendering width and the renderer.
 
 Two figures per precision (``goals``):
 
@@ -82,15 +85,20 @@ def main(argv: list[str]) -> int:
     res: dict = {"frame_px": [img.shape[1], img.shape[0]], "threads": a.threads, "goal_s_per_frame": GOAL_S_PER_FRAME,
                  "uavs": a.uavs, "image_interval_s": interval_s,
                  "tile_px": a.tile, "tiles": len(tile_grid(img.shape[1], img.shape[0], a.tile, 96)),
+                 "tile_size_px": list({(t[2] - t[0], t[3] - t[1]) for t in tile_grid(img.shape[1], img.shape[0], a.tile, 96)}),
                  "cpu": {}, "render_s": {"full": round(render_full_s, 3), "sim_width": round(render_small_s, 3)}}
     dets = {}
     for name, bf16 in (("fp32", False), ("bf16", True)):
         det = Detector(a.weights or None, device="cpu", tile=a.tile, bf16=bf16)
+        res["workers"] = det.workers
         r = _time(lambda: det.detect(img, gsd_m=gsd), a.repeat)
         dets[name] = det.detect(img, gsd_m=gsd)
         r["detections"] = len(dets[name])
         res["cpu"][name] = r
     res["cpu"]["bf16"]["same_detections_as_fp32"] = _same(dets["fp32"], dets["bf16"])
+    # the same frame with the tiles one after another on every thread (intra-op only)
+    det = Detector(a.weights or None, device="cpu", tile=a.tile, workers=1)
+    res["cpu"]["fp32_tiles_in_sequence"] = _time(lambda: det.detect(img, gsd_m=gsd), a.repeat)
     det = Detector(a.weights or None, device="cpu", tile=a.tile)
     res["cpu"]["sim_width_fp32"] = _time(lambda: det.detect(small, gsd_m=gsd_small), a.repeat)
     res["seconds_per_frame_cpu"] = res["cpu"]["fp32"]["median_s"]

@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,18 +64,18 @@ class Det:
 
 def tile_grid(width: int, height: int, tile: int, overlap: int) -> list[tuple[int, int, int, int]]:
     """Tiles (x0, y0, x1, y1) covering the image with at least ``overlap`` px between
-    neighbours, spread evenly; a dimension smaller than ``tile`` gets one tile."""
-    def starts(n_px: int) -> list[int]:
+    neighbours, spread evenly; a dimension smaller than ``tile`` gets one tile. Per
+    dimension the fewest tiles of at most ``tile`` px are used, each only as long as they
+    need to be (rounded up to 16 px) for that overlap: a 5280 px width takes six 960 px
+    tiles rather than six of 1056, 9 % fewer pixels through the network."""
+    def spans(n_px: int) -> list[tuple[int, int]]:
         if n_px <= tile:
-            return [0]
+            return [(0, n_px)]
         n = math.ceil((n_px - overlap) / (tile - overlap))
-        return [round(i * (n_px - tile) / (n - 1)) for i in range(n)]
+        length = min(tile, n_px, -(-math.ceil((n_px + (n - 1) * overlap) / n) // 16) * 16)
+        return [(a, a + length) for a in (round(i * (n_px - length) / (n - 1)) for i in range(n))]
 
-    out = []
-    for y0 in starts(height):
-        for x0 in starts(width):
-            out.append((x0, y0, min(x0 + tile, width), min(y0 + tile, height)))
-    return out
+    return [(x0, y0, x1, y1) for y0, y1 in spans(height) for x0, x1 in spans(width)]
 
 
 def _cores(tiles: list[tuple[int, int, int, int]], width: int, height: int) -> list[tuple[float, float, float, float]]:
@@ -159,48 +160,102 @@ def thresholds_from(ck: dict) -> dict[str, float]:
     return {c: float(per.get(c, base)) for c in CLASSES}
 
 
-def inference_model(model: torch.nn.Module) -> torch.nn.Module:
+def inference_model(model: CenterNetSmall, bgr_input: bool = False) -> torch.nn.Module:
     """The network for inference: a copy in eval mode with each BatchNorm folded into the
     convolution before it (torch.fx.experimental.optimization.fuse: the same function up
     to float rounding, about 15 % less time per frame on 2 CPU threads, the same
-    detections on the bench's frames); the model itself (e.g. one being trained) is left
-    as it is. Falls back to the plain eval copy if the graph cannot be traced."""
+    detections on the bench's frames), its weights in channels-last memory order (the
+    layout of an HxWx3 image; oneDNN's convolutions are faster in it on CPU). With
+    ``bgr_input`` it takes the channels in OpenCV's B, G, R order: the first convolution's
+    input channels and the colour mean are permuted instead of the image (exact: the
+    same sums in another order). The model itself (e.g. one being trained) is left as it
+    is. Falls back to the unfused copy if the graph cannot be traced."""
     m = copy.deepcopy(model).eval()
+    if bgr_input:
+        with torch.no_grad():
+            first = m.stem[0][0]
+            first.weight.copy_(first.weight[:, [2, 1, 0]].clone())
+            m.mean.copy_(m.mean[:, [2, 1, 0]].clone())
     try:
-        return fuse(m)
+        m = fuse(m)
     except Exception as exc:  # an untraceable variant: unfused is correct, only slower
         log.warning("BatchNorm folding failed (%s): running unfused", exc)
-        return m
+    return m.to(memory_format=torch.channels_last)
 
 
 class Detector:
-    """The trained network with tiled, two-scale inference."""
+    """The trained network with tiled, two-scale inference.
+
+    On the CPU the tiles of a pass run on ``workers`` threads (default: torch's thread
+    count when the detector is built), each with one torch thread: this network's small
+    convolutions gain only 1.3x from a second intra-op thread, and two tiles at once
+    nearly 2x (``valun bench detector``). On a GPU the tiles go in batches of ``batch``."""
 
     def __init__(self, weights: str | Path | None = None, device: str | None = None, threads: int | None = None,
-                 tile: int = 1056, overlap: int = 96, batch: int = 2, bf16: bool = False) -> None:
+                 tile: int = 1056, overlap: int = 96, batch: int = 2, bf16: bool = False,
+                 workers: int | None = None) -> None:
         if threads:
             torch.set_num_threads(threads)
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         path = Path(weights) if weights else WEIGHTS_PATH
         ck = torch.load(path, map_location="cpu", weights_only=False)
-        self.model = inference_model(model_from_checkpoint(ck)).to(self.device)
         self.thresholds = thresholds_from(ck)
-        self.tile, self.overlap, self.batch, self.bf16 = tile, overlap, batch, bf16
         self.weights_path = path
+        self._setup(model_from_checkpoint(ck), tile, overlap, batch, bf16, workers)
 
     @classmethod
     def from_model(cls, model: CenterNetSmall, thresholds: dict[str, float] | float = 0.3, **kw) -> "Detector":
         self = cls.__new__(cls)
         self.device = next(model.parameters()).device
-        self.model = inference_model(model)
         self.thresholds = thresholds_from({"thresholds": thresholds} if isinstance(thresholds, dict)
                                           else {"threshold": thresholds})
-        self.tile, self.overlap = kw.get("tile", 1056), kw.get("overlap", 96)
-        self.batch, self.bf16 = kw.get("batch", 2), kw.get("bf16", False)
         self.weights_path = None
+        self._setup(model, kw.get("tile", 1056), kw.get("overlap", 96), kw.get("batch", 2), kw.get("bf16", False),
+                    kw.get("workers"))
         return self
 
+    def _setup(self, model: CenterNetSmall, tile: int, overlap: int, batch: int, bf16: bool,
+               workers: int | None) -> None:
+        self.model = inference_model(model, bgr_input=True).to(self.device)
+        self.tile, self.overlap, self.batch, self.bf16 = tile, overlap, batch, bf16
+        if self.device.type != "cpu":
+            self.workers = 1
+        else:
+            self.workers = max(1, int(workers or torch.get_num_threads()))
+            if self.workers > 1:
+                self.batch = 1
+        self._pool: ThreadPoolExecutor | None = None
+
+    def _map(self, fn, items: list) -> list:
+        """fn over items, on the worker threads (each with one torch thread) when there are several."""
+        if self.workers == 1 or len(items) < 2:
+            return [fn(i) for i in items]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="detector-tile",
+                                            initializer=torch.set_num_threads, initargs=(1,))
+        return list(self._pool.map(fn, items))
+
+    def close(self) -> None:
+        """Stop the worker threads (a later call starts them again)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
     @torch.inference_mode()
+    def _infer(self, img: np.ndarray, group: list[tuple[int, int, int, int]], score_min: float):
+        th = max(t[3] - t[1] for t in group)
+        tw = max(t[2] - t[0] for t in group)
+        ph, pw = -(-th // 16) * 16, -(-tw // 16) * 16
+        batch = np.zeros((len(group), ph, pw, 3), np.uint8)
+        for k, (x0, y0, x1, y1) in enumerate(group):
+            crop = img[y0:y1, x0:x1]
+            batch[k] = cv2.copyMakeBorder(crop, 0, ph - crop.shape[0], 0, pw - crop.shape[1], cv2.BORDER_REFLECT)
+        # N, H, W, C as N, C, H, W: channels-last, B, G, R as the model takes them (inference_model)
+        x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0).to(self.device)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            out = self.model(x)
+        return decode(out, score_min)
+
     def run_tiles(self, img: np.ndarray, score_min: float, classes: tuple[str, ...] | None = None) -> list[Det]:
         """Tiled inference over one image at its own resolution."""
         h, w = img.shape[:2]
@@ -208,20 +263,12 @@ class Detector:
         cores = _cores(tiles, w, h)
         keep_cls = {CLASSES.index(c) for c in (classes or CLASSES)}
         m = self.overlap / 6
+        starts = list(range(0, len(tiles), self.batch))
+        results = self._map(lambda s0: self._infer(img, tiles[s0:s0 + self.batch], score_min), starts)
         dets: list[Det] = []
-        for start in range(0, len(tiles), self.batch):
+        for start, decoded in zip(starts, results):
             group = tiles[start:start + self.batch]
-            th = max(t[3] - t[1] for t in group)
-            tw = max(t[2] - t[0] for t in group)
-            ph, pw = -(-th // 16) * 16, -(-tw // 16) * 16
-            batch = np.zeros((len(group), ph, pw, 3), np.uint8)
-            for k, (x0, y0, x1, y1) in enumerate(group):
-                crop = img[y0:y1, x0:x1]
-                batch[k] = cv2.copyMakeBorder(crop, 0, ph - crop.shape[0], 0, pw - crop.shape[1], cv2.BORDER_REFLECT)
-            x = torch.from_numpy(batch[..., ::-1].copy()).permute(0, 3, 1, 2).float().div_(255.0).to(self.device)
-            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-                out = self.model(x)
-            for k, per in enumerate(decode(out, score_min)):
+            for k, per in enumerate(decoded):
                 x0, y0, _, _ = group[k]
                 cx0, cy0, cx1, cy1 = cores[start + k]
                 for cid, s, b in per:
