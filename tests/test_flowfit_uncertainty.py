@@ -336,16 +336,11 @@ def test_growth_past_the_update_period_follows_the_measured_exponent(scenario):
 def test_flow_fit_service_measures_the_growth_exponent_from_its_own_published_fields(tmp_path, scenario):
     """The service's lagged drift error: fields it published T_u and growth_lag_s ago
     (here zero current) against drifters that moved at 5 cm/s: S grows with the lag, p = 2."""
-    import argparse
+    from services.flow_fit.windows import FlowWindows
 
-    from services.flow_fit.service import FlowFitService
-    from shared.clock import MissionClock
-
-    args = argparse.Namespace(t_u_s=None, method="tr-lsq", averaging_window_s=None, state_dir=str(tmp_path),
-                              instance="1", budget_s=None, min_fit=None)
-    svc = FlowFitService(args, scenario, None, MissionClock(scenario.missions[0].start_s))
+    svc = FlowWindows(scenario)
     T_u, lag = svc.T_u, svc.growth_lag_s
-    assert lag == 3600.0 and svc._keep_s >= lag + T_u
+    assert lag == 3600.0 and svc.history_s >= lag + T_u
     t = scenario.missions[0].start_s
     x0, y0 = 0.0, 0.0
     snap = {}

@@ -231,7 +231,6 @@ def test_plan_from_a_flows_file_uses_the_gcs_station(plans, tmp_path):
     writer the demo uses) lands where ``valun simulate``'s preparation puts it from the
     same currents (both without leeway)."""
     from services.flow_fit.cf import write_flows_netcdf
-    from services.flow_fit.fit import grid_spec
     from services.gcs.hedac import m_centroid
     from shared.messages import FlowField
     from simulators.mission.run import prepare, station_at_start
@@ -239,8 +238,8 @@ def test_plan_from_a_flows_file_uses_the_gcs_station(plans, tmp_path):
     out, _, _ = plans
     sc = load_scenario()
     bare = prepare(sc, 1, flow="truth", leeway="none", need_potential=False, cache_dir=out / "cache")
-    flows = [FlowField(w.t_start_s, grid_spec(sc), w.u_mps.astype(np.float32), w.v_mps.astype(np.float32),
-                       D_m2s=w.D_m2s, window=k + 1) for k, w in enumerate(bare.windows)]
+    flows = [FlowField(w.t_valid_s, grid_spec(sc), w.u_mps, w.v_mps, D_m2s=w.D_m2s, window=k + 1)
+             for k, w in enumerate(bare.windows)]
     write_flows_netcdf(tmp_path / "flows.nc", sc, flows)
     p = subprocess.run([sys.executable, "-m", "valun", "plan", "--mission", "1", "--strategy", "lawnmower",
                         "--uav", "1", "--out", str(tmp_path), "--flows", str(tmp_path / "flows.nc")], cwd=REPO,

@@ -36,7 +36,7 @@ def test_presearch_is_the_station_run_to_the_start_and_cached(prep, cache):
     assert prep.flow_label == "truth_sampled"
     assert list(cache.glob("presearch-*.pkl"))
     T_u = prep.scenario.flow.T_u_s
-    assert all(b.t_start_s - a.t_start_s == pytest.approx(T_u) for a, b in zip(prep.windows, prep.windows[1:]))
+    assert all(b.t_valid_s - a.t_valid_s == pytest.approx(T_u) for a, b in zip(prep.windows, prep.windows[1:]))
     assert all(prep.scenario.flow.D_min_m2s <= w.D_m2s <= prep.scenario.flow.D_max_m2s for w in prep.windows)
     # the GCS's leeway came from the weather station's wind through the declared category,
     # never from the truth windage; it is in force and adds its uncertainty to D
@@ -205,3 +205,24 @@ def test_hedac_sends_a_failing_camera_home(prep):
     u1, u2 = r["uavs"]
     assert u2["final_mode"] in ("return", "landed") and u1["final_mode"] == "search"
     assert u2["search_s"] < 200.0
+
+
+def test_fit_windows_are_the_flow_fit_services_windows_on_simulated_fixes():
+    """``--flow fit`` runs the service's windows core (services.flow_fit.windows) at whole
+    multiples of T_u on noisy simulated fixes: S is the previous field's drift error at
+    the drifters' measured fixes, with the per-cell D and D's growth exponent."""
+    from simulators.sea.truth import SeaTruthModel
+
+    sc = load_scenario()
+    truth = SeaTruthModel(sc)
+    T_u = float(sc.flow.T_u_s)
+    t0 = sc.deployment("A").time_s
+    windows, label = sim.build_flow_windows(sc, truth, t0, t0 + 2 * T_u + 1.0, "fit", fit_budget_s=20.0)
+    assert label == "fit" and len(windows) == 2
+    assert all(w.t_valid_s % T_u == 0 and w.t_valid_s > t0 for w in windows)
+    assert [w.window for w in windows] == [1, 2] and all(w.status == "ok" for w in windows)
+    first, second = windows
+    assert math.isnan(first.S_m) and math.isfinite(second.S_m) and second.S_m > 0
+    assert second.D_field_m2s.shape == sc.grid.shape and np.all(second.D_field_m2s[sc.grid.sea] > 0)
+    assert second.D_growth_exponent == 2.0            # no field an hour old yet: ballistic
+    assert second.n_fit >= sc.flow.min_fit_drifters and second.validation_error_mps > 0

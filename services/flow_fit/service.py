@@ -5,7 +5,8 @@
 
 - Subscribes to every drifter's fixes (``keys.drifter_fix('*')``, DrifterFix) and keeps
   each drifter's recent history.
-- Every T_u (flow.T_u_s) of mission time, at whole multiples of T_u, it estimates the
+- Every T_u (flow.T_u_s) of mission time, at whole multiples of T_u, the windows core
+  (services/flow_fit/windows.py, also run in-process by ``valun simulate``) estimates the
   flow (services.flow_fit.fit.estimate_flow, ``--method``: the default trust-region
   least squares with correction and spread, or the paper's PSO) on the fixes of the
   sample window (``sample_window_s``), warm-started from the previous window, measures
@@ -36,28 +37,22 @@ import math
 import os
 import signal
 import threading
-import time
-from collections import Counter, deque
 from pathlib import Path
 
 import numpy as np
 
 from shared.bus import Bus
 from shared.clock import MissionClock, follow_clock
-from shared.drift import BALLISTIC_EXPONENT, diffusion_from_scenario, growth_exponent
 from shared.keys import Keys
 from shared.messages import DrifterFix, FlowField, FlowStatus, ServiceState, ServiceStatus
 from shared.scenario import load_scenario
 
-from services.flow_fit.drift import lagged_drift_error
-from services.flow_fit.fit import (METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec,
-                                   sample_window_s)
-from services.flow_fit.uncertainty import diffusion_for_fit
+from services.flow_fit.fit import METHODS, FitResult, flow_model
+from services.flow_fit.windows import FitState, FlowWindows
 
 log = logging.getLogger("valun.flow-fit")
 SERVICE = "flow-fit"
 CHECKPOINT = "flow_fit_checkpoint.npz"
-MAX_FIELD_SPEED_MPS = 3.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -76,164 +71,47 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class FlowFitService:
+    """The adapter: fixes from the bus into the windows core (services/flow_fit/windows.py),
+    each window's field onto the bus, the last good fit into the checkpoint."""
+
     def __init__(self, args: argparse.Namespace, scenario, bus: Bus, clock: MissionClock) -> None:
         self.args, self.scenario, self.bus, self.clock = args, scenario, bus, clock
         self.keys = Keys(scenario.name)
-        fl = scenario.flow
-        self.T_u = float(args.t_u_s or fl.T_u_s)
-        self.method = getattr(args, "method", "tr-lsq")
-        self.window_s = float(args.averaging_window_s or sample_window_s(scenario, False if self.method == "paper"
-                                                                          else None))
-        self.grid_spec = grid_spec(scenario)
-        self.counters: Counter[str] = Counter()
+        self.core = FlowWindows(scenario, getattr(args, "method", "tr-lsq"), args.t_u_s, args.averaging_window_s,
+                                args.budget_s, args.min_fit)
+        self.T_u = self.core.T_u
+        self.grid_spec = self.core.grid_spec
+        self.counters = self.core.counters
         self.lock = threading.Lock()
-        self.fixes: dict[int, deque[DrifterFix]] = {}
-        # the lag of the second drift error (how D grows past T_u), 0: none
-        self.growth_lag_s = float(fl.growth_lag_s)
-        # history long enough for the drift errors over T_u and the growth lag, and the averaging window
-        self._keep_s = max(self.T_u, self.growth_lag_s) + self.window_s + 120.0
-        # good fields published (t_valid, u, v float32), as old as the growth lag
-        self.published: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
-        # a drift error's end points: fixes within this of t - lag and of t
-        self._tol_s = max(60.0, float(fl.averaging_window_s))
-        self._maxlen = 10_000
-        self.last_good: FitState | None = None
-        self.last_window: dict = {}
-        self.window = 0
         self.state_dir = Path(args.state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
 
+    @property
+    def last_good(self) -> FitState | None:
+        return self.core.last_good
+
+    @property
+    def last_window(self) -> dict:
+        return self.core.last_window
+
     # --- input ----------------------------------------------------------------------------
     def on_fix(self, key: str, fix: DrifterFix) -> None:
-        self.counters["fixes_received"] += 1
-        if not (math.isfinite(fix.t_s) and math.isfinite(fix.x_m) and math.isfinite(fix.y_m)):
-            self.counters["fixes_bad"] += 1
+        with self.lock:
+            why = self.core.add_fix(fix)
+        if why == "bad":
             self.bus.rlog.warning("badfix", "drifter %s: fix with non-finite time/position dropped", fix.drifter_id)
-            return
-        with self.lock:
-            dq = self.fixes.setdefault(int(fix.drifter_id), deque(maxlen=self._maxlen))
-            if dq and fix.t_s <= dq[-1].t_s:
-                if any(abs(f.t_s - fix.t_s) < 1e-6 for f in dq):
-                    self.counters["fixes_duplicate"] += 1
-                    return
-                dq.append(fix)
-                items = sorted(dq, key=lambda f: f.t_s)
-                dq.clear()
-                dq.extend(items)
-            else:
-                dq.append(fix)
-            while dq and dq[-1].t_s - dq[0].t_s > self._keep_s:
-                dq.popleft()
-
-    def _snapshot(self) -> dict[int, list[DrifterFix]]:
-        with self.lock:
-            return {k: list(v) for k, v in self.fixes.items()}
 
     # --- one window -------------------------------------------------------------------------
     def run_window(self, t: float) -> FlowField | None:
         """Fit the window ending at mission time t; publish; return the published field."""
-        self.window += 1
-        snap = self._snapshot()
-        fixes = [f for fl in snap.values() for f in fl if t - self.window_s <= f.t_s <= t]
-        hist = {k: [(f.t_s, f.x_m, f.y_m) for f in v] for k, v in snap.items()}
-        roles = {k: (v[-1].role if v else "fit") for k, v in snap.items()}
-        S_all, S_val, errs, starts = self._drift_error(hist, roles, t)
-        D = diffusion_from_scenario(self.scenario, S_all, self.T_u)
-        p, lag, S_lag = self._growth(hist, roles, t, errs)
-        prev = self.last_good.result if self.last_good else None
-        status, detail = "ok", ""
-        res: FitResult | None = None
-        try:
-            res = estimate_flow(self.scenario, fixes, self.method, previous=prev, budget_s=self.args.budget_s,
-                                min_fit=self.args.min_fit)
-            speed = float(np.nanmax(np.hypot(res.u_mps, res.v_mps))) if res.u_mps.size else 0.0
-            if not (math.isfinite(res.E_d_mps) and math.isfinite(speed)) or speed > MAX_FIELD_SPEED_MPS:
-                status, detail = "failed", f"fit produced an unusable field (E_d {res.E_d_mps}, max speed {speed})"
-            elif res.status != FlowStatus.OK:
-                status, detail = res.status, res.detail
-            rej = res.samples.rejected if res.samples else {}
-            if rej and status == FlowStatus.OK:
-                detail = "rejected: " + "; ".join(f"drifter {k}: {v}" for k, v in sorted(rej.items()))
-        except FlowFitError as exc:
-            status, detail = exc.status, exc.detail
-        except Exception as exc:  # a solver failure must not stop the service
-            log.exception("window %d: fit failed", self.window)
-            status, detail = "failed", f"{type(exc).__name__}: {exc}"
-        self.counters["windows"] += 1
-        self.last_window = {"window": self.window, "t_s": t, "status": status, "detail": detail,
-                            "n_fixes": len(fixes), "S_m": S_all, "S_validation_m": S_val, "D_m2s": D,
-                            "D_growth_exponent": p, "S_lag_s": lag, "S_lag_rms_m": S_lag}
-        if status == FlowStatus.OK and res is not None:
-            self.counters["fits_ok"] += 1
-            fl = self.scenario.flow
-            D_field, _ = diffusion_for_fit(self.scenario.grid, res, self.T_u, errs, starts, float(fl.D_min_m2s),
-                                           float(fl.D_max_m2s))
-            msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail,
-                                 D_field_m2s=D_field, D_growth_exponent=p, S_lag_s=lag, S_lag_rms_m=S_lag)
-            self.last_good = FitState(res, msg)
-            self.published.append((t, msg.u_mps, msg.v_mps))
-            while self.published and self.published[0][0] < t - self.growth_lag_s - self.T_u:
-                self.published.popleft()
-            self.last_window.update(E_d_mps=res.E_d_mps, validation_error_mps=res.validation_error_mps,
-                                    evaluations=res.evaluations, wall_s=res.wall_s)
-            log.info("window %d t=%s: E_d %.4f m/s, validation %.4f m/s, S %.1f m (validation %.1f m), D %.3f m2/s, "
-                     "growth exponent %.2f (S over %.0f s %.1f m RMS), %d evaluations, %.1f s", self.window,
-                     self.scenario.unix_to_clock(t), res.E_d_mps, res.validation_error_mps, S_all, S_val, D, p,
-                     lag, S_lag, res.evaluations, res.wall_s)
-            self.bus.publish_state(self.keys.flow_field, msg)
+        with self.lock:
+            snap = self.core.snapshot()
+        out = self.core.run(t, snap)
+        if out.message is not None:
+            self.bus.publish_state(self.keys.flow_field, out.message)
+        if out.new_fit:
             self._checkpoint()
-            return msg
-        self.counters[f"windows_{status}"] += 1
-        log.warning("window %d t=%s: %s: %s", self.window, self.scenario.unix_to_clock(t), status, detail)
-        if self.last_good is None:
-            return None
-        old = self.last_good.message
-        msg = FlowField(**{**old.__dict__, "status": status, "detail": detail, "window": self.window,
-                           "S_m": S_all, "S_validation_m": S_val, "D_m2s": D})
-        self.bus.publish_state(self.keys.flow_field, msg)
-        return msg
-
-    def _drift_error(self, hist: dict[int, list[tuple[float, float, float]]], roles: dict[int, str], t: float
-                     ) -> tuple[float, float, np.ndarray, np.ndarray]:
-        """S (all, validation) of the previous good field over [t - T_u, t], and the
-        fitting drifters' errors (m) with their start points [n, 2] (for the D field).
-        ``hist`` {id: [(t, x, y)]}, ``roles`` {id: role}: the drifters' fixes."""
-        none = (math.nan, math.nan, np.zeros(0), np.zeros((0, 2)))
-        if self.last_good is None:
-            return none
-        msg = self.last_good.message
-        de = lagged_drift_error(self.scenario.grid, msg.u_mps.astype(float), msg.v_mps.astype(float), hist, roles,
-                                t, self.T_u, tol_s=self._tol_s)
-        if de is None:
-            return none
-        fit_k = de.roles != "validation"
-        return de.S(), de.S("validation"), de.error_m[fit_k], de.start_xy_m[fit_k]
-
-    def _growth(self, hist: dict[int, list[tuple[float, float, float]]], roles: dict[int, str], t: float,
-                errs_short: np.ndarray) -> tuple[float, float, float]:
-        """(growth exponent p, its lag s, RMS drift error at that lag m): of the fields it
-        published between half of flow.growth_lag_s (at least 2 T_u) and growth_lag_s +
-        T_u / 2 before t, the one nearest growth_lag_s, its fitting drifters advected from
-        their positions then to t, against the previous field's over T_u
-        (shared.drift.growth_exponent, with the field's actual age as the lag: windows a
-        slow fit skipped do not stop the measurement); (2, NaN, NaN) until such a field
-        exists."""
-        none = (BALLISTIC_EXPONENT, math.nan, math.nan)
-        if self.growth_lag_s <= self.T_u or not len(errs_short):
-            return none
-        lo, hi = max(2.0 * self.T_u, 0.5 * self.growth_lag_s), self.growth_lag_s + 0.5 * self.T_u
-        old = [e for e in self.published if lo <= t - e[0] <= hi]
-        if not old:
-            return none
-        t_old, u, v = min(old, key=lambda e: abs(t - e[0] - self.growth_lag_s))
-        lag = t - t_old
-        de = lagged_drift_error(self.scenario.grid, np.asarray(u, float), np.asarray(v, float), hist, roles, t, lag,
-                                tol_s=self._tol_s)
-        if de is None or not math.isfinite(de.rms("fit")):
-            return none
-        S_lag = de.rms("fit")
-        S_short = float(np.sqrt(np.mean(np.asarray(errs_short, float) ** 2)))
-        return growth_exponent(S_short, S_lag, self.T_u, lag), lag, S_lag
+        return out.message
 
     # --- checkpoint -------------------------------------------------------------------------
     def _checkpoint(self) -> None:
@@ -273,24 +151,24 @@ class FlowFitService:
             self.counters["checkpoint_errors"] += 1
             log.error("cannot read checkpoint %s: %s", path, exc)
             return False
-        self.window = int(meta.get("window", 0))
+        window = int(meta.get("window", 0))
         msg = FlowField(float(meta["t_valid_s"]), self.grid_spec, u.astype(np.float32), v.astype(np.float32),
                         "ok", "restored from checkpoint", float(meta["E_d_mps"]), float(meta["validation_error_mps"]),
                         float(meta["S_m"]), float(meta["S_validation_m"]), float(meta["D_m2s"]),
                         int(meta["evaluations"]), float(meta["wall_s"]), int(meta["n_fit"]),
-                        int(meta["n_validation"]), np.asarray(res.b, float), self.window, **extra,
+                        int(meta["n_validation"]), np.asarray(res.b, float), window, **extra,
                         **{k: float(meta[k]) for k in ("D_growth_exponent", "S_lag_s", "S_lag_rms_m") if k in meta})
-        self.last_good = FitState(res, msg)
+        self.core.restore(res, msg)
         self.bus.publish_state(self.keys.flow_field, msg)
         self.counters["restored"] += 1
-        log.info("restored the window-%d field (t_valid %s) from %s", self.window,
+        log.info("restored the window-%d field (t_valid %s) from %s", window,
                  self.scenario.unix_to_clock(msg.t_valid_s), path)
         return True
 
     # --- status / loop ----------------------------------------------------------------------
     def status(self, state: str) -> ServiceStatus:
         detail = {"last_window": self.last_window, "T_u_s": self.T_u,
-                  "drifters": sorted(self.fixes), "has_field": self.last_good is not None}
+                  "drifters": sorted(self.core.fixes), "has_field": self.last_good is not None}
         return ServiceStatus(SERVICE, self.args.instance, self.clock.now(), state, dict(self.counters),
                              json.loads(json.dumps(detail, default=lambda o: o.item() if hasattr(o, "item") else str(o))))
 
@@ -310,13 +188,6 @@ class FlowFitService:
                 log.exception("window at %s failed", next_t)
             # skip windows already past (a fit longer than T_u at a fast clock)
             next_t = max(next_t + self.T_u, (math.floor(self.clock.now() / self.T_u) + 1) * self.T_u)
-
-
-class FitState:
-    """The last good fit and the message published for it."""
-
-    def __init__(self, result: FitResult, message: FlowField) -> None:
-        self.result, self.message = result, message
 
 
 def main(argv: list[str]) -> int:

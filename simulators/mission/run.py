@@ -13,15 +13,20 @@ footprint is detected with the TRUE detection probability (``truth.detection_pro
 default the r the GCS's sensing model assumes), drawn on the same geometry.
 
 Flow estimate (``--flow``):
-- ``fit``: services.flow_fit.fit.fit_flow on simulated AIS fixes of the scenario's fit
-  drifters (truth tracks + GPS noise), one fit per T_u window;
-- ``truth``: the truth current sampled on the grid at the start of each T_u window and
-  held for the window (the documented error: the flow's change within a window, i.e.
-  what a perfect fit that is refreshed every T_u still misses);
-- ``auto`` (default): ``fit`` when services/flow_fit/fit.py is importable, else ``truth``.
-Each window is a FlowField valid from its start, given to the station at that time, with
-D = the paper's estimator of the drift error S (mean distance, after one window, between
-the fit drifters advected by the truth and by the estimate) of the previous window.
+- ``fit``: the flow-fit service's own windows core (services.flow_fit.windows.FlowWindows:
+  the fit, the drift error S, the per-cell D and D's growth exponent, as the live service
+  publishes them) on simulated AIS fixes of the drifters in the water (truth tracks + GPS
+  and velocity noise, services.flow_fit.synthetic.truth_fixes), one window at each whole
+  multiple of T_u of mission time, as the live service runs them;
+- ``truth``: the truth current sampled on the grid at the deployment + k T_u and held for
+  the window (the documented error: the flow's change within a window, i.e. what a
+  perfect fit that is refreshed every T_u still misses), with D = the paper's estimator
+  of the drift error S (mean distance, after one window, between the fit drifters
+  advected by the truth and by the held field) of the previous window: a declared
+  stand-in that reads the truth (the strategy benchmarks use it, so that every strategy
+  gets the same flow);
+- ``auto`` (default): ``fit`` when services/flow_fit is importable, else ``truth``.
+Each window is a FlowField valid from its t_valid_s, given to the station at that time.
 
 Leeway (``--leeway``): ``estimate`` (default): the sea simulator's weather station
 (simulators.sea.wind.WindReporter: the truth wind with the ``[sim_wind]`` bias and noise)
@@ -63,28 +68,18 @@ from services.gcs.hedac import (HedacPotential, advance_dubins, course_to, limit
 from services.gcs.sensing import Sensor, capture_footprint
 from services.gcs.station import STRATEGIES, Station, StationConfig
 from shared.drift import advect_rk4, diffusion_from_scenario
-from shared.geo import enu_to_course_speed
 from shared.messages import FlowField, GridSpec, ImageCapture, UavCommand, UavTelemetry
 from shared.scenario import Scenario, load_scenario
 from shared.messages import UavMode
 
 log = logging.getLogger("valun.simulate")
 
-CACHE_VERSION = 5
+CACHE_VERSION = 6
 
 
 # --------------------------------------------------------------------------------------
 # Flow estimate windows
 # --------------------------------------------------------------------------------------
-
-@dataclass
-class FlowWindow:
-    t_start_s: float
-    u_mps: np.ndarray   # [ny, nx] on scenario.grid: the current estimate (no leeway)
-    v_mps: np.ndarray
-    D_m2s: float
-    S_m: float
-
 
 def _advect_gridded(grid, u, v, xy, dt_total, step=10.0):
     """RK4 of points in a frozen gridded flow (ENU m, m/s), not stranded at the coast."""
@@ -101,104 +96,87 @@ def _fit_drifters(truth, scenario: Scenario, t_s: float):
     return dep, xy[fit] if fit.any() else xy
 
 
-def _simulated_fixes(truth, scenario: Scenario, t_end_s: float, rng: np.random.Generator):
-    """AIS fixes of the deployed drifters over the averaging window ending at t_end_s."""
-    from shared.messages import DrifterFix
+def _truth_windows(scenario: Scenario, truth, t0_s: float, t1_s: float) -> list[FlowField]:
+    """``--flow truth``: the truth current at t0 + k T_u held for the window, with the
+    drift error S it makes over the window at the fit drifters (truth-advected against
+    held-field-advected) and the paper's D from the previous window's S. A declared stand-in
+    for a perfect fit: it reads the simulator's truth."""
+    g = scenario.grid
+    T_u = float(scenario.flow.T_u_s)
+    spec = GridSpec(g.x0_m, g.y0_m, g.cell_m, g.nx, g.ny)
+    out: list[FlowField] = []
+    S_prev = None
+    for k, t in enumerate(np.arange(t0_s, t1_s, T_u)):
+        t = float(t)
+        u, v = truth.velocity_on_grid(t)
+        _, dxy = _fit_drifters(truth, scenario, t)
+        S = 0.0
+        if dxy is not None and len(dxy):
+            est = _advect_gridded(g, u, v, dxy, T_u)
+            S = float(np.mean(np.hypot(*(est - truth.advect(dxy, t, T_u, windage=False)).T)))
+        D = diffusion_from_scenario(scenario, S if S_prev is None else S_prev, T_u)
+        out.append(FlowField(t, spec, np.where(g.sea, u, 0.0).astype(np.float32),
+                             np.where(g.sea, v, 0.0).astype(np.float32), "ok", "truth_sampled", S_m=S, D_m2s=D,
+                             window=k))
+        S_prev = S
+    return out
 
-    win = float(scenario.flow.averaging_window_s)
-    dep = scenario.drifters_at(t_end_s - win)
-    if dep is None:
+
+def _fit_windows(scenario: Scenario, truth, t0_s: float, t1_s: float, budget_s: float | None,
+                 seed: int = 12345) -> list[FlowField]:
+    """``--flow fit``: the flow-fit service's windows core (services.flow_fit.windows:
+    the same fit, drift error S, per-cell D and growth exponent of D) fed the AIS fixes of
+    the drifters in the water (services.flow_fit.synthetic.truth_fixes: their truth tracks
+    with GPS and velocity noise, every ``ais.interval_s``), one window at each whole
+    multiple of T_u of mission time in (t0, t1), as the live service runs them; the
+    fields it publishes (a bad window re-publishes the last good one with its status)."""
+    from services.flow_fit.synthetic import truth_fixes
+    from services.flow_fit.windows import FlowWindows
+
+    core = FlowWindows(scenario, budget_s=budget_s)
+    T_u = core.T_u
+    ends = [k * T_u for k in range(int(math.floor(t0_s / T_u)) + 1, int(math.ceil(t1_s / T_u)))]
+    if not ends:
         return []
-    dt_ais = float(scenario.ais.interval_s)
-    times = np.arange(t_end_s - win, t_end_s + 1e-6, dt_ais)
-    times = times[times >= dep.time_s]
-    if len(times) == 0:
-        return []
-    ids, tracks = truth.drifter_tracks(dep.name, times)
-    by_id = {d.id: d for d in dep.drifters}
-    noise = float(truth.params.gps_noise_m)
     fixes = []
-    for k, t in enumerate(times):
-        u, v = truth.velocity(tracks[k, :, 0], tracks[k, :, 1], t)
-        for n, did in enumerate(ids):
-            spec = by_id[int(did)]
-            x = float(tracks[k, n, 0] + rng.normal(0, noise))
-            y = float(tracks[k, n, 1] + rng.normal(0, noise))
-            lat, lon = scenario.frame.to_latlon(x, y)
-            ve, vn = float(u[n]), float(v[n])
-            cog, sog = enu_to_course_speed(ve, vn)
-            fixes.append(DrifterFix(int(did), spec.mmsi, float(t), lat, lon, x, y, sog, cog, ve, vn,
-                                    role=spec.role))
-    return fixes
+    deps = sorted(scenario.drifter_deployments, key=lambda d: d.time_s)
+    for i, dep in enumerate(deps):
+        lo = max(dep.time_s, ends[0] - core.history_s)
+        hi = min(ends[-1], deps[i + 1].time_s - 1e-6 if i + 1 < len(deps) else ends[-1])
+        if hi < lo:
+            continue
+        got, _ = truth_fixes(scenario, truth, dep.name, lo, hi, interval_s=float(scenario.ais.interval_s),
+                             seed=seed + i)
+        fixes += got
+    fixes.sort(key=lambda f: f.t_s)
+    out: list[FlowField] = []
+    j = 0
+    for t in ends:
+        while j < len(fixes) and fixes[j].t_s <= t + 1e-6:
+            core.add_fix(fixes[j])
+            j += 1
+        res = core.run(t)
+        if res.message is not None:
+            out.append(res.message)
+    return out
 
 
 def build_flow_windows(scenario: Scenario, truth, t0_s: float, t1_s: float, source: str,
-                       fit_budget_s: float | None = None) -> tuple[list[FlowWindow], str]:
-    """Flow-estimate windows (the current only) every T_u from t0_s (deployment) to t1_s."""
-    g = scenario.grid
-    T_u = float(scenario.flow.T_u_s)
-    starts = np.arange(t0_s, t1_s, T_u)
-    fit_fn = None
-    label = "truth_sampled"
+                       fit_budget_s: float | None = None) -> tuple[list[FlowField], str]:
+    """The FlowFields the GCS is given from t0_s (the targets' deployment) to t1_s, each
+    valid from its t_valid_s, and a label of where they came from (module docstring)."""
     if source in ("auto", "fit"):
         try:
-            from services.flow_fit.fit import fit_flow as fit_fn  # type: ignore
-            label = "fit"
-        except Exception as exc:  # not written yet, or broken: say so and fall back
+            import services.flow_fit.windows  # noqa: F401
+        except Exception as exc:  # broken: say so and fall back
             if source == "fit":
-                raise RuntimeError(f"--flow fit: services.flow_fit.fit unavailable: {exc}") from exc
-            label = f"truth_sampled (flow fit unavailable: {type(exc).__name__})"
-    rng = np.random.default_rng(12345)
-    windows: list[FlowWindow] = []
-    previous = None
-    for t in starts:
-        t = float(t)
-        u = v = None
-        if fit_fn is not None:
-            try:
-                fixes = _simulated_fixes(truth, scenario, t, rng)
-                budget = float(scenario.flow.fit_budget_s if fit_budget_s is None else fit_budget_s)
-                res = fit_fn(scenario, fixes, previous=previous, budget_s=budget)
-                previous = res
-                u, v = np.asarray(res.u_mps, float), np.asarray(res.v_mps, float)
-                if u.shape != g.shape:
-                    raise ValueError(f"fit returned shape {u.shape}, grid is {g.shape}")
-            except Exception as exc:
-                log.warning("flow fit failed at %s (%s): using the sampled truth", scenario.unix_to_clock(t), exc)
-                label = f"fit with truth_sampled fallback ({type(exc).__name__})"
-                u = v = None
-        if u is None:
-            u, v = truth.velocity_on_grid(t)
-        # drift error of this estimate over its window, at the fit drifters
-        _, dxy = _fit_drifters(truth, scenario, t)
-        if dxy is not None and len(dxy):
-            est = _advect_gridded(g, u, v, dxy, T_u)
-            tru = truth.advect(dxy, t, T_u, windage=False)
-            S = float(np.mean(np.hypot(*(est - tru).T)))
-        else:
-            S = 0.0
-        uu = np.where(g.sea, u, 0.0)
-        vv = np.where(g.sea, v, 0.0)
-        windows.append(FlowWindow(t, uu.astype(np.float32), vv.astype(np.float32), 0.0, S))
-    # D of a window comes from the error measured over the previous one (the first: its own)
-    for k, w in enumerate(windows):
-        w.D_m2s = diffusion_from_scenario(scenario, windows[max(k - 1, 0)].S_m, T_u)
-    return windows, label
-
-
-def window_at(windows: list[FlowWindow], t_s: float) -> int:
-    k = 0
-    for n, w in enumerate(windows):
-        if w.t_start_s <= t_s + 1e-6:
-            k = n
-    return k
-
-
-def flow_message(scenario: Scenario, w: FlowWindow, window: int, label: str) -> FlowField:
-    """A flow window as the flow-fit service would publish it (on the m grid)."""
-    g = scenario.grid
-    return FlowField(w.t_start_s, GridSpec(g.x0_m, g.y0_m, g.cell_m, g.nx, g.ny), w.u_mps, w.v_mps, "ok", label,
-                     S_m=w.S_m, D_m2s=w.D_m2s, window=window)
+                raise RuntimeError(f"--flow fit: services.flow_fit unavailable: {exc}") from exc
+            return _truth_windows(scenario, truth, t0_s, t1_s), f"truth_sampled (flow fit unavailable: {type(exc).__name__})"
+        budget = float(scenario.flow.fit_budget_s if fit_budget_s is None else fit_budget_s)
+        windows = _fit_windows(scenario, truth, t0_s, t1_s, budget)
+        bad = sum(1 for w in windows if w.status != "ok")
+        return windows, "fit" if not bad else f"fit ({bad} of {len(windows)} windows re-published the last good field)"
+    return _truth_windows(scenario, truth, t0_s, t1_s), "truth_sampled"
 
 
 # --------------------------------------------------------------------------------------
@@ -267,7 +245,7 @@ class Prepared:
     scenario: Scenario
     truth: object
     mission: object
-    windows: list[FlowWindow]
+    windows: list[FlowField]         # the flow estimates the GCS is given, in time order
     flow_label: str
     winds: list[tuple]
     start: dict             # Station.checkpoint_parts() at the search start, and the leeway updater's state
@@ -388,10 +366,10 @@ def _write_cache(path: Path, got: dict) -> None:
         log.warning("presearch cache not written to %s: %s", path, exc)
 
 
-def _timed_inputs(scenario: Scenario, windows: list[FlowWindow], label: str, winds: list[tuple],
+def _timed_inputs(scenario: Scenario, windows: list[FlowField], label: str, winds: list[tuple],
                   t0_s: float, t1_s: float) -> list[tuple[float, str, object]]:
     """The flow and wind inputs with t0_s <= t < t1_s, in time order (flow first)."""
-    ev = [(w.t_start_s, 0, "flow", flow_message(scenario, w, k, label)) for k, w in enumerate(windows)]
+    ev = [(w.t_valid_s, 0, "flow", w) for w in windows]
     ev += [(t, 1, kind, msg) for t, kind, msg in winds]
     ev = [e for e in ev if t0_s - 1e-6 <= e[0] < t1_s]
     ev.sort(key=lambda e: (e[0], e[1]))

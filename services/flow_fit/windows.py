@@ -1,0 +1,217 @@
+"""One flow-estimate window after another (core, no I/O).
+
+The logic of the flow-fit service (services/flow_fit/service.py, its thin adapter: the
+bus, the clock and the checkpoint) and of the in-process ``valun simulate --flow fit``
+(simulators/mission/run.py): one code path for both. It keeps each drifter's recent
+fixes and, for the window ending at mission time t (s):
+
+- fits the flow (``estimate_flow``, ``method``) on the fixes of the sample window
+  (``sample_window_s``), warm-started from the previous good fit;
+- measures the drift error S of the previous good field over [t - T_u, t] (the paper's
+  S: every drifter advected from its fix T_u ago, ``lagged_drift_error``), the paper's
+  scalar D = S^2 / (4 T_u) (``diffusion_from_scenario``) and the per-cell D field
+  (``diffusion_for_fit``: the fit's spread and the fitting drifters' drift errors);
+- measures the growth exponent p of D past T_u from the fields it published about
+  ``flow.growth_lag_s`` ago (``growth_exponent``; ballistic 2 until one that old exists);
+- returns the FlowField to publish: the new field, or after a bad window (too few
+  usable drifters, a fit that fails or gives an absurd field) the last good field with
+  the window's status and detail (None before any good field).
+
+Positions ENU metres in the scenario frame, times mission seconds, velocities m/s.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter, deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.drift import BALLISTIC_EXPONENT, diffusion_from_scenario, growth_exponent
+from shared.messages import DrifterFix, FlowField, FlowStatus
+
+from services.flow_fit.drift import lagged_drift_error
+from services.flow_fit.fit import FitResult, FlowFitError, estimate_flow, grid_spec, sample_window_s
+from services.flow_fit.uncertainty import diffusion_for_fit
+
+log = logging.getLogger("valun.flow-fit")
+MAX_FIELD_SPEED_MPS = 3.0
+
+
+@dataclass
+class FitState:
+    """The last good fit and the message published for it."""
+
+    result: FitResult
+    message: FlowField
+
+
+@dataclass
+class WindowOutcome:
+    message: FlowField | None      # what to publish (None: nothing yet)
+    new_fit: bool                  # a new good field (checkpoint it)
+    summary: dict                  # the window's figures (the service's status detail)
+
+
+class FlowWindows:
+    """The flow-fit windows over a stream of drifter fixes (module docstring)."""
+
+    def __init__(self, scenario, method: str = "tr-lsq", T_u_s: float | None = None,
+                 averaging_window_s: float | None = None, budget_s: float | None = None,
+                 min_fit: int | None = None) -> None:
+        self.scenario = scenario
+        fl = scenario.flow
+        self.T_u = float(T_u_s or fl.T_u_s)
+        self.method = method
+        self.budget_s, self.min_fit = budget_s, min_fit
+        self.window_s = float(averaging_window_s or sample_window_s(scenario, False if method == "paper" else None))
+        self.grid_spec = grid_spec(scenario)
+        self.counters: Counter[str] = Counter()
+        self.fixes: dict[int, deque[DrifterFix]] = {}
+        # the lag of the second drift error (how D grows past T_u), 0: none
+        self.growth_lag_s = float(fl.growth_lag_s)
+        # history long enough for the drift errors over T_u and the growth lag, and the averaging window
+        self.history_s = max(self.T_u, self.growth_lag_s) + self.window_s + 120.0
+        # good fields published (t_valid, u, v float32), as old as the growth lag
+        self.published: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
+        # a drift error's end points: fixes within this of t - lag and of t
+        self._tol_s = max(60.0, float(fl.averaging_window_s))
+        self._maxlen = 10_000
+        self.last_good: FitState | None = None
+        self.last_window: dict = {}
+        self.window = 0
+
+    # --- input ----------------------------------------------------------------------------
+    def add_fix(self, fix: DrifterFix) -> str | None:
+        """Keep a fix; the reason it was dropped ("bad": non-finite time or position,
+        "duplicate": a fix of that drifter at that time already kept), else None."""
+        self.counters["fixes_received"] += 1
+        if not (math.isfinite(fix.t_s) and math.isfinite(fix.x_m) and math.isfinite(fix.y_m)):
+            self.counters["fixes_bad"] += 1
+            return "bad"
+        dq = self.fixes.setdefault(int(fix.drifter_id), deque(maxlen=self._maxlen))
+        if dq and fix.t_s <= dq[-1].t_s:
+            if any(abs(f.t_s - fix.t_s) < 1e-6 for f in dq):
+                self.counters["fixes_duplicate"] += 1
+                return "duplicate"
+            dq.append(fix)
+            items = sorted(dq, key=lambda f: f.t_s)
+            dq.clear()
+            dq.extend(items)
+        else:
+            dq.append(fix)
+        while dq and dq[-1].t_s - dq[0].t_s > self.history_s:
+            dq.popleft()
+        return None
+
+    def snapshot(self) -> dict[int, list[DrifterFix]]:
+        return {k: list(v) for k, v in self.fixes.items()}
+
+    # --- one window -------------------------------------------------------------------------
+    def run(self, t: float, snap: dict[int, list[DrifterFix]] | None = None) -> WindowOutcome:
+        """The window ending at mission time t (``snap``: the fixes to use, default all kept)."""
+        self.window += 1
+        snap = self.snapshot() if snap is None else snap
+        fixes = [f for fl in snap.values() for f in fl if t - self.window_s <= f.t_s <= t]
+        hist = {k: [(f.t_s, f.x_m, f.y_m) for f in v] for k, v in snap.items()}
+        roles = {k: (v[-1].role if v else "fit") for k, v in snap.items()}
+        S_all, S_val, errs, starts = self._drift_error(hist, roles, t)
+        D = diffusion_from_scenario(self.scenario, S_all, self.T_u)
+        p, lag, S_lag = self._growth(hist, roles, t, errs)
+        prev = self.last_good.result if self.last_good else None
+        status, detail = "ok", ""
+        res: FitResult | None = None
+        try:
+            res = estimate_flow(self.scenario, fixes, self.method, previous=prev, budget_s=self.budget_s,
+                                min_fit=self.min_fit)
+            speed = float(np.nanmax(np.hypot(res.u_mps, res.v_mps))) if res.u_mps.size else 0.0
+            if not (math.isfinite(res.E_d_mps) and math.isfinite(speed)) or speed > MAX_FIELD_SPEED_MPS:
+                status, detail = "failed", f"fit produced an unusable field (E_d {res.E_d_mps}, max speed {speed})"
+            elif res.status != FlowStatus.OK:
+                status, detail = res.status, res.detail
+            rej = res.samples.rejected if res.samples else {}
+            if rej and status == FlowStatus.OK:
+                detail = "rejected: " + "; ".join(f"drifter {k}: {v}" for k, v in sorted(rej.items()))
+        except FlowFitError as exc:
+            status, detail = exc.status, exc.detail
+        except Exception as exc:  # a solver failure must not stop the windows
+            log.exception("window %d: fit failed", self.window)
+            status, detail = "failed", f"{type(exc).__name__}: {exc}"
+        self.counters["windows"] += 1
+        self.last_window = {"window": self.window, "t_s": t, "status": status, "detail": detail,
+                            "n_fixes": len(fixes), "S_m": S_all, "S_validation_m": S_val, "D_m2s": D,
+                            "D_growth_exponent": p, "S_lag_s": lag, "S_lag_rms_m": S_lag}
+        if status == FlowStatus.OK and res is not None:
+            self.counters["fits_ok"] += 1
+            fl = self.scenario.flow
+            D_field, _ = diffusion_for_fit(self.scenario.grid, res, self.T_u, errs, starts, float(fl.D_min_m2s),
+                                           float(fl.D_max_m2s))
+            msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail,
+                                 D_field_m2s=D_field, D_growth_exponent=p, S_lag_s=lag, S_lag_rms_m=S_lag)
+            self.last_good = FitState(res, msg)
+            self.published.append((t, msg.u_mps, msg.v_mps))
+            while self.published and self.published[0][0] < t - self.growth_lag_s - self.T_u:
+                self.published.popleft()
+            self.last_window.update(E_d_mps=res.E_d_mps, validation_error_mps=res.validation_error_mps,
+                                    evaluations=res.evaluations, wall_s=res.wall_s)
+            log.info("window %d t=%s: E_d %.4f m/s, validation %.4f m/s, S %.1f m (validation %.1f m), D %.3f m2/s, "
+                     "growth exponent %.2f (S over %.0f s %.1f m RMS), %d evaluations, %.1f s", self.window,
+                     self.scenario.unix_to_clock(t), res.E_d_mps, res.validation_error_mps, S_all, S_val, D, p,
+                     lag, S_lag, res.evaluations, res.wall_s)
+            return WindowOutcome(msg, True, self.last_window)
+        self.counters[f"windows_{status}"] += 1
+        log.warning("window %d t=%s: %s: %s", self.window, self.scenario.unix_to_clock(t), status, detail)
+        if self.last_good is None:
+            return WindowOutcome(None, False, self.last_window)
+        old = self.last_good.message
+        msg = FlowField(**{**old.__dict__, "status": status, "detail": detail, "window": self.window,
+                           "S_m": S_all, "S_validation_m": S_val, "D_m2s": D})
+        return WindowOutcome(msg, False, self.last_window)
+
+    def restore(self, result: FitResult, message: FlowField) -> None:
+        """Continue from a fit published before (a restarted service's checkpoint)."""
+        self.window = int(message.window)
+        self.last_good = FitState(result, message)
+
+    def _drift_error(self, hist: dict[int, list[tuple[float, float, float]]], roles: dict[int, str], t: float
+                     ) -> tuple[float, float, np.ndarray, np.ndarray]:
+        """S (all, validation) of the previous good field over [t - T_u, t], and the
+        fitting drifters' errors (m) with their start points [n, 2] (for the D field).
+        ``hist`` {id: [(t, x, y)]}, ``roles`` {id: role}: the drifters' fixes."""
+        none = (math.nan, math.nan, np.zeros(0), np.zeros((0, 2)))
+        if self.last_good is None:
+            return none
+        msg = self.last_good.message
+        de = lagged_drift_error(self.scenario.grid, msg.u_mps.astype(float), msg.v_mps.astype(float), hist, roles,
+                                t, self.T_u, tol_s=self._tol_s)
+        if de is None:
+            return none
+        fit_k = de.roles != "validation"
+        return de.S(), de.S("validation"), de.error_m[fit_k], de.start_xy_m[fit_k]
+
+    def _growth(self, hist: dict[int, list[tuple[float, float, float]]], roles: dict[int, str], t: float,
+                errs_short: np.ndarray) -> tuple[float, float, float]:
+        """(growth exponent p, its lag s, RMS drift error at that lag m): of the fields it
+        published between half of flow.growth_lag_s (at least 2 T_u) and growth_lag_s +
+        T_u / 2 before t, the one nearest growth_lag_s, its fitting drifters advected from
+        their positions then to t, against the previous field's over T_u
+        (shared.drift.growth_exponent, with the field's actual age as the lag: windows a
+        slow fit skipped do not stop the measurement); (2, NaN, NaN) until such a field
+        exists."""
+        none = (BALLISTIC_EXPONENT, math.nan, math.nan)
+        if self.growth_lag_s <= self.T_u or not len(errs_short):
+            return none
+        lo, hi = max(2.0 * self.T_u, 0.5 * self.growth_lag_s), self.growth_lag_s + 0.5 * self.T_u
+        old = [e for e in self.published if lo <= t - e[0] <= hi]
+        if not old:
+            return none
+        t_old, u, v = min(old, key=lambda e: abs(t - e[0] - self.growth_lag_s))
+        lag = t - t_old
+        de = lagged_drift_error(self.scenario.grid, np.asarray(u, float), np.asarray(v, float), hist, roles, t, lag,
+                                tol_s=self._tol_s)
+        if de is None or not math.isfinite(de.rms("fit")):
+            return none
+        S_lag = de.rms("fit")
+        S_short = float(np.sqrt(np.mean(np.asarray(errs_short, float) ** 2)))
+        return growth_exponent(S_short, S_lag, self.T_u, lag), lag, S_lag
