@@ -1,6 +1,8 @@
 """Detections fused into objects and scored by the images that covered them (services/detector/objects.py)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -123,3 +125,60 @@ def test_boards_move_with_current_and_leeway_drifters_with_the_current_only():
     g2 = ObjectFuser(FusionConfig(drift_sigma_mps=0.01), drift=d)
     g2.add_detection("a", "1-0", 1, 0.0, "target", 0.9, 0.0, 0.0)
     assert g2.add_detection("b", "2-600", 2, 600.0, "target", 0.9, 61.0, 31.0) != "obj_a"
+
+
+def test_the_score_likelihood_is_one_piece_of_evidence_per_object():
+    from services.detector.objects import ScoreLikelihood, fusion_config
+
+    lk = ScoreLikelihood(a=-8.0, b=16.0, n_real=150, n_false=15, threshold=0.45)
+    assert lk.ratio(0.9) == pytest.approx(ScoreLikelihood.G_MAX)               # clipped
+    assert lk.ratio(0.46) < 0.1 < 1.0 < lk.ratio(0.7) and lk.ratio(float("nan")) == 1.0
+    cfg = fusion_config({"score_likelihood": {"target": lk.to_dict(), "boat": {"a": "x"}}}, recall=0.9)
+    assert cfg.recall == 0.9 and [c for c, _ in cfg.score_likelihood] == ["target"]    # the broken entry left out
+    assert cfg.score_ratio("drifter", 0.46) == 1.0
+    assert fusion_config({}, None).score_likelihood == () and fusion_config(None, 1.5).recall == 0.99
+    assert fusion_config({"score_likelihood": {"target": lk.to_dict()}}, 0.9, score_likelihood=()).score_likelihood == ()
+
+    def one_view(score: float, cfg: FusionConfig):
+        f = ObjectFuser(cfg)
+        f.add_capture("a", 0.0, nadir_footprint(0.0, 0.0, 90.0, 95.0, 53.4), True)    # one image covers it
+        f.add_detection("d", "a", 1, 0.0, "target", score, 1.0, 0.0)
+        (o,) = f.scored()
+        return o
+
+    plain = FusionConfig(recall=0.9)
+    assert one_view(0.46, plain).state == one_view(0.8, plain).state == "candidate"   # overlap alone: alike
+    low, high = one_view(0.46, cfg), one_view(0.8, cfg)
+    assert low.state == "suspicious" and high.state == "candidate"     # a high score does not raise LR ...
+    assert low.likelihood_ratio == pytest.approx(0.9 / 0.3 * lk.ratio(0.46))
+    assert high.likelihood_ratio == pytest.approx(0.9 / 0.3)
+    raising = dataclasses.replace(cfg, score_raises=True)               # ... unless asked to
+    assert one_view(0.8, raising).state == "strong" and one_view(0.46, raising).state == "suspicious"
+    # two views: the ratio of their mean score, once
+    f = ObjectFuser(cfg)
+    f.add_capture("a", 0.0, nadir_footprint(0.0, 0.0, 90.0, 95.0, 53.4), True)
+    f.add_capture("b", 3.0, nadir_footprint(24.0, 0.0, 90.0, 95.0, 53.4), True)
+    f.add_detection("d1", "a", 1, 0.0, "target", 0.5, 1.0, 0.0)
+    f.add_detection("d2", "b", 1, 3.0, "target", 0.7, 1.0, 0.0)
+    (o,) = f.scored()
+    assert o.seen == o.covering == 2
+    assert o.likelihood_ratio == pytest.approx((0.9 / 0.3) ** 2 * min(lk.ratio(0.6), 1.0))
+
+
+def test_score_likelihood_fit_recovers_a_logistic_law():
+    from services.detector.evaluate import ClassStats, score_likelihood
+    from services.detector.objects import ScoreLikelihood
+
+    rng = np.random.default_rng(3)
+    s = rng.uniform(0.45, 1.0, 4000)
+    real = rng.uniform(size=s.size) < 1 / (1 + np.exp(-(-6.0 + 10.0 * s)))
+    d = score_likelihood(ClassStats(int(real.sum()), s.tolist(), real.tolist()), 0.45)
+    assert d["a"] == pytest.approx(-6.0, abs=0.8) and d["b"] == pytest.approx(10.0, abs=1.2)
+    assert d["n_real"] + d["n_false"] == 4000
+    lk = ScoreLikelihood.from_dict(d)
+    assert lk.ratio(0.95) > 1 > lk.ratio(0.5)
+    # too few false alarms to say anything: none
+    assert score_likelihood(ClassStats(10, [0.9] * 10 + [0.5] * 3, [True] * 10 + [False] * 3), 0.45) is None
+    # separable data stay finite
+    sep = score_likelihood(ClassStats(10, [0.9] * 10 + [0.5] * 10, [True] * 10 + [False] * 10), 0.45)
+    assert np.isfinite(sep["a"]) and np.isfinite(sep["b"]) and sep["b"] > 0

@@ -100,6 +100,12 @@ def _eval(argv: list[str]) -> int:
     ap.add_argument("--condition-frames", type=int, default=16, help="populated passes (scenes) per condition")
     ap.add_argument("--condition-empty", type=int, default=-1,
                     help="empty-sea passes per condition (default: half --condition-frames)")
+    ap.add_argument("--condition-seed0", type=int, default=None,
+                    help="first scene seed of the condition passes (default evaluate.CONDITIONS_SEED0; another "
+                         "range, e.g. 40000000, is a tuning set that leaves the reported one unseen)")
+    ap.add_argument("--score-evidence", choices=("lower", "both", "none"), default="lower",
+                    help="how the object fusion uses the score likelihood: lower (default: a low score can make "
+                         "an object suspicious, a high one does not rescue it), both, none (the overlap alone)")
     ap.add_argument("--keep-rows", default="",
                     help="with --write-metrics: keep the existing mixed-sea recall_conditions rows of these "
                          "widths (e.g. 5280: measured before, too slow to repeat; the default look is unchanged) "
@@ -114,20 +120,29 @@ def _eval(argv: list[str]) -> int:
         conds = [evaluate.Condition.parse(item) for item in a.conditions.split(",")]
         thr = thresholds_from(ck)
         n_empty = a.condition_frames // 2 if a.condition_empty < 0 else a.condition_empty
+        mp = Path(a.weights).with_name(METRICS_PATH.name)
+        metrics = json.loads(mp.read_text()) if mp.exists() else {}
+        if a.write_metrics and (a.condition_seed0 is not None or a.score_evidence != "lower"):
+            print("--write-metrics writes only the reported table (default --condition-seed0 and --score-evidence)",
+                  file=sys.stderr)
+            return 2
+        fusion = {"lower": {}, "both": {"score_raises": True}, "none": {"score_likelihood": ()}}[a.score_evidence]
+        seed0 = evaluate.CONDITIONS_SEED0 if a.condition_seed0 is None else a.condition_seed0
         rows = evaluate.measure_conditions(sc.camera, model, thr, conds, a.condition_frames, progress=print,
-                                           n_empty=n_empty)
-        e0 = evaluate.CONDITIONS_SEED0 + evaluate.CONDITIONS_EMPTY_OFF
+                                           n_empty=n_empty, metrics=metrics, fusion=fusion, seed0=seed0)
+        e0 = seed0 + evaluate.CONDITIONS_EMPTY_OFF
         table = {"rows": rows, "threshold": round(thr["target"], 4),
                  "set": f"passes of 3 images {evaluate.PASS_SPACING_M:g} m apart along track: "
                         f"{a.condition_frames} populated scenes per condition, seeds "
-                        f"{evaluate.CONDITIONS_SEED0}..{evaluate.CONDITIONS_SEED0 + a.condition_frames - 1} "
+                        f"{seed0}..{seed0 + a.condition_frames - 1} "
                         f"(the same scenes in every condition), and {n_empty} empty-sea passes, seeds "
                         f"{e0}..{e0 + n_empty - 1}",
+                 "object_evidence": (f"overlap and score likelihood (metrics.json score_likelihood, {a.score_evidence})"
+                                     if metrics.get("score_likelihood") and a.score_evidence != "none"
+                                     else "overlap only"),
                  "command": "valun detector eval " + " ".join(argv)}
         print(json.dumps(table, indent=2))
         if a.write_metrics:
-            mp = Path(a.weights).with_name(METRICS_PATH.name)
-            metrics = json.loads(mp.read_text()) if mp.exists() else {}
             keep = {int(w) for w in a.keep_rows.split(",") if w.strip()}
             prev = metrics.get("recall_conditions") or {}
             old = [dict(r, set=r.get("set", prev.get("set", "")), command=r.get("command", prev.get("command", "")))

@@ -211,6 +211,32 @@ def choose_threshold(st: ClassStats, min_precision: float = MIN_PRECISION) -> fl
     return float(max(rows, key=lambda x: x[3])[0])
 
 
+def score_likelihood(st: ClassStats, threshold: float, min_each: int = 5) -> dict | None:
+    """The score's likelihood ratio for one class (services.detector.objects.ScoreLikelihood
+    as a dict): a logistic regression of P(real | s) on the detections at or above the
+    operating threshold (Newton's method on the two parameters, a weak ridge 1e-3 so that
+    separable data stay finite); None with fewer than ``min_each`` real or false ones."""
+    s = np.asarray(st.scores, float)
+    y = np.asarray(st.tp, bool)
+    keep = s >= threshold
+    s, y = s[keep], y[keep].astype(float)
+    n_real, n_false = int(y.sum()), int(len(y) - y.sum())
+    if n_real < min_each or n_false < min_each:
+        return None
+    X = np.column_stack([np.ones_like(s), s])
+    w = np.array([math.log(n_real / n_false), 0.0])
+    for _ in range(100):
+        p = 1.0 / (1.0 + np.exp(-(X @ w)))
+        grad = X.T @ (y - p) - 1e-3 * w
+        H = (X * (p * (1 - p))[:, None]).T @ X + 1e-3 * np.eye(2)
+        step = np.linalg.solve(H, grad)
+        w = w + step
+        if np.max(np.abs(step)) < 1e-10:
+            break
+    return {"a": round(float(w[0]), 4), "b": round(float(w[1]), 4), "n_real": n_real, "n_false": n_false,
+            "threshold": round(float(threshold), 4)}
+
+
 def summarize(stats: dict[str, ClassStats], thresholds: dict[str, float],
               frames: list[FrameResult] | None = None) -> dict[str, dict]:
     """Per class at its threshold; with ``frames`` also the false positives per empty
@@ -313,6 +339,12 @@ def measure(camera: CameraSpec, model, n_frames: int = DEFAULT_FRAMES, threshold
     metrics["georef_error_m"] = {"note": "ground error of a pixel from 75 m for telemetry errors (nadir camera, "
                                          "over the image; exact telemetry: < 0.05 m)",
                                  "table": error_table(camera, 75.0, (0.0, 1.0, 2.0, 5.0), (0.0, 2.0, 5.0))}
+    # how much a detection's score says about it being real (the object fusion's evidence)
+    lks = {c: score_likelihood(val_stats[c], thresholds[c]) for c in CLASSES}
+    metrics["score_likelihood"] = {c: v for c, v in lks.items() if v is not None}
+    metrics["score_likelihood_rule"] = ("per class on the validation split (both scales): logistic P(real | score) "
+                                        "of the detections at or above the operating threshold "
+                                        "(services.detector.objects.ScoreLikelihood)")
     metrics["wall_s"] = round(time.perf_counter() - t0, 1)
     metrics["paper"] = {"precision": 0.861, "recall": 0.68}
     return metrics
@@ -401,7 +433,7 @@ def _matched_ids(fr: PassFrame, cls: str, threshold: float) -> tuple[dict[int, o
 
 
 def score_pass(camera: CameraSpec, frames: list[PassFrame], threshold: float, recall: float,
-               cls: str = "target") -> dict:
+               cls: str = "target", metrics: dict | None = None, fusion: dict | None = None) -> dict:
     """Per-image and per-object figures of one pass of images over a scene (pure).
 
     The middle frame is the one scored per object: its boards (fully inside it) are
@@ -409,17 +441,18 @@ def score_pass(camera: CameraSpec, frames: list[PassFrame], threshold: float, re
     per point at 24 m spacing and 53.4 m along track). Per image: every frame's boards
     (box >= 50 % inside) and its false detections. Per object: every detection of all
     frames, georeferenced with the exact pose, is fused into objects (``ObjectFuser``
-    with the per-image ``recall``), as the operator's panel fuses them. A board is found
+    with the per-image ``recall``, the score likelihoods of ``metrics`` and the FusionConfig
+    fields in ``fusion``: objects.fusion_config), as the operator's panel fuses them. A board is found
     when any frame detected it, and *alerted* when an object holding one of its
     detections is not marked suspicious (what the operator is asked about); the objects
     made only of false detections that lie inside the middle frame's footprint are the
     false objects, counted with their state. Returns counts; ``area_m2`` is the middle
     footprint's area."""
-    from services.detector.objects import FusionConfig, ObjectFuser, _inside_convex
+    from services.detector.objects import ObjectFuser, _inside_convex, fusion_config
     from shared.camera import footprint_enu
 
     mid = frames[len(frames) // 2]
-    fuser = ObjectFuser(FusionConfig(recall=min(max(recall, 0.01), 0.99)))
+    fuser = ObjectFuser(fusion_config(metrics, recall, **(fusion or {})))
     n_gt_img = tp_img = fp_img = 0
     true_dets: dict[int, list[str]] = {}          # board id -> its detections' ids
     false_ids: set[str] = set()
@@ -489,7 +522,9 @@ def _pass_poses(heading_deg: float, n: int = 3) -> list[tuple[float, float]]:
 
 
 def measure_conditions(camera: CameraSpec, model, thresholds: dict[str, float], conditions: list,
-                       n_frames: int, progress=None, n_empty: int | None = None) -> list[dict]:
+                       n_frames: int, progress=None, n_empty: int | None = None,
+                       metrics: dict | None = None, fusion: dict | None = None,
+                       seed0: int = CONDITIONS_SEED0) -> list[dict]:
     """Figures per ``Condition`` (or a (width, altitude, sea) tuple) on passes of three
     images at ``PASS_SPACING_M`` (``score_pass``): ``n_frames`` populated scenes (seeds
     CONDITIONS_SEED0 + i: the same scenes in every condition, a paired comparison; the
@@ -500,7 +535,10 @@ def measure_conditions(camera: CameraSpec, model, thresholds: dict[str, float], 
     per 100 images and per km² of image area, false objects (all, and not marked
     suspicious) per 100 images and per km² of sea searched (the middle footprints).
     Per-object rates count the middle image's footprint as the footprint_h / spacing
-    images of new sea a pass adds there."""
+    images of new sea a pass adds there. ``metrics`` (the model's metrics.json) gives the
+    object fusion its score likelihoods, measured on the validation split; ``fusion``
+    other FusionConfig fields (e.g. ``score_likelihood=()``: the overlap alone).
+    ``seed0``: another scene range (a tuning set that leaves the reported one unseen)."""
     from shared.scenario import wilson_lower
 
     det = Detector.from_model(model)
@@ -514,7 +552,7 @@ def measure_conditions(camera: CameraSpec, model, thresholds: dict[str, float], 
         passes = []        # (empty, frames): scored once the condition's per-image recall is known
         for i in range(n_frames + n_empty):
             empty = i >= n_frames
-            seed = CONDITIONS_SEED0 + (CONDITIONS_EMPTY_OFF + i - n_frames if empty else i)
+            seed = seed0 + (CONDITIONS_EMPTY_OFF + i - n_frames if empty else i)
             objs, q, heading = heldout_scene(camera, seed, c.altitude_m, c.width_px)
             if empty:
                 objs = []
@@ -534,7 +572,7 @@ def measure_conditions(camera: CameraSpec, model, thresholds: dict[str, float], 
         r_low = wilson_lower(tp, n_gt) if n_gt else 0.5
         tot = {"pop": {}, "empty": {}}
         for e, f in passes:
-            sp = score_pass(camera, f, thr, r_low)
+            sp = score_pass(camera, f, thr, r_low, metrics=metrics, fusion=fusion)
             d = tot["empty" if e else "pop"]
             for k, v in sp.items():
                 d[k] = d.get(k, 0) + v

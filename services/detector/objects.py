@@ -39,9 +39,26 @@ once in two passes 0.009; seen in both images of a pass gives LR = 9, P(real) = 
 ``state`` is "strong" when P(real) >= ``strong``, "suspicious" when LR < ``suspicious_lr``
 (the misses outweigh the views), else "candidate". The per-image recall and precision are the detector's
 measured figures (services/detector/weights/metrics.json) or the paper's.
+
+Evidence from the score (``FusionConfig.score_likelihood``, when the detector's metrics
+carry one): a false alarm scores lower than a board (on the validation split 9 of the
+14 false boards above the threshold scored below 0.55, 10 of the 169 true ones). The
+likelihood ratio of the views' mean score s, g(s) = f_real(s) / f_false(s) of the
+detections above the operating threshold, multiplies LR once per object: the views of
+one object (the same thing under the same light) score alike, so they are one piece of
+evidence, not k. ``ScoreLikelihood``: a logistic fit of P(real | s) on the validation
+split, log g(s) = a + b s - log(n_real / n_false) (posterior odds over prior odds), clipped
+to [1 / G_MAX, G_MAX] against the fit's extrapolation from a few dozen false alarms.
+Without one (no metrics, or an older file) scores do not enter: the overlap alone.
+By default a score can only lower LR (g capped at 1, ``score_raises`` False): the
+validation split's false alarms are the renderer's mixed look, and the false alarms that
+score like boards (fenders, pot buoys, a hull end-on: clutter the detector has seen too
+little of) are exactly what it does not measure; letting high scores raise LR turned
+those into alerts (services/detector/README.md, "Measured").
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import Callable
@@ -51,6 +68,8 @@ import numpy as np
 from shared.drift import gridded_velocity, rk4_step
 from shared.domain import SeaGrid
 from shared.messages import FlowField
+
+log = logging.getLogger("valun.detector.objects")
 
 Drift = Callable[..., tuple[float, float]]   # (x_m, y_m, t0_s, t1_s[, leeway=LeewaySchedule]) -> (x_m, y_m)
 
@@ -152,6 +171,38 @@ def detection_id(capture_id: str, cls: str, box_px) -> str:
 
 
 @dataclass(frozen=True)
+class ScoreLikelihood:
+    """g(s) = f_real(s) / f_false(s) of one class's detection scores above ``threshold``
+    (module docstring): log g = a + b s - log(n_real / n_false), clipped. Pure."""
+
+    a: float
+    b: float
+    n_real: int
+    n_false: int
+    threshold: float
+
+    G_MAX = 20.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.a) and math.isfinite(self.b)) or self.n_real < 1 or self.n_false < 1:
+            raise ValueError(f"ScoreLikelihood: finite a, b and n_real, n_false >= 1 required, got {self!r}")
+
+    def ratio(self, score: float) -> float:
+        """g(score); 1 (no evidence) for a non-finite score."""
+        if not math.isfinite(score):
+            return 1.0
+        log_g = self.a + self.b * score - math.log(self.n_real / self.n_false)
+        return math.exp(min(max(log_g, -math.log(self.G_MAX)), math.log(self.G_MAX)))
+
+    def to_dict(self) -> dict:
+        return {"a": self.a, "b": self.b, "n_real": self.n_real, "n_false": self.n_false, "threshold": self.threshold}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ScoreLikelihood":
+        return cls(float(d["a"]), float(d["b"]), int(d["n_real"]), int(d["n_false"]), float(d["threshold"]))
+
+
+@dataclass(frozen=True)
 class FusionConfig:
     geo_sigma_m: float = 4.0          # one view's georeferencing error (1 sigma, metres)
     drift_sigma_mps: float = 0.05     # growth of the position error between views (m/s)
@@ -162,6 +213,9 @@ class FusionConfig:
     strong: float = 0.85              # P(real) at or above: "strong"
     suspicious_lr: float = 0.5        # likelihood ratio below (the misses outweigh the views): "suspicious"
     edge_margin_m: float = 3.0        # a position this close to a footprint edge does not count as covered
+    # per class: the score's likelihood ratio (module docstring); empty: scores not used
+    score_likelihood: tuple[tuple[str, ScoreLikelihood], ...] = ()
+    score_raises: bool = False        # let a high score raise LR (g > 1); default: it can only lower it
 
     def __post_init__(self) -> None:
         for k in ("recall", "recur_false", "prior_real"):
@@ -170,6 +224,30 @@ class FusionConfig:
                 raise ValueError(f"FusionConfig.{k} must be in (0, 1), got {v!r}")
         if self.geo_sigma_m <= 0 or self.drift_sigma_mps < 0 or self.gate_sigmas <= 0:
             raise ValueError("FusionConfig: geo_sigma_m and gate_sigmas must be > 0, drift_sigma_mps >= 0")
+
+    def score_ratio(self, cls: str, score: float) -> float:
+        """g(score) of the class's ScoreLikelihood; 1 when it has none."""
+        for c, lk in self.score_likelihood:
+            if c == cls:
+                return lk.ratio(score)
+        return 1.0
+
+
+def fusion_config(metrics: dict | None = None, recall: float | None = None, **kw) -> FusionConfig:
+    """The FusionConfig of the detector in use: its per-image ``recall`` (the GCS's r) and
+    the score likelihoods its evaluation measured (``metrics["score_likelihood"]``, written
+    by ``valun detector eval``; ``score_likelihood=()`` in ``kw``: none); a malformed entry
+    is logged and left out; other FusionConfig fields from ``kw``. Pure but for the log."""
+    lks = []
+    for cls, d in sorted(((metrics or {}).get("score_likelihood") or {}).items()):
+        try:
+            lks.append((str(cls), ScoreLikelihood.from_dict(d)))
+        except (KeyError, TypeError, ValueError) as exc:
+            log.warning("score likelihood of %s unusable (%s): scores not used for it", cls, exc)
+    if recall is not None and math.isfinite(recall):
+        kw["recall"] = min(max(float(recall), 0.01), 0.99)
+    kw.setdefault("score_likelihood", tuple(lks))
+    return FusionConfig(**kw)
 
 
 @dataclass(frozen=True)
@@ -354,6 +432,9 @@ class ObjectFuser:
         seen += missing
         o.covering, o.seen = covering, seen
         log_lr = seen * math.log(c.recall / c.recur_false) + (covering - seen) * math.log((1 - c.recall) / (1 - c.recur_false))
+        if c.score_likelihood and o.views:
+            g = c.score_ratio(o.cls, float(np.mean([w.score for w in o.views])))
+            log_lr += math.log(g if c.score_raises else min(g, 1.0))
         o.likelihood_ratio = math.exp(max(min(log_lr, 700.0), -700.0))
         prior_odds = c.prior_real / (1 - c.prior_real)
         odds = prior_odds * o.likelihood_ratio

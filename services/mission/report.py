@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from services.detector.objects import FusionConfig, LeewaySchedule, ObjectFuser, detection_id, flow_drift
-from services.detector.recall import sensing_recall
+from services.detector.objects import LeewaySchedule, ObjectFuser, detection_id, flow_drift, fusion_config
+from services.detector.recall import load_metrics, sensing_recall
 from services.mission.record import MissionRecord
 from shared.domain import SeaGrid
 from shared.drift import gridded_velocity, rk4_step
@@ -536,8 +536,9 @@ def fuse_objects(scenario: Scenario, record: MissionRecord, recall: float | None
     """The mission's detections fused into objects (services/detector/objects.py), every
     successful image's footprint counted as a chance to see them, carried by the flow in
     force at each time (the fits the GCS had); the boards also with the leeway the GCS
-    believed (its status: from the wind estimate, not the simulator's wind)."""
-    cfg = FusionConfig(recall=float(recall)) if recall else FusionConfig()
+    believed (its status: from the wind estimate, not the simulator's wind); scored with
+    the detector's measured recall and score likelihoods (its metrics.json)."""
+    cfg = fusion_config(load_metrics(scenario), float(recall) if recall else None)
     lw = LeewaySchedule()
     for t, e, n in sorted(record.gcs_leeways):
         lw = lw.with_entry(t, e, n)

@@ -39,7 +39,8 @@ from urllib.parse import unquote, urlparse
 import numpy as np
 from aiohttp import WSMsgType, web
 
-from services.detector.recall import sensing_recall
+from services.detector.objects import fusion_config
+from services.detector.recall import load_metrics, sensing_recall
 from shared.clock import MissionClock
 from shared.keys import Keys
 from shared.messages import (ActionAck, ClockState, Detection, DrifterFix, FieldSnapshot, FlowField, ImageCapture,
@@ -153,7 +154,9 @@ class WebService:
             log.error("scenario %s has no mission %d; showing the scenario without mission times",
                       scenario.name, mission_id)
         self.clock = MissionClock.from_env(default_mission_s=mission.start_s if mission else None)
-        self.picture = OperatorPicture(scenario, mission_id, config, recall=sensing_recall(scenario).r)
+        r = sensing_recall(scenario).r
+        self.picture = OperatorPicture(scenario, mission_id, config, recall=r,
+                                       fusion=fusion_config(load_metrics(scenario), r))
         self.picture.on_clock(self.clock.state, time.time())
         self.lock = threading.Lock()
         self.record = OperatorRecord(state_dir / "operator_record.jsonl")
