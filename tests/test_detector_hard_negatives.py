@@ -68,6 +68,9 @@ def test_training_seeds_are_disjoint_from_every_evaluation_seed():
             used.add(data.tile_scene(cam, s, look=look)[4])
     assert not used & held
     assert not used & cond
+    # the tuning set of passes (choices are made there) is disjoint from training and the reported passes
+    tune = evaluate.condition_render_seeds(64, 32, seed0=evaluate.CONDITIONS_TUNING_SEED0)
+    assert not used & tune and not tune & cond and not tune & held
 
 
 def test_fine_tune_starts_from_the_given_weights(tmp_path):

@@ -101,8 +101,9 @@ def _eval(argv: list[str]) -> int:
     ap.add_argument("--condition-empty", type=int, default=-1,
                     help="empty-sea passes per condition (default: half --condition-frames)")
     ap.add_argument("--condition-seed0", type=int, default=None,
-                    help="first scene seed of the condition passes (default evaluate.CONDITIONS_SEED0; another "
-                         "range, e.g. 40000000, is a tuning set that leaves the reported one unseen)")
+                    help="first scene seed of the condition passes (default evaluate.CONDITIONS_SEED0; "
+                         "evaluate.CONDITIONS_TUNING_SEED0 = 40000000 is the tuning set that leaves the reported "
+                         "one unseen)")
     ap.add_argument("--score-evidence", choices=("lower", "both", "none"), default="lower",
                     help="how the object fusion uses the score likelihood: lower (default: a low score can make "
                          "an object suspicious, a high one does not rescue it), both, none (the overlap alone)")

@@ -490,12 +490,15 @@ def score_pass(camera: CameraSpec, frames: list[PassFrame], threshold: float, re
             "area_m2": area}
 
 
-def condition_render_seeds(n_frames: int, n_empty: int, n_images: int = 3) -> set[int]:
+CONDITIONS_TUNING_SEED0 = 40_000_000   # the tuning set of passes (``--condition-seed0``): choices made there
+
+
+def condition_render_seeds(n_frames: int, n_empty: int, n_images: int = 3, seed0: int = CONDITIONS_SEED0) -> set[int]:
     """Every seed ``measure_conditions`` renders from (scene, look and image seeds of all
     images of every pass), to check against the training tiles' (issue 15)."""
     out: set[int] = set()
     for i in range(n_frames + n_empty):
-        seed = CONDITIONS_SEED0 + (CONDITIONS_EMPTY_OFF + i - n_frames if i >= n_frames else i)
+        seed = seed0 + (CONDITIONS_EMPTY_OFF + i - n_frames if i >= n_frames else i)
         out |= {seed if k == n_images // 2 else seed + 7_000_000 * (k + 1) for k in range(n_images)}
     return out
 
