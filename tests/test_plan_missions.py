@@ -238,7 +238,7 @@ def test_plan_from_a_flows_file_uses_the_gcs_station(plans, tmp_path):
     out, _, _ = plans
     sc = load_scenario()
     bare = prepare(sc, 1, flow="truth", leeway="none", need_potential=False, cache_dir=out / "cache")
-    flows = [FlowField(w.t_valid_s, grid_spec(sc), w.u_mps, w.v_mps, D_m2s=w.D_m2s, window=k + 1)
+    flows = [FlowField(w.t_valid_s, w.grid, w.u_mps, w.v_mps, D_m2s=w.D_m2s, window=k + 1)
              for k, w in enumerate(bare.windows)]
     write_flows_netcdf(tmp_path / "flows.nc", sc, flows)
     p = subprocess.run([sys.executable, "-m", "valun", "plan", "--mission", "1", "--strategy", "lawnmower",
