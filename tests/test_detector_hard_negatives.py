@@ -61,8 +61,8 @@ def test_training_seeds_are_disjoint_from_every_evaluation_seed():
     assert evaluate.condition_render_seeds(12, 6) <= cond
     assert len(evaluate.condition_render_seeds(12, 6)) == 3 * 18
     used: set[int] = set()
-    for n, f in ((2400, 0.0), (2400, 0.5)):
-        for s, hard in pool_seeds(n, hard_fraction=f):
+    for n, f, h0 in ((2400, 0.0, data.HARD_SEED0), (2400, 0.5, data.HARD_SEED0), (2400, 0.5, data.HARD_SEED0_ROUND2)):
+        for s, hard in pool_seeds(n, hard_fraction=f, hard_seed0=h0):
             used.add(s)
             look = data.hard_look(s) if hard else None
             used.add(data.tile_scene(cam, s, look=look)[4])

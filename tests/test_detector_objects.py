@@ -137,6 +137,7 @@ def test_the_score_likelihood_is_one_piece_of_evidence_per_object():
     assert cfg.recall == 0.9 and [c for c, _ in cfg.score_likelihood] == ["target"]    # the broken entry left out
     assert cfg.score_ratio("drifter", 0.46) == 1.0
     assert fusion_config({}, None).score_likelihood == () and fusion_config(None, 1.5).recall == 0.99
+    assert fusion_config({"score_likelihood": [1, 2]}, 0.9).score_likelihood == ()
     assert fusion_config({"score_likelihood": {"target": lk.to_dict()}}, 0.9, score_likelihood=()).score_likelihood == ()
 
     def one_view(score: float, cfg: FusionConfig):

@@ -42,6 +42,9 @@ def _train(argv: list[str]) -> int:
     ap.add_argument("--hard-fraction", type=float, default=d.hard_fraction,
                     help="share of the tiles rendered as hard negatives under named looks (strong glint, rough sea, "
                          "hard clutter and combinations: services.detector.data.HARD_LOOKS), seeds data.HARD_SEED0 + i")
+    ap.add_argument("--hard-seed0", type=int, default=d.hard_seed0,
+                    help="first hard-tile seed (default data.HARD_SEED0; data.HARD_SEED0_ROUND2 = 62000000 gives a "
+                         "second fine-tune new hard tiles)")
     ap.add_argument("--init", default="", metavar="WEIGHTS",
                     help="fine-tune: start from these weights (use a lower --lr and fewer --steps); their "
                          "thresholds are kept until an eval chooses new ones")
@@ -51,7 +54,7 @@ def _train(argv: list[str]) -> int:
     sc = load_scenario(a.scenario)
     cfg = TrainConfig(n_tiles=a.tiles, steps=a.steps, batch=a.batch, lr=a.lr, time_budget_s=a.time_budget_s,
                       seed=a.seed, yolo_dir=a.yolo, yolo_fraction=a.yolo_fraction, device=a.device, threads=a.threads,
-                      hard_fraction=a.hard_fraction, init=a.init)
+                      hard_fraction=a.hard_fraction, hard_seed0=a.hard_seed0, init=a.init)
 
     def progress(step, total, loss, parts, wall):
         print(f"step {step + 1}/{total} loss {loss:.3f} (hm {parts['hm']:.3f} size {parts['size']:.3f} "

@@ -49,9 +49,10 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 # Hard-negative tiles (issue 15): rendered under the renderer's declared hard looks
 # (shared.render.named_conditions) instead of its own random draw. Seeds HARD_SEED0 + i,
 # a range no evaluation renders from (evaluate: validation 10 M, test 20 M, conditions
-# 30 M and its pass neighbours 37 M / 51 M); the image seed of a hard tile is its tile
+# 30 M and its pass neighbours 37 M / 51 M, the tuning passes 40 M / 47 M / 61 M); the image seed of a hard tile is its tile
 # seed, so the range is the whole of what it renders.
 HARD_SEED0 = 60_000_000
+HARD_SEED0_ROUND2 = 62_000_000   # a second fine-tune's new hard tiles (``--hard-seed0``)
 # expected unlabelled small craft per hard-clutter tile: the named density (one per
 # 1500 m², about 3.4 in a 1320 px frame from 75 m) would put 0.4 in a coarse 448 px tile and
 # 0.02 in a fine one, too few to learn from; hard-clutter tiles raise it to this many

@@ -239,7 +239,11 @@ def fusion_config(metrics: dict | None = None, recall: float | None = None, **kw
     by ``valun detector eval``; ``score_likelihood=()`` in ``kw``: none); a malformed entry
     is logged and left out; other FusionConfig fields from ``kw``. Pure but for the log."""
     lks = []
-    for cls, d in sorted(((metrics or {}).get("score_likelihood") or {}).items()):
+    table = (metrics or {}).get("score_likelihood") or {}
+    if not isinstance(table, dict):
+        log.warning("score_likelihood is a %s, not a table: scores not used", type(table).__name__)
+        table = {}
+    for cls, d in sorted(table.items()):
         try:
             lks.append((str(cls), ScoreLikelihood.from_dict(d)))
         except (KeyError, TypeError, ValueError) as exc:

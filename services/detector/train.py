@@ -47,6 +47,7 @@ class TrainConfig:
     threads: int = 1               # one thread: on a shared 2-core machine two threads run 5-10x slower
     bf16: bool = False             # bfloat16 autocast (on CPU its backward pass is slower than fp32)
     hard_fraction: float = 0.0     # share of the pool rendered under named hard looks (data.HARD_LOOKS)
+    hard_seed0: int = HARD_SEED0   # the hard tiles' seeds: hard_seed0 + i (another range: new hard tiles)
     init: str = ""                 # start from these weights (fine-tuning) instead of a fresh model
 
 
@@ -180,7 +181,7 @@ def train(camera, cfg: TrainConfig, out_path: str | Path | None = None, model: C
     rng = np.random.default_rng(cfg.seed)
     t_start = time.perf_counter()
     if pool is None:
-        pool = build_pool(camera, cfg.n_tiles, hard_fraction=cfg.hard_fraction)
+        pool = build_pool(camera, cfg.n_tiles, hard_fraction=cfg.hard_fraction, hard_seed0=cfg.hard_seed0)
     user = read_yolo(cfg.yolo_dir) if cfg.yolo_dir else []
     if cfg.yolo_dir:
         log.info("%d user images from %s", len(user), cfg.yolo_dir)
