@@ -82,10 +82,11 @@ def main(argv: list[str]) -> int:
     t0 = time.perf_counter()
     render_heldout(cam, TEST_SEED0 + 1, cam.render_w_px)
     render_small_s = time.perf_counter() - t0
+    tiles = tile_grid(img.shape[1], img.shape[0], a.tile, 96)
     res: dict = {"frame_px": [img.shape[1], img.shape[0]], "threads": a.threads, "goal_s_per_frame": GOAL_S_PER_FRAME,
                  "uavs": a.uavs, "image_interval_s": interval_s,
-                 "tile_px": a.tile, "tiles": len(tile_grid(img.shape[1], img.shape[0], a.tile, 96)),
-                 "tile_size_px": list({(t[2] - t[0], t[3] - t[1]) for t in tile_grid(img.shape[1], img.shape[0], a.tile, 96)}),
+                 "tile_px": a.tile, "tiles": len(tiles),
+                 "tile_size_px": sorted({(t[2] - t[0], t[3] - t[1]) for t in tiles}),
                  "cpu": {}, "render_s": {"full": round(render_full_s, 3), "sim_width": round(render_small_s, 3)}}
     dets = {}
     for name, bf16 in (("fp32", False), ("bf16", True)):

@@ -233,8 +233,10 @@ def score_likelihood(st: ClassStats, threshold: float, min_each: int = 5) -> dic
         w = w + step
         if np.max(np.abs(step)) < 1e-10:
             break
-    return {"a": round(float(w[0]), 4), "b": round(float(w[1]), 4), "n_real": n_real, "n_false": n_false,
-            "threshold": round(float(threshold), 4)}
+    from services.detector.objects import ScoreLikelihood
+
+    return ScoreLikelihood(round(float(w[0]), 4), round(float(w[1]), 4), n_real, n_false,
+                           round(float(threshold), 4)).to_dict()
 
 
 def summarize(stats: dict[str, ClassStats], thresholds: dict[str, float],
