@@ -107,6 +107,10 @@ class FlowConfig:
                                        lo=10.0, hi=86400.0)
     fit_residual_correction: bool = opt(True, "", "add the divergence-free, coast-tapered interpolation of the "
                                                   "surrogate's residual at the drifters")
+    fit_idw_weight: float = opt(0.5, "", "weight w of inverse-distance weighting of the fitting drifters in the "
+                                         "published estimate, (1 - w) (surrogate + correction) + w IDW "
+                                         "(services/flow_fit/interpolate.py; chosen on tuning truths, "
+                                         "docs/flowfit.md; 0: the surrogate + correction alone)", lo=0.0, hi=1.0)
     ensemble_members: int = opt(32, "", "bootstrap members of the flow's uncertainty (0: none)", lo=0, hi=1000)
     min_fit_drifters: int = opt(3, "", "fewest fitting drifters for a fit", lo=1, hi=1000)
     D_estimator: str = opt("paper", "", "diffusion from the drift error S: paper S^2/(4 T_u), rao S^2/(2 T_u), "

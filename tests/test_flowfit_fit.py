@@ -77,7 +77,7 @@ def test_fit_recovers_a_field_the_model_produced(scenario):
     fixes = fixes_from_field(scenario, fm, sols_true, pts, roles=roles)
     # the optimiser alone: the paper's objective (no regularisation), no correction, no spread
     res = fit_flow(scenario, fixes, budget_s=80, rel_tol=0.05, regularization_mps=0.0, residual=False,
-                   ensemble_members=0)
+                   ensemble_members=0, idw_weight=0.0)
     speed = np.sqrt(np.mean(u_true[scenario.grid.sea] ** 2 + v_true[scenario.grid.sea] ** 2))
     assert res.n_fit == 40 and res.n_validation == 6
     print("E_d", res.E_d_mps, "validation", res.validation_error_mps, "speed", speed, "evaluations", res.evaluations,

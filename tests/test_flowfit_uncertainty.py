@@ -127,6 +127,31 @@ def fitted(scenario):
     return truth, t, res
 
 
+def test_default_estimate_blends_the_model_with_idw_of_the_fitting_drifters(scenario, fitted):
+    from services.flow_fit.interpolate import idw_at, idw_field
+
+    truth, t, res = fitted
+    g = scenario.grid
+    w = scenario.flow.fit_idw_weight
+    assert 0.0 < w < 1.0 and res.idw_weight == w and res.u_model_mps is not None
+    s = res.samples
+    fit = s.roles == "fit"
+    iu, iv = idw_field(g, s.x_m[fit], s.y_m[fit], s.ve_mps[fit], s.vn_mps[fit], res.idw_power)
+    np.testing.assert_allclose(res.u_mps, np.where(g.sea, (1 - w) * res.u_model_mps + w * iu, 0.0), atol=1e-12)
+    np.testing.assert_allclose(res.v_mps, np.where(g.sea, (1 - w) * res.v_model_mps + w * iv, 0.0), atol=1e-12)
+    assert np.all(res.u_mps[~g.sea] == 0)
+    # the fitted values are the blend's at the samples, and E_d is theirs
+    su, sv = idw_at(g, s.x_m[fit], s.y_m[fit], s.ve_mps[fit], s.vn_mps[fit], res.idw_power, s.x_m, s.y_m)
+    du = res.fitted_ve_mps[fit] - s.ve_mps[fit]
+    dv = res.fitted_vn_mps[fit] - s.vn_mps[fit]
+    assert res.E_d_mps == pytest.approx(np.sqrt(np.mean(np.concatenate([du, dv]) ** 2) * 2))
+    # IDW reproduces each fitting drifter (up to the coast-normal part removed near the coast)
+    assert res.E_d_mps < 0.5 * res.E_d_surrogate_mps and np.all(np.abs(su[fit] - s.ve_mps[fit]) < 5e-3)
+    # the published field is the blend
+    msg = res.to_message(t, grid_spec(scenario))
+    np.testing.assert_allclose(msg.u_mps, res.u_mps.astype(np.float32))
+
+
 def test_default_fit_has_a_spread_that_grows_away_from_the_drifters(scenario, fitted):
     truth, t, res = fitted
     g = scenario.grid

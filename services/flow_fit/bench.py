@@ -10,10 +10,12 @@ scenario's [truth] table varied: seed, weak/strong coast-following current, eddy
 and its sense, tide phase; ``TRUTHS``), each observed by the deployment's drifters as
 in the paper (9 fitting, 3 validation; fixes every 10 s, velocity noise 1 cm/s, GPS
 noise from the scenario) up to the window end t (default: mission 1 start). Methods,
-all on the same fixes: ``default`` (services.flow_fit.fit.fit_flow), ``paper`` (PSO on
-full solves, --paper-budget-s), ``ensemble_mean`` (the default's bootstrap mean),
-``idw`` and ``rbf`` (their power / smoothing chosen by the same leave-one-drifter-out
-cross-validation on the fitting drifters, on the default's samples) and ``zero``;
+all on the same fixes: ``default`` (services.flow_fit.fit.fit_flow: the surrogate +
+correction blended with IDW, flow.fit_idw_weight), ``model_unblended`` (the same before the
+blend), ``paper`` (PSO on full solves, --paper-budget-s), ``ensemble_mean`` (the default's
+bootstrap mean), ``idw`` and ``rbf`` (their power / smoothing chosen by the same
+leave-one-drifter-out cross-validation on the fitting drifters, on the default's samples),
+``idw_coast`` (that IDW with its coast-normal part removed, the blend's) and ``zero``;
 ``idw_trend`` and ``default_trend`` (tried, not kept: those fields changing in time with
 the fitting drifters' velocity trend, interpolated by the same IDW); and three bounds
 that read the truth (not estimators): ``bound_truth_steady`` (the truth at t held
@@ -116,28 +118,6 @@ def solver_main(argv: list[str]) -> int:
 
 
 # --------------------------------------------------------------------------------------
-def idw_field(grid, xs, ys, us, vs, power: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse-distance-weighted drifter velocities at every cell of ``grid`` (0 on land)."""
-    X, Y = grid.meshgrid()
-    d2 = (X[..., None] - xs) ** 2 + (Y[..., None] - ys) ** 2
-    w = 1.0 / np.maximum(d2, 1.0) ** (power / 2)
-    u = (w * us).sum(-1) / w.sum(-1)
-    v = (w * vs).sum(-1) / w.sum(-1)
-    return np.where(grid.sea, u, 0.0), np.where(grid.sea, v, 0.0)
-
-
-def rbf_field(grid, xs, ys, us, vs, smoothing: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """Thin-plate-spline RBF interpolation (scipy RBFInterpolator, linear trend)."""
-    from scipy.interpolate import RBFInterpolator
-
-    X, Y = grid.meshgrid()
-    pts = np.column_stack([xs, ys]) / 1000.0
-    f = RBFInterpolator(pts, np.column_stack([us, vs]), kernel="thin_plate_spline", smoothing=smoothing)
-    vals = f(np.column_stack([X.ravel(), Y.ravel()]) / 1000.0)
-    u, v = vals[:, 0].reshape(grid.shape), vals[:, 1].reshape(grid.shape)
-    return np.where(grid.sea, u, 0.0), np.where(grid.sea, v, 0.0)
-
-
 def _velocity_rms(grid, u, v, xs, ys, us, vs) -> float:
     if len(xs) == 0:
         return math.nan
@@ -165,29 +145,6 @@ def truth_overrides(i: int) -> dict:
     d = dict(TRUTHS[i % len(TRUTHS)])
     d["seed"] = int(d["seed"]) + 100 * (i // len(TRUTHS))
     return d
-
-
-def _loo_choice(xs, ys, us, vs, field_fn, options) -> tuple[object, float]:
-    """The option whose field, built without drifter i, best predicts drifter i (RMS
-    vector error over the fitting drifters): the same cross-validation as the default."""
-    best = (None, math.inf)
-    n = len(xs)
-    for opt in options:
-        err = []
-        for i in range(n):
-            k = np.arange(n) != i
-            pu, pv = field_fn(xs[k], ys[k], us[k], vs[k], opt, xs[i:i + 1], ys[i:i + 1])
-            err.append((pu[0] - us[i]) ** 2 + (pv[0] - vs[i]) ** 2)
-        score = float(np.sqrt(np.mean(err)))
-        if score < best[1]:
-            best = (opt, score)
-    return best
-
-
-def _idw_points(xs, ys, us, vs, power, X, Y):
-    d2 = (np.asarray(X)[..., None] - xs) ** 2 + (np.asarray(Y)[..., None] - ys) ** 2
-    w = 1.0 / np.maximum(d2, 1.0) ** (power / 2)
-    return (w * us).sum(-1) / w.sum(-1), (w * vs).sum(-1) / w.sum(-1)
 
 
 def _rbf_points(xs, ys, us, vs, smoothing, X, Y):
@@ -230,6 +187,7 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     from shared.drift import BALLISTIC_EXPONENT, advect_rk4, diffusion_from_scenario, growth_exponent
     from services.flow_fit.drift import lagged_drift_error
     from services.flow_fit.fit import fit_flow, fit_plain_pso, sample_drifters
+    from services.flow_fit.interpolate import idw_field, idw_points, idw_power_cv, loo_choice
     from services.flow_fit.synthetic import truth_fixes
     from services.flow_fit.uncertainty import diffusion_for_fit, drift_particles, region_rank
 
@@ -303,7 +261,11 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     d.update(wall_s=r.wall_s, evaluations=r.evaluations, E_d_mps=r.E_d_mps, E_d_surrogate_mps=r.E_d_surrogate_mps,
              cv_lambda_mps=r.cv.lam_mps, cv_length_m=r.cv.length_m, cv_sigma_mps=r.cv.sigma_mps, cv_kind=r.cv.kind,
              cv_weight=r.cv.weight, cv_score_mps=r.cv.score_mps)
+    d.update(idw_weight=r.idw_weight, idw_power=r.idw_power)
     methods["default"] = d
+    if r.u_model_mps is not None:
+        # the surrogate + correction alone, before the blend with IDW (the previous default)
+        methods["model_unblended"] = {**score(r.u_model_mps, r.v_model_mps), "wall_s": r.wall_s}
     eu, ev = r.u_mps + r.ens_mean_du_mps, r.v_mps + r.ens_mean_dv_mps
     methods["ensemble_mean"] = {**score(np.where(grid.sea, eu, 0.0), np.where(grid.sea, ev, 0.0)),
                                 "wall_s": r.wall_s}
@@ -348,22 +310,24 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
         pD = diffusion_from_scenario(sc, float(np.mean(perr)) if len(perr) else math.nan, T_u)
         res["uncertainty"]["paper_field_D_paper"] = calibration("paper_field_D_paper", p.u_mps, p.v_mps, pD)
     t0 = time.perf_counter()
-    power, sc_idw = _loo_choice(xs, ys, us, vs, _idw_points, (1.0, 1.5, 2.0, 3.0, 4.0))
-    iu, iv = _idw_points(xs, ys, us, vs, power, X, Y)
+    power, sc_idw = idw_power_cv(xs, ys, us, vs)
+    iu, iv = idw_points(xs, ys, us, vs, power, X, Y)
     methods["idw"] = {**score(np.where(grid.sea, iu, 0.0), np.where(grid.sea, iv, 0.0)),
                       "wall_s": time.perf_counter() - t0, "cv_power": power, "cv_score_mps": sc_idw}
+    # the same with its coast-normal part removed near the coast (the IDW the blend uses)
+    methods["idw_coast"] = {**score(*idw_field(grid, xs, ys, us, vs, power)), "cv_power": power}
     # Tried, not kept: a field that changes in time with the drifters' velocity trend
     # (the slope of the samples' straight lines, interpolated by the same IDW) added to
     # IDW and to the default. The slope is Lagrangian (Du/Dt along each drifter's path),
     # not the field's local change dU/dt, and the eddy's motion changes the flow on a
     # scale the drifters do not resolve: see the bound with the truth's own trend.
-    su, sv = _idw_points(xs, ys, s.dve_dt_mps2[fit_sel], s.dvn_dt_mps2[fit_sel], power, X, Y)
+    su, sv = idw_points(xs, ys, s.dve_dt_mps2[fit_sel], s.dvn_dt_mps2[fit_sel], power, X, Y)
     trend_drifters = (np.where(grid.sea, su, 0.0), np.where(grid.sea, sv, 0.0))
     methods["idw_trend"] = {**score(np.where(grid.sea, iu, 0.0), np.where(grid.sea, iv, 0.0), trend_drifters),
                             "cv_power": power}
     methods["default_trend"] = {**score(r.u_mps, r.v_mps, trend_drifters), "wall_s": r.wall_s}
     t0 = time.perf_counter()
-    smooth, sc_rbf = _loo_choice(xs, ys, us, vs, _rbf_points, (0.0, 1e-3, 1e-2, 1e-1, 1.0))
+    smooth, sc_rbf = loo_choice(xs, ys, us, vs, _rbf_points, (0.0, 1e-3, 1e-2, 1e-1, 1.0))
     ru, rv = _rbf_points(xs, ys, us, vs, smooth, X, Y)
     methods["rbf"] = {**score(np.where(grid.sea, ru, 0.0), np.where(grid.sea, rv, 0.0)),
                       "wall_s": time.perf_counter() - t0, "cv_smoothing": smooth, "cv_score_mps": sc_rbf}

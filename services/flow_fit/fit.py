@@ -328,6 +328,10 @@ class FitResult:
     ens_mean_du_mps: np.ndarray | None = None   # ensemble mean minus the estimate, [ny, nx]
     ens_mean_dv_mps: np.ndarray | None = None
     var_at_samples: np.ndarray | None = None    # (var_u + var_v) of the estimate at each sample, (m/s)^2
+    idw_weight: float = 0.0                     # w of the blend with IDW (services.flow_fit.interpolate)
+    idw_power: float = math.nan                 # IDW's cross-validated power p
+    u_model_mps: np.ndarray | None = None       # surrogate + correction before the blend (None: w = 0)
+    v_model_mps: np.ndarray | None = None
 
     def to_message(self, t_valid_s: float, grid: GridSpec | None = None, S_m: float = math.nan,
                    S_validation_m: float = math.nan, D_m2s: float = math.nan, window: int = 0,
@@ -614,7 +618,7 @@ def _trust_region(model: FlowModel, fit_obj: "_Objective", lam: float, b_c, sols
 def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = None, budget_s: float | None = None,
              min_fit: int | None = None, seed: int = 0, max_rounds: int = 40, rel_tol: float = 0.01,
              regularization_mps: float | None = None, residual: bool | None = None,
-             ensemble_members: int | None = None) -> FitResult:
+             ensemble_members: int | None = None, idw_weight: float | None = None) -> FitResult:
     """The default estimate of one window (module docstring): trust-region least squares
     with cross-validated lambda, residual correction, bootstrap spread.
 
@@ -624,7 +628,9 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     trust region (default flow.fit_budget_s). ``regularization_mps``: a fixed lambda
     (default flow.fit_regularization_mps; unset = cross-validated). ``residual`` (default
     flow.fit_residual_correction, True) adds the correction; ``ensemble_members``
-    (default flow.ensemble_members, 32; 0 = none) sizes the bootstrap. Raises
+    (default flow.ensemble_members, 32; 0 = none) sizes the bootstrap; ``idw_weight``
+    (default flow.fit_idw_weight) blends the result with IDW of the fitting drifters
+    (``_blend_idw``). Raises
     FlowFitError("insufficient_drifters", ...) when too few usable fitting drifters
     remain. The result's E_d and validation error are those of the final estimate;
     E_d_surrogate_mps that of the Navier-Stokes part.
@@ -642,6 +648,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     fixed = fl.fit_regularization_mps if regularization_mps is None else regularization_mps
     residual = bool(fl.fit_residual_correction) if residual is None else residual
     n_members = int(fl.ensemble_members if ensemble_members is None else ensemble_members)
+    w_idw = float(fl.fit_idw_weight if idw_weight is None else idw_weight)
     grid = scenario.grid
 
     def choose(sols_, b_) -> CvChoice:
@@ -674,6 +681,8 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     res.cv = cv
     res.E_d_surrogate_mps = res.E_d_mps
     if not residual:
+        _blend_idw(res, grid, fit_s, w_idw)
+        res.wall_s = time.perf_counter() - t0
         return res
     # correction: the residual of alpha x the surrogate at the fitting drifters
     n = len(fit_s)
@@ -688,12 +697,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     su, sv = post.mean(s.x_m, s.y_m)
     res.fitted_ve_mps = alpha * res.fitted_ve_mps + su
     res.fitted_vn_mps = alpha * res.fitted_vn_mps + sv
-    fit_sel, val_sel = s.roles == "fit", s.roles == "validation"
-    res.E_d_mps = _rms(np.concatenate([res.fitted_ve_mps[fit_sel] - s.ve_mps[fit_sel],
-                                       res.fitted_vn_mps[fit_sel] - s.vn_mps[fit_sel]]))
-    res.validation_error_mps = _rms(np.concatenate([res.fitted_ve_mps[val_sel] - s.ve_mps[val_sel],
-                                                    res.fitted_vn_mps[val_sel] - s.vn_mps[val_sel]])) \
-        if val_sel.any() else math.nan
+    _sample_errors(res)
     if n_members > 0:
         G = fit_obj.tangent(sols) * scale
         r0 = w_fit - G @ (b_c / scale) - fit_obj.w_meas
@@ -703,8 +707,48 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
         res.u_std_mps, res.v_std_mps = sp_.u_std_mps, sp_.v_std_mps
         res.ens_mean_du_mps, res.ens_mean_dv_mps = sp_.mean_du_mps, sp_.mean_dv_mps
         res.var_at_samples = grid.bilinear(sp_.u_std_mps ** 2 + sp_.v_std_mps ** 2, s.x_m, s.y_m)
+    _blend_idw(res, grid, fit_s, w_idw)
     res.wall_s = time.perf_counter() - t0
     return res
+
+
+def _sample_errors(res: FitResult) -> None:
+    """In place: E_d and the validation error of the fitted values at the samples."""
+    s = res.samples
+    for role, attr in (("fit", "E_d_mps"), ("validation", "validation_error_mps")):
+        k = s.roles == role
+        setattr(res, attr, _rms(np.concatenate([res.fitted_ve_mps[k] - s.ve_mps[k], res.fitted_vn_mps[k] - s.vn_mps[k]]))
+                if k.any() else math.nan)
+
+
+def _blend_idw(res: FitResult, grid, fit_s: DrifterSamples, w: float) -> None:
+    """In place: estimate = (1 - w) x estimate + w x IDW of the fitting samples (power
+    by leave-one-drifter-out cross-validation, coast-consistent; services.flow_fit.interpolate),
+    on the grid and at every sample; E_d and the validation error recomputed. The spread
+    stays the surrogate ensemble's (IDW has no error model of its own: a declared
+    approximation whose calibration the bench measures, with D's measured drift error on
+    top); the ensemble's mean offset scales with 1 - w."""
+    from services.flow_fit.interpolate import idw_at, idw_field, idw_power_cv
+
+    if w <= 0.0:
+        return
+    if not 0.0 <= w <= 1.0:
+        raise ValueError(f"flow.fit_idw_weight {w} outside [0, 1]")
+    s = res.samples
+    xs, ys, us, vs = fit_s.x_m, fit_s.y_m, fit_s.ve_mps, fit_s.vn_mps
+    power, _ = idw_power_cv(xs, ys, us, vs)
+    iu, iv = idw_field(grid, xs, ys, us, vs, power)
+    res.u_model_mps, res.v_model_mps = res.u_mps, res.v_mps
+    res.u_mps = np.where(grid.sea, (1.0 - w) * res.u_mps + w * iu, 0.0)
+    res.v_mps = np.where(grid.sea, (1.0 - w) * res.v_mps + w * iv, 0.0)
+    su, sv = idw_at(grid, xs, ys, us, vs, power, s.x_m, s.y_m)
+    res.fitted_ve_mps = (1.0 - w) * res.fitted_ve_mps + w * su
+    res.fitted_vn_mps = (1.0 - w) * res.fitted_vn_mps + w * sv
+    if res.ens_mean_du_mps is not None:
+        res.ens_mean_du_mps = (1.0 - w) * res.ens_mean_du_mps
+        res.ens_mean_dv_mps = (1.0 - w) * res.ens_mean_dv_mps
+    _sample_errors(res)
+    res.idw_weight, res.idw_power = float(w), float(power)
 
 
 def estimate_flow(scenario, fixes: list[DrifterFix], method: str = "tr-lsq", previous: FitResult | None = None,

@@ -19,7 +19,8 @@ Writes in DIR:
   (time, y, x), projected x/y coordinates (the mission's transverse Mercator, grid
   mapping ``crs``) and 2D lat/lon auxiliary coordinates, readable by xarray and by
   OpenDrift's generic CF reader;
-- fit.json: E_d, validation error, S, D, evaluations, wall time, the fitted b, drifters;
+- fit.json: E_d, validation error, S, D, the IDW blend's weight and power, evaluations, wall
+  time, the fitted b, drifters;
 - flow.png: the fused field as a quiver plot on the coastline with the measured and
   fitted vectors at the drifters.
 The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
@@ -150,6 +151,7 @@ def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_
                                            "length_m": res.cv.length_m, "sigma_mps": res.cv.sigma_mps,
                                            "score_mps": res.cv.score_mps,
                                            "surrogate_weight": res.cv.weight},
+        "idw_weight": res.idw_weight, "idw_power": res.idw_power,
         "D_res_m2s": D_res,
         "D_field_m2s": None if D_field is None else {
             "min": float(D_field[scenario.grid.sea].min()), "mean": float(D_field[scenario.grid.sea].mean()),

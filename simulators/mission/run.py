@@ -290,6 +290,7 @@ def _code_hash() -> str:
     root = Path(__file__).resolve().parents[2]
     for mod in ("services/gcs/field.py", "services/gcs/timeline.py", "services/gcs/station.py",
                 "services/gcs/sensing.py", "simulators/sea/truth.py", "services/flow_fit/fit.py",
+                "services/flow_fit/interpolate.py", "services/flow_fit/residual.py", "services/flow_fit/windows.py",
                 "shared/leeway.py", "shared/wind.py", "simulators/sea/wind.py", "simulators/mission/run.py"):
         p = root / mod
         if p.exists():

@@ -1,0 +1,92 @@
+"""Inverse-distance weighting of the drifters' velocities, and its blend with the fitted
+surrogate. Pure numerics, ENU metres, m/s.
+
+IDW (Shepard 1968): w(x) = sum_i k_i w_i / sum_i k_i, k_i = 1 / max(|x - x_i|, 1 m)^p,
+with the power p chosen by leave-one-drifter-out cross-validation on the fitting
+drifters (the RMS vector error of drifter i predicted from the others). On the grid its
+component normal to the coast is removed near the coast (the same operator as the
+``projected`` correction, services.flow_fit.residual.ProjectedGP.ops: no flow through
+the coast, free along it) and it is 0 on land.
+
+The blend (``flow.fit_idw_weight`` = w): estimate = (1 - w) x (surrogate + correction)
++ w x IDW, a forecast combination of two estimators whose errors are only partly
+correlated (the surrogate's structure away from the drifters, IDW's nearest-drifter
+locality); Bates & Granger 1969, and Clemen 1989 on why a fixed weight chosen once tends
+to beat one estimated per case from few data. The weight was chosen on a tuning set of
+truth flows disjoint from the ones the bench reports (docs/flowfit.md).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+from shared.domain import SeaGrid
+
+IDW_POWERS = (1.0, 1.5, 2.0, 3.0, 4.0)   # candidate powers p
+COAST_NORMAL_M = 100.0                   # e-folding distance of the coast-normal removal (as ProjectedGP)
+
+
+def idw_points(xs, ys, us, vs, power: float, X, Y) -> tuple[np.ndarray, np.ndarray]:
+    """IDW of the velocities (us, vs) m/s at (xs, ys) m, evaluated at points (X, Y) m
+    (any shape): (u, v) of X's shape."""
+    xs, ys, us, vs = (np.asarray(a, float) for a in (xs, ys, us, vs))
+    d2 = (np.asarray(X, float)[..., None] - xs) ** 2 + (np.asarray(Y, float)[..., None] - ys) ** 2
+    w = 1.0 / np.maximum(d2, 1.0) ** (float(power) / 2)
+    ws = w.sum(-1)
+    return (w * us).sum(-1) / ws, (w * vs).sum(-1) / ws
+
+
+def loo_choice(xs, ys, us, vs, field_fn: Callable, options) -> tuple[object, float]:
+    """The option whose field, built without drifter i, best predicts drifter i (RMS
+    vector error over the drifters, m/s): (option, score). ``field_fn(xs, ys, us, vs,
+    option, X, Y) -> (u, v)``."""
+    xs, ys, us, vs = (np.asarray(a, float) for a in (xs, ys, us, vs))
+    best: tuple[object, float] = (None, math.inf)
+    n = len(xs)
+    if n < 2:
+        return (options[0], math.nan)
+    for opt in options:
+        err = []
+        for i in range(n):
+            k = np.arange(n) != i
+            pu, pv = field_fn(xs[k], ys[k], us[k], vs[k], opt, xs[i:i + 1], ys[i:i + 1])
+            err.append((pu[0] - us[i]) ** 2 + (pv[0] - vs[i]) ** 2)
+        score = float(np.sqrt(np.mean(err)))
+        if score < best[1]:
+            best = (opt, score)
+    return best
+
+
+def idw_power_cv(xs, ys, us, vs, powers=IDW_POWERS) -> tuple[float, float]:
+    """(power, leave-one-drifter-out RMS error m/s) of the best power in ``powers``."""
+    p, score = loo_choice(xs, ys, us, vs, idw_points, tuple(powers))
+    return float(p), score
+
+
+def coast_consistent(grid: SeaGrid, u: np.ndarray, v: np.ndarray, X=None, Y=None) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) [ny, nx] on ``grid`` (or at points X, Y) with the component normal to the
+    coast removed near it and 0 on land."""
+    from services.flow_fit.residual import ProjectedGP
+
+    if X is None:
+        X, Y = grid.meshgrid()
+    shape = np.shape(X)
+    M = ProjectedGP(grid, 1.0, 0.0, coast_length_m=COAST_NORMAL_M).ops(X, Y)
+    w = np.stack([np.ravel(u), np.ravel(v)], -1)
+    out = np.einsum("nij,nj->ni", M, w)
+    return out[:, 0].reshape(shape), out[:, 1].reshape(shape)
+
+
+def idw_field(grid: SeaGrid, xs, ys, us, vs, power: float) -> tuple[np.ndarray, np.ndarray]:
+    """IDW on every cell of ``grid``, coast-consistent (``coast_consistent``), 0 on land."""
+    X, Y = grid.meshgrid()
+    u, v = idw_points(xs, ys, us, vs, power, X, Y)
+    return coast_consistent(grid, u, v)
+
+
+def idw_at(grid: SeaGrid, xs, ys, us, vs, power: float, X, Y) -> tuple[np.ndarray, np.ndarray]:
+    """The same at points (the samples), so that fitted values match the grid field."""
+    u, v = idw_points(xs, ys, us, vs, power, X, Y)
+    return coast_consistent(grid, u, v, np.asarray(X, float), np.asarray(Y, float))
