@@ -178,7 +178,7 @@ def _paired_ratio_ci(a, b, n_boot: int = 2000, seed: int = 0) -> list[float] | N
 
 
 def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget_s: float, budget_s, seed: int,
-              n_particles: int = 300, skip_paper: bool = False) -> dict:
+              n_particles: int = 300, skip_paper: bool = False, blend_weights: tuple[float, ...] = ()) -> dict:
     """Every method on one truth flow (module docstring); a dict of figures."""
     import copy
 
@@ -315,7 +315,12 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     methods["idw"] = {**score(np.where(grid.sea, iu, 0.0), np.where(grid.sea, iv, 0.0)),
                       "wall_s": time.perf_counter() - t0, "cv_power": power, "cv_score_mps": sc_idw}
     # the same with its coast-normal part removed near the coast (the IDW the blend uses)
-    methods["idw_coast"] = {**score(*idw_field(grid, xs, ys, us, vs, power)), "cv_power": power}
+    cu, cv = idw_field(grid, xs, ys, us, vs, power)
+    methods["idw_coast"] = {**score(cu, cv), "cv_power": power}
+    # the blend at other weights (how flow.fit_idw_weight was chosen, on tuning truths)
+    mu, mv = (r.u_model_mps, r.v_model_mps) if r.u_model_mps is not None else (r.u_mps, r.v_mps)
+    for w in blend_weights:
+        methods[f"blend_w{w:g}"] = score((1 - w) * mu + w * cu, (1 - w) * mv + w * cv)
     # Tried, not kept: a field that changes in time with the drifters' velocity trend
     # (the slope of the samples' straight lines, interpolated by the same IDW) added to
     # IDW and to the default. The slope is Lagrangian (Du/Dt along each drifter's path),
@@ -355,6 +360,11 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--budget-s", type=float, default=None, help="default fit's trust-region budget")
     ap.add_argument("--paper-budget-s", type=float, default=30.0, help="plain PSO budget (the paper: 600)")
     ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--first-truth", type=int, default=0,
+                    help="index of the first truth (truth_overrides); 16 starts the tuning truths on which "
+                         "flow.fit_idw_weight was chosen, disjoint from the reported 0..15")
+    ap.add_argument("--blend-weights", default="",
+                    help="also score the blend (1 - w) model + w IDW at these weights, e.g. 0,0.25,0.5,0.75,1")
     ap.add_argument("--particles", type=int, default=300, help="particles per validation drifter (calibration)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default=None, help="also write the JSON here")
@@ -363,11 +373,13 @@ def main(argv: list[str]) -> int:
     t = scenario.clock_to_unix(args.t) if args.t else scenario.missions[0].start_s
     out: dict = {"bench": "flowfit", "load_average_1min_at_start": _load(), "scenario": scenario.name,
                  "deployment": args.deployment, "t_valid": scenario.unix_to_clock(t), "truths": args.truths,
+                 "first_truth": args.first_truth,
                  "paper_budget_s": args.paper_budget_s, "cpu_count": __import__("os").cpu_count(), "per_truth": []}
     t_all = time.perf_counter()
-    for i in range(args.truths):
+    weights = tuple(float(w) for w in args.blend_weights.split(",") if w.strip())
+    for i in range(args.first_truth, args.first_truth + args.truths):
         r = run_truth(scenario, truth_overrides(i), args.deployment, t, args.paper_budget_s, args.budget_s,
-                      args.seed + i, args.particles, args.skip_paper)
+                      args.seed + i, args.particles, args.skip_paper, weights)
         r["load_average_1min"] = _load()
         out["per_truth"].append(r)
         print(json.dumps(_jsonable({"truth": i, **{m: {k: v for k, v in d.items() if "error" in k or "rmse" in k}
