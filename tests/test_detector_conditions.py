@@ -43,10 +43,15 @@ def test_a_board_missed_in_one_image_is_still_found_per_object_and_a_lone_false_
     assert s["tp_image"] < s["n_gt_image"]                          # ... but missed per image
     assert s["false_objects"] == 1 and s["false_objects_not_suspicious"] == 0   # seen once, covered twice
     assert s["area_m2"] == pytest.approx(95.0 * 53.4, rel=0.02)
-    # the same false alarm in two overlapping images is one false object, not suspicious
+    # the same false alarm in two of the three images covering it is one false object, still
+    # suspicious (LR = r/q (1-r)/(1-q) = 0.43: the first view is the prior's); in all three
+    # (a persistent clutter object) it is not
     frames[2] = _frame(PASS_SPACING_M, boards, {0, 1}, false_at=[(-30.0, -5.0)])
     s = score_pass(CAM, frames, 0.5, recall=0.9)
-    assert s["fp_image"] == 2 and s["false_objects"] == 1 and s["false_objects_not_suspicious"] == 1
+    assert s["fp_image"] == 2 and s["false_objects"] == 1 and s["false_objects_not_suspicious"] == 0
+    frames[0] = _frame(-PASS_SPACING_M, boards, {1}, false_at=[(-30.0, -5.0)])
+    s = score_pass(CAM, frames, 0.5, recall=0.9)
+    assert s["fp_image"] == 3 and s["false_objects"] == 1 and s["false_objects_not_suspicious"] == 1
     # a box off a board (IoU < 0.5) where that image missed the board joins the board's object: no false object
     frames = [_frame(-PASS_SPACING_M, boards, {0, 1}), _frame(0.0, boards, {1}, false_at=[(0.4, 0.4)]),
               _frame(PASS_SPACING_M, boards, {0, 1})]

@@ -23,17 +23,27 @@ def _pass(fuser: ObjectFuser, uav: int, t0: float, x0: float, y: float, n: int, 
     return out
 
 
-def test_a_board_seen_in_every_covering_image_is_one_strong_object():
+def test_a_board_seen_in_every_covering_image_is_one_object_strong_when_seen_again():
     f = ObjectFuser(FusionConfig(recall=0.9))
     caps = _pass(f, 1, 0.0, -60.0, 0.0, 16)
     covering = [c for c in caps if abs(c[2] - 0.0) < 53.4 / 2 - 3.0]        # along-track half length
-    assert len(covering) >= 2
+    assert len(covering) == 2
     rng = np.random.default_rng(0)
     ids = {f.add_detection(f"d{k}", cid, 1, t, "target", 0.8, rng.normal(0, 2), rng.normal(0, 2))
            for k, (cid, t, _) in enumerate(covering)}
     assert len(ids) == 1
     (o,) = f.scored()
     assert len(o.views) == len(covering) and o.seen == o.covering == len(covering)
+    # the first view made the object (its evidence is the prior pi = 0.5); the second is r / q = 3
+    assert o.likelihood_ratio == pytest.approx(0.9 / 0.3) and o.p_real == pytest.approx(0.75)
+    assert o.state == "candidate"
+    # a second pass sees it in both its images again: LR = 3^3, P(real) 0.96
+    caps2 = _pass(f, 2, 100.0, -60.0, 0.0, 16)
+    for k, (cid, t, x) in enumerate(caps2):
+        if abs(x) < 53.4 / 2 - 3.0:
+            f.add_detection(f"e{k}", cid, 2, t, "target", 0.8, rng.normal(0, 2), rng.normal(0, 2))
+    (o,) = f.scored()
+    assert o.seen == o.covering == 4 and o.likelihood_ratio == pytest.approx(27.0)
     assert o.state == "strong" and o.p_real >= 0.85
     assert abs(o.x_m) < 3 and abs(o.y_m) < 3
 
@@ -46,7 +56,7 @@ def test_seen_once_when_the_overlapping_images_saw_nothing_is_suspicious():
     f.add_detection("glint", cid, 1, t, "target", 0.6, 1.0, 0.0)
     (o,) = f.scored()
     assert o.seen == 1 and o.covering == len(covering) == 2        # a pass covers a point about twice
-    assert o.state == "suspicious" and o.likelihood_ratio == pytest.approx(0.9 / 0.3 * 0.1 / 0.7)
+    assert o.state == "suspicious" and o.likelihood_ratio == pytest.approx(0.1 / 0.7)   # the other image's miss
     _pass(f, 2, 100.0, -60.0, 0.0, 16)                              # a second pass sees nothing there either
     (o,) = f.scored()
     assert o.covering == 4 and o.p_real < 0.01
@@ -151,8 +161,8 @@ def test_the_score_likelihood_is_one_piece_of_evidence_per_object():
     assert one_view(0.46, plain).state == one_view(0.8, plain).state == "candidate"   # overlap alone: alike
     low, high = one_view(0.46, cfg), one_view(0.8, cfg)
     assert low.state == "suspicious" and high.state == "candidate"     # a high score does not raise LR ...
-    assert low.likelihood_ratio == pytest.approx(0.9 / 0.3 * lk.ratio(0.46))
-    assert high.likelihood_ratio == pytest.approx(0.9 / 0.3)
+    assert low.likelihood_ratio == pytest.approx(lk.ratio(0.46))      # no other image: the score alone
+    assert high.likelihood_ratio == pytest.approx(1.0)
     raising = dataclasses.replace(cfg, score_raises=True)               # ... unless asked to
     assert one_view(0.8, raising).state == "strong" and one_view(0.46, raising).state == "suspicious"
     # two views: the ratio of their mean score, once
@@ -163,7 +173,7 @@ def test_the_score_likelihood_is_one_piece_of_evidence_per_object():
     f.add_detection("d2", "b", 1, 3.0, "target", 0.7, 1.0, 0.0)
     (o,) = f.scored()
     assert o.seen == o.covering == 2
-    assert o.likelihood_ratio == pytest.approx((0.9 / 0.3) ** 2 * min(lk.ratio(0.6), 1.0))
+    assert o.likelihood_ratio == pytest.approx((0.9 / 0.3) * min(lk.ratio(0.6), 1.0))
 
 
 def test_score_likelihood_fit_recovers_a_logistic_law():

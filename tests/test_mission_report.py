@@ -102,5 +102,6 @@ def test_objects_fused_with_their_views_and_scored_per_image_and_per_object():
     gj = detections_geojson(rec, SC, fuser)
     assert len(gj["features"]) == 2
     board = next(f["properties"] for f in gj["features"] if len(f["properties"]["views"]) > 1)
-    assert board["seen"] == board["covering"] == len(covering) and board["state"] == "strong"
+    # both images of the pass: the second view is r / q = 3 on the prior 0.5 (P(real) 0.75)
+    assert board["seen"] == board["covering"] == len(covering) == 2 and board["state"] == "candidate"
     assert "<Point>" in kml(gj, tracks_geojson(SC, rec), "t")

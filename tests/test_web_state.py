@@ -262,7 +262,8 @@ def test_detections_fuse_into_objects_decided_once(scenario, pic):
     assert len(objs) == 2
     board = next(o for o in objs.values() if o["n_views"] == 2)
     assert set(board["views"]) == {d1, d2} and board["seen"] == board["covering"] == 2
-    assert board["state"] != "suspicious" and board["p_real"] > 0.8 and abs(board["x"]) < 2   # r = 0.68: LR 5.1
+    # r = 0.68: the second view's LR r / q = 2.27 on the prior 0.5
+    assert board["state"] != "suspicious" and board["p_real"] == pytest.approx(0.694, abs=0.01) and abs(board["x"]) < 2
     other = next(o for o in objs.values() if o["n_views"] == 1)
     assert other["views"] == [glint] and other["covering"] >= 1
     # the operator confirms the object: every view carries the decision

@@ -27,17 +27,22 @@ predicted position (at least ``edge_margin_m`` inside) had a chance to see it. W
 detector's per-image recall r and the probability q that a false alarm recurs at the
 same place in another image (glint and foam move; a persistent clutter object does
 not), the likelihood ratio of "real" against "false alarm" after k detections in N
-covering images is
+covering images is that of the images beyond the first detection, the one that made the
+object:
 
-    LR = (r / q)^k * ((1 - r) / (1 - q))^(N - k),
+    LR = (r / q)^(k - 1) * ((1 - r) / (1 - q))^(N - k),
 
-and the posterior P(real) = pi LR / (pi LR + 1 - pi), with pi the prior that a first
-detection is real (the detector's per-image precision; the demo measured about 0.5).
-A pass covers a point about 2.2 times (53.4 m along track, 24 m between images): seen
-once when the other image of the pass saw nothing gives LR = 0.43 for r = 0.9, q = 0.3,
-once in two passes 0.009; seen in both images of a pass gives LR = 9, P(real) = 0.9 ("strong").
-``state`` is "strong" when P(real) >= ``strong``, "suspicious" when LR < ``suspicious_lr``
-(the misses outweigh the views), else "candidate". The per-image recall and precision are the detector's
+and the posterior P(real) = pi LR / (pi LR + 1 - pi), with pi = P(real | one detection),
+the detector's per-image precision (the demo measured about 0.5): the first view's own
+evidence is in pi already, and counting its r / q again would count it twice (Bayes'
+rule, sequential updating: each covering image enters once). A pass covers a point about
+2.2 times (53.4 m along track, 24 m between images): seen once when the other image of the
+pass saw nothing gives LR = 0.14 for r = 0.9, q = 0.3, once in two passes (four covering
+images) 0.003; seen once and covered by no other image LR = 1 (P(real) = pi); seen in both
+images of a pass LR = 3, P(real) = 0.75; in three covering images, all three, LR = 9,
+P(real) = 0.9 ("strong"). ``state`` is "strong" when P(real) >= ``strong``, "suspicious"
+when LR < ``suspicious_lr`` (the other images and the score speak against it 2:1), else
+"candidate". The per-image recall and precision are the detector's
 measured figures (services/detector/weights/metrics.json) or the paper's.
 
 Evidence from the score (``FusionConfig.score_likelihood``, when the detector's metrics
@@ -435,7 +440,9 @@ class ObjectFuser:
         covering += missing
         seen += missing
         o.covering, o.seen = covering, seen
-        log_lr = seen * math.log(c.recall / c.recur_false) + (covering - seen) * math.log((1 - c.recall) / (1 - c.recur_false))
+        # the first view made the object (its evidence is the prior pi): the others count
+        log_lr = (max(seen - 1, 0) * math.log(c.recall / c.recur_false)
+                  + (covering - seen) * math.log((1 - c.recall) / (1 - c.recur_false)))
         if c.score_likelihood and o.views:
             g = c.score_ratio(o.cls, float(np.mean([w.score for w in o.views])))
             log_lr += math.log(g if c.score_raises else min(g, 1.0))

@@ -313,7 +313,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seeds", default="1..40", help="A..B inclusive")
     ap.add_argument("--flow", choices=("auto", "fit", "truth"), default="truth",
                     help="flow estimate (default truth: the truth current sampled per T_u window, shared by "
-                         "all seeds; fit: the PSO fit per window, cached per case)")
+                         "all seeds; fit: the default flow fit per window, cached per case)")
     ap.add_argument("--duration-s", type=float, default=None, help="search duration (default: the mission's)")
     ap.add_argument("--workers", type=int, default=1, help="processes (at most 2 on a shared machine)")
     ap.add_argument("--cache-dir", default=None, help="presearch cache (default: valun simulate's)")
