@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from shared.scenario import load_scenario
-from services.flow_fit.interpolate import (coast_consistent, idw_at, idw_field, idw_points, idw_power_cv,
+from services.flow_fit.interpolate import (coast_consistent, idw_field, idw_points, idw_power_cv,
                                            loo_choice)
 
 
@@ -67,6 +67,6 @@ def test_idw_on_the_grid_has_no_flow_through_the_coast_and_none_on_land(scenario
     us, vs = np.array([0.1, 0.0, -0.05]), np.array([0.02, 0.06, 0.0])
     gu, gv = idw_field(g, xs, ys, us, vs, 2.0)
     j, i = g.cell_index(X[200, 180], Y[200, 180])
-    pu, pv = idw_at(g, xs, ys, us, vs, 2.0, np.array([X[200, 180]]), np.array([Y[200, 180]]))
+    pu, pv = idw_field(g, xs, ys, us, vs, 2.0, np.array([X[200, 180]]), np.array([Y[200, 180]]))
     if g.sea[j, i]:
         assert pu[0] == pytest.approx(gu[200, 180], abs=1e-9) and pv[0] == pytest.approx(gv[200, 180], abs=1e-9)

@@ -128,7 +128,7 @@ def fitted(scenario):
 
 
 def test_default_estimate_blends_the_model_with_idw_of_the_fitting_drifters(scenario, fitted):
-    from services.flow_fit.interpolate import idw_at, idw_field
+    from services.flow_fit.interpolate import idw_field
 
     truth, t, res = fitted
     g = scenario.grid
@@ -141,7 +141,7 @@ def test_default_estimate_blends_the_model_with_idw_of_the_fitting_drifters(scen
     np.testing.assert_allclose(res.v_mps, np.where(g.sea, (1 - w) * res.v_model_mps + w * iv, 0.0), atol=1e-12)
     assert np.all(res.u_mps[~g.sea] == 0)
     # the fitted values are the blend's at the samples, and E_d is theirs
-    su, sv = idw_at(g, s.x_m[fit], s.y_m[fit], s.ve_mps[fit], s.vn_mps[fit], res.idw_power, s.x_m, s.y_m)
+    su, sv = idw_field(g, s.x_m[fit], s.y_m[fit], s.ve_mps[fit], s.vn_mps[fit], res.idw_power, s.x_m, s.y_m)
     du = res.fitted_ve_mps[fit] - s.ve_mps[fit]
     dv = res.fitted_vn_mps[fit] - s.vn_mps[fit]
     assert res.E_d_mps == pytest.approx(np.sqrt(np.mean(np.concatenate([du, dv]) ** 2) * 2))

@@ -728,7 +728,7 @@ def _blend_idw(res: FitResult, grid, fit_s: DrifterSamples, w: float) -> None:
     stays the surrogate ensemble's (IDW has no error model of its own: a declared
     approximation whose calibration the bench measures, with D's measured drift error on
     top); the ensemble's mean offset scales with 1 - w."""
-    from services.flow_fit.interpolate import idw_at, idw_field, idw_power_cv
+    from services.flow_fit.interpolate import idw_field, idw_power_cv
 
     if w <= 0.0:
         return
@@ -741,7 +741,7 @@ def _blend_idw(res: FitResult, grid, fit_s: DrifterSamples, w: float) -> None:
     res.u_model_mps, res.v_model_mps = res.u_mps, res.v_mps
     res.u_mps = np.where(grid.sea, (1.0 - w) * res.u_mps + w * iu, 0.0)
     res.v_mps = np.where(grid.sea, (1.0 - w) * res.v_mps + w * iv, 0.0)
-    su, sv = idw_at(grid, xs, ys, us, vs, power, s.x_m, s.y_m)
+    su, sv = idw_field(grid, xs, ys, us, vs, power, s.x_m, s.y_m)
     res.fitted_ve_mps = (1.0 - w) * res.fitted_ve_mps + w * su
     res.fitted_vn_mps = (1.0 - w) * res.fitted_vn_mps + w * sv
     if res.ens_mean_du_mps is not None:

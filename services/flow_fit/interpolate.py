@@ -79,14 +79,11 @@ def coast_consistent(grid: SeaGrid, u: np.ndarray, v: np.ndarray, X=None, Y=None
     return out[:, 0].reshape(shape), out[:, 1].reshape(shape)
 
 
-def idw_field(grid: SeaGrid, xs, ys, us, vs, power: float) -> tuple[np.ndarray, np.ndarray]:
-    """IDW on every cell of ``grid``, coast-consistent (``coast_consistent``), 0 on land."""
-    X, Y = grid.meshgrid()
+def idw_field(grid: SeaGrid, xs, ys, us, vs, power: float, X=None, Y=None) -> tuple[np.ndarray, np.ndarray]:
+    """IDW, coast-consistent (``coast_consistent``), 0 on land: on every cell of ``grid``
+    [ny, nx], or at points (X, Y) m (the samples: the fitted values match the grid field)."""
+    if X is None:
+        X, Y = grid.meshgrid()
+    X, Y = np.asarray(X, float), np.asarray(Y, float)
     u, v = idw_points(xs, ys, us, vs, power, X, Y)
-    return coast_consistent(grid, u, v)
-
-
-def idw_at(grid: SeaGrid, xs, ys, us, vs, power: float, X, Y) -> tuple[np.ndarray, np.ndarray]:
-    """The same at points (the samples), so that fitted values match the grid field."""
-    u, v = idw_points(xs, ys, us, vs, power, X, Y)
-    return coast_consistent(grid, u, v, np.asarray(X, float), np.asarray(Y, float))
+    return coast_consistent(grid, u, v, X, Y)
