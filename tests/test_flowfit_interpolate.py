@@ -70,3 +70,30 @@ def test_idw_on_the_grid_has_no_flow_through_the_coast_and_none_on_land(scenario
     pu, pv = idw_field(g, xs, ys, us, vs, 2.0, np.array([X[200, 180]]), np.array([Y[200, 180]]))
     if g.sea[j, i]:
         assert pu[0] == pytest.approx(gu[200, 180], abs=1e-9) and pv[0] == pytest.approx(gv[200, 180], abs=1e-9)
+
+
+def test_idw_held_out_errors_are_the_leave_one_out_residuals():
+    from services.flow_fit.interpolate import idw_held_out_errors, idw_points
+
+    rng = np.random.default_rng(2)
+    xs, ys = rng.uniform(0, 2000, 7), rng.uniform(0, 2000, 7)
+    us, vs = rng.normal(0, 0.1, 7), rng.normal(0, 0.1, 7)
+    e = idw_held_out_errors(xs, ys, us, vs, 2.0)
+    k = np.arange(7) != 3
+    pu, pv = idw_points(xs[k], ys[k], us[k], vs[k], 2.0, xs[3:4], ys[3:4])
+    assert np.allclose(e[3], (us[3] - pu[0], vs[3] - pv[0]))
+
+
+def test_blend_weight_cv_follows_the_held_out_errors_and_shrinks_to_the_prior():
+    from services.flow_fit.interpolate import blend_weight_cv
+
+    rng = np.random.default_rng(5)
+    n = 9
+    small, big = rng.normal(0, 0.002, (n, 2)), rng.normal(0, 0.05, (n, 2))
+    assert blend_weight_cv(small, big, 0.5)[0] == 0.0        # the model far better: no IDW
+    assert blend_weight_cv(big, small, 0.5)[0] == 1.0        # IDW far better: IDW alone
+    # errors of one size and independent: the mean is best, the prior among the near-best
+    a, b = rng.normal(0, 0.02, (n, 2)), rng.normal(0, 0.02, (n, 2))
+    w, scores = blend_weight_cv(a, b, 0.5)
+    assert w == 0.5 and set(scores) == {0.0, 0.25, 0.5, 0.75, 1.0}
+    assert blend_weight_cv(a[:2], b[:2], 0.25)[0] == 0.25    # too few drifters to choose: the prior

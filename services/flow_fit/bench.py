@@ -321,6 +321,10 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     mu, mv = (r.u_model_mps, r.v_model_mps) if r.u_model_mps is not None else (r.u_mps, r.v_mps)
     for w in blend_weights:
         methods[f"blend_w{w:g}"] = score((1 - w) * mu + w * cu, (1 - w) * mv + w * cv)
+    if blend_weights and math.isfinite(r.idw_weight_cv):
+        # the weight chosen per window by leave-one-drifter-out CV (interpolate.blend_weight_cv; tried)
+        w = r.idw_weight_cv
+        methods["blend_cv"] = {**score((1 - w) * mu + w * cu, (1 - w) * mv + w * cv), "idw_weight": w}
     # Tried, not kept: a field that changes in time with the drifters' velocity trend
     # (the slope of the samples' straight lines, interpolated by the same IDW) added to
     # IDW and to the default. The slope is Lagrangian (Du/Dt along each drifter's path),

@@ -330,6 +330,7 @@ class FitResult:
     var_at_samples: np.ndarray | None = None    # (var_u + var_v) of the estimate at each sample, (m/s)^2
     idw_weight: float = 0.0                     # w of the blend with IDW (services.flow_fit.interpolate)
     idw_power: float = math.nan                 # IDW's cross-validated power p
+    idw_weight_cv: float = math.nan             # the weight leave-one-drifter-out CV would choose (interpolate.blend_weight_cv)
     u_model_mps: np.ndarray | None = None       # surrogate + correction before the blend (None: w = 0)
     v_model_mps: np.ndarray | None = None
 
@@ -454,6 +455,7 @@ class CvChoice:
     table: list[tuple[float, float, float, str, float]] = field(default_factory=list)
     kind: str = "stream"       # the correction: "stream" (StreamGP) or "projected" (ProjectedGP)
     weight: float = 1.0        # the surrogate's weight alpha in the estimate alpha w_s + correction
+    held_out_err_mps: np.ndarray | None = None   # [n, 2] measured - predicted (E, N) at each drifter, left out
 
     def gp(self, grid):
         """The chosen correction's prior on ``grid``."""
@@ -513,6 +515,7 @@ def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBD
     w_meas = np.concatenate([np.asarray(s.ve_mps, float), np.asarray(s.vn_mps, float)])
     table = []
     sq_err: dict[int, np.ndarray] = {}     # per-drifter squared held-out error of each candidate
+    vec_err: dict[int, np.ndarray] = {}    # and the error vectors [n, 2] (measured - predicted)
     sig_of = {}
     done_zero = False
     # unit-spread prior covariances at the drifters (each prior scales with sigma^2)
@@ -542,12 +545,15 @@ def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBD
                                          np.eye(2 * n))
                     KR = Kinv @ held_a.T
                     err = np.empty(n)
+                    vec = np.empty((n, 2))
                     for i in range(n):
                         idx = [i, n + i]
                         d = np.linalg.solve(Kinv[np.ix_(idx, idx)], KR[idx, i])
                         err[i] = float(d @ d)
+                        vec[i] = d
                     table.append((lam_a, float(L), float(np.sqrt(err.mean())), kind, float(alpha)))
                     sq_err[len(table) - 1] = err
+                    vec_err[len(table) - 1] = vec
     # the weight: the largest alpha whose best mean squared held-out error is within one
     # standard error of the overall best (the one-standard-error rule, Hastie, Tibshirani
     # & Friedman 2009, sec. 7.10): the surrogate is shrunk only when the held-out drifters
@@ -559,8 +565,10 @@ def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBD
     rows = [t for t in table if t[4] == alpha]
     best = min(t[2] for t in rows)
     ok = [t for t in rows if t[2] <= 1.02 * best]
-    lam, L, score, kind, alpha = max(ok, key=lambda t: (t[0], t[3] == "stream", t[1]))
-    return CvChoice(lam, L, sig_of[(lam, alpha)], score, table, kind, alpha)
+    chosen = max(ok, key=lambda t: (t[0], t[3] == "stream", t[1]))
+    lam, L, score, kind, alpha = chosen
+    return CvChoice(lam, L, sig_of[(lam, alpha)], score, table, kind, alpha,
+                    held_out_err_mps=vec_err[next(k for k, t in enumerate(table) if t is chosen)])
 
 
 def _trust_region(model: FlowModel, fit_obj: "_Objective", lam: float, b_c, sols, deadline: float, delta: float,
@@ -728,7 +736,7 @@ def _blend_idw(res: FitResult, grid, fit_s: DrifterSamples, w: float) -> None:
     stays the surrogate ensemble's (IDW has no error model of its own: a declared
     approximation whose calibration the bench measures, with D's measured drift error on
     top); the ensemble's mean offset scales with 1 - w."""
-    from services.flow_fit.interpolate import idw_field, idw_power_cv
+    from services.flow_fit.interpolate import blend_weight_cv, idw_field, idw_held_out_errors, idw_power_cv
 
     if w <= 0.0:
         return
@@ -737,6 +745,9 @@ def _blend_idw(res: FitResult, grid, fit_s: DrifterSamples, w: float) -> None:
     s = res.samples
     xs, ys, us, vs = fit_s.x_m, fit_s.y_m, fit_s.ve_mps, fit_s.vn_mps
     power, _ = idw_power_cv(xs, ys, us, vs)
+    cv = getattr(res, "cv", None)
+    if cv is not None and cv.held_out_err_mps is not None and len(cv.held_out_err_mps) == len(xs):
+        res.idw_weight_cv = blend_weight_cv(cv.held_out_err_mps, idw_held_out_errors(xs, ys, us, vs, power), w)[0]
     iu, iv = idw_field(grid, xs, ys, us, vs, power)
     res.u_model_mps, res.v_model_mps = res.u_mps, res.v_mps
     res.u_mps = np.where(grid.sea, (1.0 - w) * res.u_mps + w * iu, 0.0)

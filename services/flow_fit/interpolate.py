@@ -25,6 +25,7 @@ import numpy as np
 from shared.domain import SeaGrid
 
 IDW_POWERS = (1.0, 1.5, 2.0, 3.0, 4.0)   # candidate powers p
+BLEND_WEIGHTS = (0.0, 0.25, 0.5, 0.75, 1.0)   # candidate IDW weights of ``blend_weight_cv``
 COAST_NORMAL_M = 100.0                   # e-folding distance of the coast-normal removal (as ProjectedGP)
 
 
@@ -87,3 +88,34 @@ def idw_field(grid: SeaGrid, xs, ys, us, vs, power: float, X=None, Y=None) -> tu
     X, Y = np.asarray(X, float), np.asarray(Y, float)
     u, v = idw_points(xs, ys, us, vs, power, X, Y)
     return coast_consistent(grid, u, v, X, Y)
+
+
+def idw_held_out_errors(xs, ys, us, vs, power: float) -> np.ndarray:
+    """[n, 2] measured - predicted velocity (E, N) m/s at each drifter from IDW of the others."""
+    xs, ys, us, vs = (np.asarray(a, float) for a in (xs, ys, us, vs))
+    n = len(xs)
+    out = np.zeros((n, 2))
+    for i in range(n):
+        k = np.arange(n) != i
+        pu, pv = idw_points(xs[k], ys[k], us[k], vs[k], power, xs[i:i + 1], ys[i:i + 1])
+        out[i] = (us[i] - pu[0], vs[i] - pv[0])
+    return out
+
+
+def blend_weight_cv(model_err: np.ndarray, idw_err: np.ndarray, prior: float,
+                    weights=BLEND_WEIGHTS) -> tuple[float, dict[float, float]]:
+    """The IDW weight of the blend from leave-one-drifter-out errors [n, 2] of the model and
+    of IDW at the same drifters: the blend's held-out error is (1 - w) e_model + w e_idw;
+    among the weights whose mean squared error is within one standard error of the best
+    (Hastie, Tibshirani & Friedman 2009, sec. 7.10) the one nearest ``prior``. Returns
+    (w, {w: RMS held-out vector error m/s})."""
+    em, ei = np.asarray(model_err, float), np.asarray(idw_err, float)
+    n = len(em)
+    sq = {float(w): np.sum(((1.0 - w) * em + w * ei) ** 2, axis=1) for w in weights}
+    scores = {w: float(np.sqrt(e.mean())) for w, e in sq.items()}
+    if n < 3:
+        return float(prior), scores
+    best = min(sq, key=lambda w: sq[w].mean())
+    limit = float(sq[best].mean() + sq[best].std(ddof=1) / math.sqrt(n))
+    ok = [w for w in sq if sq[w].mean() <= limit]
+    return float(min(ok, key=lambda w: (abs(w - prior), w))), scores
