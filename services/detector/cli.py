@@ -6,6 +6,8 @@
   ``metrics.json`` beside them.
 - ``eval``: the same measurement for existing weights (``--write-metrics`` to update
   the metrics file that the scenario's sensing model reads).
+- ``train-verifier``: mines the detector's mistakes on coarse-scale tiles and trains the
+  second-stage crop verifier into its checkpoint (services.detector.verify).
 - ``serve``: the live detector service on the land unit (services.detector.service).
 """
 from __future__ import annotations
@@ -76,6 +78,53 @@ def _train(argv: list[str]) -> int:
     return 0
 
 
+def _train_verifier(argv: list[str]) -> int:
+    import torch
+
+    from services.detector import verify
+    from services.detector.tiling import WEIGHTS_PATH, Detector, thresholds_from
+    from shared.scenario import load_scenario
+
+    ap = argparse.ArgumentParser(prog="valun detector train-verifier")
+    ap.add_argument("--scenario", default="valun_bay")
+    ap.add_argument("--weights", default=str(WEIGHTS_PATH), help="the detector whose mistakes are mined")
+    ap.add_argument("--out", default="", help="checkpoint to write (default: --weights, in place)")
+    ap.add_argument("--tiles", type=int, default=6000, help="coarse-scale mining tiles (the last --val-share "
+                                                              "of them only choose tau)")
+    ap.add_argument("--val-share", type=float, default=0.2)
+    ap.add_argument("--hard-fraction", type=float, default=0.5)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--keep", type=float, default=verify.KEEP,
+                    help="tau: this quantile of p over the validation boards found at the operating threshold")
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    sc = load_scenario(a.scenario)
+    det = Detector(a.weights, threads=a.threads, workers=1, use_verifier=False)
+    ck = torch.load(a.weights, map_location="cpu", weights_only=False)
+    thr = thresholds_from(ck)["target"]
+    m = verify.mine(sc.camera, det, a.tiles, hard_fraction=a.hard_fraction, progress=lambda s: print(s, flush=True))
+    n_tr = int(round(a.tiles * (1.0 - a.val_share)))
+    part = lambda k: verify.Mined(m.crops[k], m.label[k], m.score[k], m.tile[k])  # noqa: E731
+    tr, va = part(m.tile < n_tr), part(m.tile >= n_tr)
+    net = verify.train_net(tr, steps=a.steps, lr=a.lr, seed=a.seed, progress=lambda s: print(s, flush=True))
+    p = verify.predict(net, va.crops)
+    tau = verify.choose_tau(p, va.label, va.score, thr, a.keep)
+    stats = verify.summary(p, va, tau, thr)
+    meta = {"command": "valun detector train-verifier " + " ".join(argv), "tiles": a.tiles, "train_tiles": n_tr,
+            "seeds": f"{verify.VERIFIER_SEED0}..{verify.VERIFIER_SEED0 + a.tiles - 1}",
+            "train_crops": {"boards": int(tr.label.sum()), "other": int((tr.label == 0).sum())},
+            "detector_threshold": thr, "keep_quantile": a.keep, "validation": stats}
+    ck["verifier"] = verify.Verifier(net, tau, meta=meta).to_checkpoint()
+    out = a.out or a.weights
+    torch.save(ck, out)
+    print(json.dumps({"tau": round(tau, 4), **meta}, indent=2), flush=True)
+    print(f"verifier written into {out}; re-measure with valun detector eval --write-metrics", flush=True)
+    return 0
+
+
 def _eval(argv: list[str]) -> int:
     from services.detector import evaluate
     from services.detector.tiling import METRICS_PATH, WEIGHTS_PATH
@@ -95,6 +144,8 @@ def _eval(argv: list[str]) -> int:
     ap.add_argument("--threshold", type=float, default=None, help="score threshold (default: the weights')")
     ap.add_argument("--write-metrics", action="store_true", help=f"write {METRICS_PATH.name} beside the weights")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-verifier", action="store_true",
+                    help="without the checkpoint's second-stage verifier (services.detector.verify)")
     ap.add_argument("--conditions", default="",
                     help="only the table per flight condition: WIDTH:ALT[:SEA[:GLINT[:CLUTTER]]],... (e.g. "
                          "1320:75:mixed,1320:75:mixed:strong,1320:75:mixed:mixed:hard; SEA mixed|calm|rough, "
@@ -119,6 +170,12 @@ def _eval(argv: list[str]) -> int:
     torch.set_num_threads(a.threads)
     sc = load_scenario(a.scenario)
     model, ck = load_model(a.weights)
+    from services.detector.verify import Verifier
+    verifier = None if a.no_verifier else Verifier.from_checkpoint(ck)
+    print(f"second-stage verifier: {'none' if verifier is None else f'tau {verifier.tau:.3f}'}", flush=True)
+    if a.write_metrics and a.no_verifier and ck.get("verifier"):
+        print("--write-metrics measures the weights as they are served: not with --no-verifier", file=sys.stderr)
+        return 2
     if a.conditions:
         from services.detector.tiling import thresholds_from
         conds = [evaluate.Condition.parse(item) for item in a.conditions.split(",")]
@@ -133,7 +190,8 @@ def _eval(argv: list[str]) -> int:
         fusion = {"lower": {}, "both": {"score_raises": True}, "none": {"score_likelihood": ()}}[a.score_evidence]
         seed0 = evaluate.CONDITIONS_SEED0 if a.condition_seed0 is None else a.condition_seed0
         rows = evaluate.measure_conditions(sc.camera, model, thr, conds, a.condition_frames, progress=print,
-                                           n_empty=n_empty, metrics=metrics, fusion=fusion, seed0=seed0)
+                                           n_empty=n_empty, metrics=metrics, fusion=fusion, seed0=seed0,
+                                           verifier=verifier)
         e0 = seed0 + evaluate.CONDITIONS_EMPTY_OFF
         table = {"rows": rows, "threshold": round(thr["target"], 4),
                  "set": f"passes of 3 images {evaluate.PASS_SPACING_M:g} m apart along track: "
@@ -162,11 +220,11 @@ def _eval(argv: list[str]) -> int:
         from services.detector.model import CLASSES
         from services.detector.tiling import thresholds_from
         thr = {c: a.threshold for c in CLASSES} if a.threshold is not None else thresholds_from(ck)
-        res = evaluate.evaluate_yolo(model, a.yolo, thr)
+        res = evaluate.evaluate_yolo(model, a.yolo, thr, verifier=verifier)
         print(json.dumps(res, indent=2))
         return 0
     metrics = evaluate.measure(sc.camera, model, n_frames=a.frames, progress=print, threshold=a.threshold,
-                               empty_per_full=a.empty_per_full, empty_per_sim=a.empty_per_sim)
+                               empty_per_full=a.empty_per_full, empty_per_sim=a.empty_per_sim, verifier=verifier)
     print(json.dumps(metrics, indent=2))
     if a.write_metrics:
         metrics["training"] = ck.get("meta", {})
@@ -180,11 +238,13 @@ def _eval(argv: list[str]) -> int:
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] not in ("train", "eval", "serve"):
-        print("usage: valun detector {train|eval|serve} [options]", file=sys.stderr)
+    if not argv or argv[0] not in ("train", "train-verifier", "eval", "serve"):
+        print("usage: valun detector {train|train-verifier|eval|serve} [options]", file=sys.stderr)
         return 2
     if argv[0] == "train":
         return _train(argv[1:])
+    if argv[0] == "train-verifier":
+        return _train_verifier(argv[1:])
     if argv[0] == "eval":
         return _eval(argv[1:])
     from services.detector.service import main as serve

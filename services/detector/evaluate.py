@@ -51,8 +51,13 @@ MIN_PRECISION = 0.9
 @dataclass
 class FrameResult:
     labels: list[Label]
-    dets: list            # tiling.Det, all above the low scoring floor
+    dets: list            # tiling.Det, all above the low scoring floor (after the verifier, if any)
     empty: bool = False   # an empty-sea frame (no labelled object)
+    first_stage: list | None = None   # the detector's own detections, before the verifier (None: no verifier)
+
+    def before_verifier(self) -> "FrameResult":
+        """The frame as the detector alone saw it (the operating thresholds are chosen there)."""
+        return self if self.first_stage is None else FrameResult(self.labels, self.first_stage, self.empty)
 
 
 @dataclass
@@ -112,13 +117,22 @@ def render_empty(camera: CameraSpec, seed: int, width_px: int | None = None, alt
 
 
 def run_frames(camera: CameraSpec, detector: Detector, seeds, width_px: int | None, score_floor: float = 0.05,
-               progress=None, empty: bool = False) -> list[FrameResult]:
+               progress=None, empty: bool = False, verifier=None) -> list[FrameResult]:
+    """Detections on rendered held-out frames; with a ``verifier`` (services.detector.verify)
+    the detector's own are kept as ``first_stage`` and the gated ones are ``dets`` (the
+    gate acts at the coarse scale only, as in tiling.Detector)."""
+    from services.detector.tiling import FINE_MAX_GSD_M
+
     out = []
     t0 = time.perf_counter()
     render = render_empty if empty else render_heldout
     for k, s in enumerate(seeds):
         img, labels, gsd = render(camera, s, width_px)
-        out.append(FrameResult(labels, detector.detect(img, gsd_m=gsd, score_min=score_floor), empty=empty))
+        dets = detector.detect(img, gsd_m=gsd, score_min=score_floor)
+        if verifier is not None and gsd > FINE_MAX_GSD_M:
+            out.append(FrameResult(labels, verifier.filter(img, dets, gsd), empty=empty, first_stage=dets))
+        else:
+            out.append(FrameResult(labels, dets, empty=empty))
         if progress and (k + 1) % 8 == 0:
             progress(f"  {k + 1}/{len(seeds)} {'empty' if empty else 'populated'} frames at {img.shape[1]} px "
                      f"({time.perf_counter() - t0:.0f} s)")
@@ -260,15 +274,16 @@ def summarize(stats: dict[str, ClassStats], thresholds: dict[str, float],
 
 
 def _split(camera: CameraSpec, det: Detector, seed0: int, n_full: int, n_sim: int, n_full_empty: int,
-           n_sim_empty: int, say) -> tuple[list[FrameResult], list[FrameResult]]:
+           n_sim_empty: int, say, verifier=None) -> tuple[list[FrameResult], list[FrameResult]]:
     """(full-resolution frames, simulator-width frames) of one split, populated + empty."""
     w_sim = camera.render_w_px
-    full = run_frames(camera, det, [seed0 + FULL_OFF + i for i in range(n_full)], None, progress=say)
+    v = verifier
+    full = run_frames(camera, det, [seed0 + FULL_OFF + i for i in range(n_full)], None, progress=say, verifier=v)
     full += run_frames(camera, det, [seed0 + FULL_EMPTY_OFF + i for i in range(n_full_empty)], None,
-                       progress=say, empty=True)
-    sim = run_frames(camera, det, [seed0 + SIM_OFF + i for i in range(n_sim)], w_sim, progress=say)
+                       progress=say, empty=True, verifier=v)
+    sim = run_frames(camera, det, [seed0 + SIM_OFF + i for i in range(n_sim)], w_sim, progress=say, verifier=v)
     sim += run_frames(camera, det, [seed0 + SIM_EMPTY_OFF + i for i in range(n_sim_empty)], w_sim,
-                      progress=say, empty=True)
+                      progress=say, empty=True, verifier=v)
     return full, sim
 
 
@@ -278,12 +293,17 @@ def _seeds(seed0: int, off: int, n: int) -> str:
 
 def measure(camera: CameraSpec, model, n_frames: int = DEFAULT_FRAMES, threshold: float | None = None,
             progress=None, sim_res: bool = True, empty_per_full: int = EMPTY_PER_FULL,
-            empty_per_sim: int = EMPTY_PER_SIM, sim_per_full: int = SIM_FRAMES_PER_FULL) -> dict:
+            empty_per_sim: int = EMPTY_PER_SIM, sim_per_full: int = SIM_FRAMES_PER_FULL, verifier=None) -> dict:
     """Choose the per-class thresholds on the validation split (full-resolution frames
     and frames at the simulator's width, populated and empty-sea, together: one detector
     serves both) and report the test split at full resolution (``boards`` and
     ``per_class``) and at the simulator's width (``sim_res``, ``boards_sim``).
-    ``threshold`` forces one threshold for all."""
+    ``threshold`` forces one threshold for all. ``verifier``: the checkpoint's second stage
+    (services.detector.verify.Verifier.from_checkpoint), None for none. The thresholds are
+    the detector's (chosen on its own detections, before the verifier: a cascade's stages
+    are set one after the other, and the verifier acts only at the coarse scale, so its
+    fewer false boards there must not lower the threshold both scales share); every figure
+    after that, the score likelihood included, is of the detections as served (after it)."""
     det = Detector.from_model(model)
     t0 = time.perf_counter()
     say = progress or (lambda *_: None)
@@ -292,15 +312,16 @@ def measure(camera: CameraSpec, model, n_frames: int = DEFAULT_FRAMES, threshold
     n_full_e, n_sim_e = empty_per_full * n_full, empty_per_sim * n_sim
     say(f"validation split: {n_full} populated + {n_full_e} empty full-resolution frames, "
         f"{n_sim} populated + {n_sim_e} empty at {w_sim} px")
-    val_full, val_sim = _split(camera, det, VAL_SEED0, n_full, n_sim, n_full_e, n_sim_e, say)
+    val_full, val_sim = _split(camera, det, VAL_SEED0, n_full, n_sim, n_full_e, n_sim_e, say, verifier)
     val_stats = match(val_full + val_sim)
     if threshold is None:
-        thresholds = {c: choose_threshold(val_stats[c]) for c in CLASSES}
+        first = match([f.before_verifier() for f in val_full + val_sim])
+        thresholds = {c: choose_threshold(first[c]) for c in CLASSES}
     else:
         thresholds = {c: float(threshold) for c in CLASSES}
     t_val = time.perf_counter() - t0
     say(f"operating thresholds {thresholds} ({t_val:.0f} s); test split")
-    test_full, test_sim = _split(camera, det, TEST_SEED0, n_full, n_sim, n_full_e, n_sim_e, say)
+    test_full, test_sim = _split(camera, det, TEST_SEED0, n_full, n_sim, n_full_e, n_sim_e, say, verifier)
 
     def describe(seed0: int, n: int, n_e: int, off: int, off_e: int, what: str) -> str:
         return (f"{n} populated + {n_e} empty-sea {what} frames from 75 m, seeds {_seeds(seed0, off, n)} "
@@ -319,7 +340,11 @@ def measure(camera: CameraSpec, model, n_frames: int = DEFAULT_FRAMES, threshold
         "threshold": b["threshold"],
         "thresholds": {c: round(t, 4) for c, t in thresholds.items()},
         "threshold_rule": f"per class on the validation split: highest recall at precision >= {MIN_PRECISION} "
-                          "(median threshold of that plateau), false positives on empty frames included",
+                          "(median threshold of that plateau), false positives on empty frames included; "
+                          "the detector's own detections (before the second-stage verifier)",
+        "verifier": (None if verifier is None else
+                     {"tau": round(float(verifier.tau), 4), "scale": "gsd > 2.6 cm/px (the simulator's images)",
+                      "meta": verifier.meta or {}}),
         "validation": {"seeds": f"full: {_seeds(VAL_SEED0, FULL_OFF, n_full)} populated, "
                                 f"{_seeds(VAL_SEED0, FULL_EMPTY_OFF, n_full_e)} empty; {w_sim} px: "
                                 f"{_seeds(VAL_SEED0, SIM_OFF, n_sim)} populated, "
@@ -352,11 +377,11 @@ def measure(camera: CameraSpec, model, n_frames: int = DEFAULT_FRAMES, threshold
     return metrics
 
 
-def evaluate_yolo(model, root: str, thresholds: dict[str, float]) -> dict:
+def evaluate_yolo(model, root: str, thresholds: dict[str, float], verifier=None) -> dict:
     """Precision/recall/AP per class on a user's labelled folder (native resolution)."""
     from services.detector.data import read_yolo
 
-    det = Detector.from_model(model)
+    det = Detector.from_model(model, verifier=verifier)
     frames = []
     for s in read_yolo(root):
         labels = [Label(CLASSES[int(c)], *map(float, b)) for b, c in zip(s.boxes, s.classes)]
@@ -529,7 +554,7 @@ def _pass_poses(heading_deg: float, n: int = 3) -> list[tuple[float, float]]:
 def measure_conditions(camera: CameraSpec, model, thresholds: dict[str, float], conditions: list,
                        n_frames: int, progress=None, n_empty: int | None = None,
                        metrics: dict | None = None, fusion: dict | None = None,
-                       seed0: int = CONDITIONS_SEED0) -> list[dict]:
+                       seed0: int = CONDITIONS_SEED0, verifier=None) -> list[dict]:
     """Figures per ``Condition`` (or a (width, altitude, sea) tuple) on passes of three
     images at ``PASS_SPACING_M`` (``score_pass``): ``n_frames`` populated scenes (seeds
     CONDITIONS_SEED0 + i: the same scenes in every condition, a paired comparison; the
@@ -543,10 +568,11 @@ def measure_conditions(camera: CameraSpec, model, thresholds: dict[str, float], 
     images of new sea a pass adds there. ``metrics`` (the model's metrics.json) gives the
     object fusion its score likelihoods, measured on the validation split; ``fusion``
     other FusionConfig fields (e.g. ``score_likelihood=()``: the overlap alone).
-    ``seed0``: another scene range (a tuning set that leaves the reported one unseen)."""
+    ``seed0``: another scene range (a tuning set that leaves the reported one unseen).
+    ``verifier``: as in ``measure``."""
     from shared.scenario import wilson_lower
 
-    det = Detector.from_model(model)
+    det = Detector.from_model(model, verifier=verifier)
     say = progress or (lambda *_: None)
     thr = thresholds["target"]
     n_empty = n_frames // 2 if n_empty is None else n_empty

@@ -54,7 +54,9 @@ one object (the same thing under the same light) score alike, so they are one pi
 evidence, not k. ``ScoreLikelihood``: a logistic fit of P(real | s) on the validation
 split, log g(s) = a + b s - log(n_real / n_false) (posterior odds over prior odds), clipped
 to [1 / G_MAX, G_MAX] against the fit's extrapolation from a few dozen false alarms.
-Without one (no metrics, or an older file) scores do not enter: the overlap alone.
+Without one (no metrics, an older file, or too few false alarms on the validation split to
+fit: the shipped weights' second-stage verifier, services.detector.verify, leaves 2 false
+boards there, so their "target" has none) scores do not enter: the overlap alone.
 By default a score can only lower LR (g capped at 1, ``score_raises`` False): the
 validation split's false alarms are the renderer's mixed look, and the false alarms that
 score like boards (fenders, pot buoys, a hull end-on: clutter the detector has seen too

@@ -12,6 +12,10 @@ Boats (several metres) are larger than the network's receptive field at 1.8 cm/p
 are found in a *coarse pass* over the frame resized to ~7 cm/px, the scale the network
 was trained on for boats (and the scale the UAV simulator renders at). Frames already
 at a coarse scale get one pass for every class.
+
+At the coarse scale the "target" detections then pass the second-stage verifier when the
+checkpoint carries one (services.detector.verify: a crop classifier trained on the
+detector's own false positives; ``Detector.verifier``, None for none).
 """
 from __future__ import annotations
 
@@ -29,6 +33,7 @@ import torch.nn.functional as F
 from torch.fx.experimental.optimization import fuse
 
 from services.detector.model import CLASSES, STRIDE, CenterNetSmall, model_from_checkpoint
+from services.detector.verify import Verifier
 
 log = logging.getLogger("valun.detector")
 WEIGHTS_PATH = Path(__file__).resolve().parent / "weights" / "detector.pt"
@@ -193,7 +198,7 @@ class Detector:
 
     def __init__(self, weights: str | Path | None = None, device: str | None = None, threads: int | None = None,
                  tile: int = 1056, overlap: int = 96, batch: int = 2, bf16: bool = False,
-                 workers: int | None = None) -> None:
+                 workers: int | None = None, use_verifier: bool = True) -> None:
         if threads:
             torch.set_num_threads(threads)
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -201,11 +206,15 @@ class Detector:
         ck = torch.load(path, map_location="cpu", weights_only=False)
         self.thresholds = thresholds_from(ck)
         self.weights_path = path
+        self.verifier = Verifier.from_checkpoint(ck) if use_verifier else None
         self._setup(model_from_checkpoint(ck), tile, overlap, batch, bf16, workers)
 
     @classmethod
-    def from_model(cls, model: CenterNetSmall, thresholds: dict[str, float] | float = 0.3, **kw) -> "Detector":
+    def from_model(cls, model: CenterNetSmall, thresholds: dict[str, float] | float = 0.3,
+                   verifier: Verifier | None = None, **kw) -> "Detector":
+        """A detector around an in-memory model (and optionally its second-stage ``verifier``)."""
         self = cls.__new__(cls)
+        self.verifier = verifier
         self.device = next(model.parameters()).device
         self.thresholds = thresholds_from({"thresholds": thresholds} if isinstance(thresholds, dict)
                                           else {"threshold": thresholds})
@@ -305,7 +314,8 @@ class Detector:
         if gsd_m is None or not math.isfinite(gsd_m) or gsd_m <= 0:
             gsd_m = 95.0 / w if w > 2600 else COARSE_GSD_M
         if gsd_m > FINE_MAX_GSD_M:
-            return self._pass(img, gsd_m, COARSE_BAND_M, COARSE_GSD_M, thr, None)
+            dets = self._pass(img, gsd_m, COARSE_BAND_M, COARSE_GSD_M, thr, None)
+            return dets if self.verifier is None else self.verifier.filter(img, dets, gsd_m)
         fine = self._pass(img, gsd_m, FINE_BAND_M, FINE_GSD_M, thr, SMALL_CLASSES)
         coarse = self._pass(img, gsd_m, COARSE_BAND_M, COARSE_GSD_M, thr, ("boat",))
         return sorted(fine + coarse, key=lambda d: -d.score)

@@ -7,7 +7,10 @@ services.detector.evaluate, never seen in training.
 
 The shipped weights: the base run ``valun detector train``, fine-tuned from it with hard
 negatives (``--init services/detector/weights/detector.pt --hard-fraction 0.5 --lr 1e-3
-...``: the exact commands are in services/detector/README.md).
+...``: the exact commands are in services/detector/README.md), then given the second-stage
+verifier (``valun detector train-verifier``, services.detector.verify). ``save`` writes a
+checkpoint without a verifier: one trained on another network's mistakes does not carry
+over to a re-trained or fine-tuned one.
 """
 from __future__ import annotations
 
