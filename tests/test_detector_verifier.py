@@ -81,6 +81,9 @@ def test_gate_drops_only_low_target_detections_and_round_trips_through_a_checkpo
     back = verify.Verifier.from_checkpoint({"verifier": v.to_checkpoint()})
     assert back.tau == 0.5 and np.allclose(back.probs(img, [(100.0, 80.0)], 0.072), v.probs(img, [(100.0, 80.0)], 0.072))
     assert verify.Verifier.from_checkpoint({}) is None
+    # at the fine scale (a full frame's 1.8 cm/px) the gate lets everything through
+    shut = verify.Verifier(verify.VerifierNet().eval(), tau=1.5)
+    assert shut.filter(img, dets, 0.018) == dets and shut.filter(img, dets, 0.072) == [dets[1]]
 
 
 def test_detector_applies_the_gate_at_the_coarse_scale_only():

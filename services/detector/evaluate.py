@@ -119,17 +119,15 @@ def render_empty(camera: CameraSpec, seed: int, width_px: int | None = None, alt
 def run_frames(camera: CameraSpec, detector: Detector, seeds, width_px: int | None, score_floor: float = 0.05,
                progress=None, empty: bool = False, verifier=None) -> list[FrameResult]:
     """Detections on rendered held-out frames; with a ``verifier`` (services.detector.verify)
-    the detector's own are kept as ``first_stage`` and the gated ones are ``dets`` (the
-    gate acts at the coarse scale only, as in tiling.Detector)."""
-    from services.detector.tiling import FINE_MAX_GSD_M
-
+    the detector's own are kept as ``first_stage`` and the gated ones are ``dets``
+    (``Verifier.filter`` acts at the coarse scale only, as in tiling.Detector)."""
     out = []
     t0 = time.perf_counter()
     render = render_empty if empty else render_heldout
     for k, s in enumerate(seeds):
         img, labels, gsd = render(camera, s, width_px)
         dets = detector.detect(img, gsd_m=gsd, score_min=score_floor)
-        if verifier is not None and gsd > FINE_MAX_GSD_M:
+        if verifier is not None:
             out.append(FrameResult(labels, verifier.filter(img, dets, gsd), empty=empty, first_stage=dets))
         else:
             out.append(FrameResult(labels, dets, empty=empty))

@@ -124,9 +124,12 @@ class Verifier:
 
     def filter(self, img: np.ndarray, dets: list, gsd_m: float) -> list:
         """``dets`` (tiling.Det, coordinates of ``img``) without the verifier's class's
-        detections whose p < tau."""
+        detections whose p < tau; at the fine scale (gsd_m <= tiling.FINE_MAX_GSD_M) all
+        of them, unchanged: the verifier acts only at the coarse scale."""
+        from services.detector.tiling import FINE_MAX_GSD_M
+
         idx = [i for i, d in enumerate(dets) if d.cls == self.cls]
-        if not idx:
+        if not idx or not gsd_m > FINE_MAX_GSD_M:
             return dets
         p = self.probs(img, [dets[i].center for i in idx], gsd_m)
         drop = {i for i, pi in zip(idx, p) if pi < self.tau}
