@@ -159,8 +159,10 @@ def test_a_lossy_link_still_delivers_reliable_messages(tmp_path):
         delivered = _udp_delivery(net, "pub", "land", tmp_path)
         assert 0.6 < delivered < 0.8, f"30 % loss link delivered {delivered:.2f} of datagrams"
         n_before = len(_received(sub))
-        time.sleep(3.0)
-        assert len(_received(sub)) > n_before + 10, "a lossy link must still deliver"
+        # 10 more messages (20 per s are sent): TCP's retransmission backoff can stall a 30 %
+        # loss link for a few seconds (a segment lost 4 times running: 0.2 + 0.4 + 0.8 + 1.6 s),
+        # so wait for them rather than counting a fixed 3 s window (it flaked under load)
+        assert eventually(lambda: len(_received(sub)) > n_before + 10, 15), "a lossy link must still deliver"
         net.clear("pub")
         assert _udp_delivery(net, "pub", "land", tmp_path) > 0.98
         _assert_complete(pub, sub)
