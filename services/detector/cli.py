@@ -82,7 +82,7 @@ def _train_verifier(argv: list[str]) -> int:
     import torch
 
     from services.detector import verify
-    from services.detector.tiling import WEIGHTS_PATH, Detector, thresholds_from
+    from services.detector.tiling import WEIGHTS_PATH, Detector
     from shared.scenario import load_scenario
 
     ap = argparse.ArgumentParser(prog="valun detector train-verifier")
@@ -103,8 +103,7 @@ def _train_verifier(argv: list[str]) -> int:
     torch.set_num_threads(a.threads)
     sc = load_scenario(a.scenario)
     det = Detector(a.weights, threads=a.threads, workers=1, use_verifier=False)
-    ck = torch.load(a.weights, map_location="cpu", weights_only=False)
-    thr = thresholds_from(ck)["target"]
+    thr = det.thresholds["target"]
     m = verify.mine(sc.camera, det, a.tiles, hard_fraction=a.hard_fraction, progress=lambda s: print(s, flush=True))
     n_tr = int(round(a.tiles * (1.0 - a.val_share)))
     part = lambda k: verify.Mined(m.crops[k], m.label[k], m.score[k], m.tile[k])  # noqa: E731
@@ -117,6 +116,7 @@ def _train_verifier(argv: list[str]) -> int:
             "seeds": f"{verify.VERIFIER_SEED0}..{verify.VERIFIER_SEED0 + a.tiles - 1}",
             "train_crops": {"boards": int(tr.label.sum()), "other": int((tr.label == 0).sum())},
             "detector_threshold": thr, "keep_quantile": a.keep, "validation": stats}
+    ck = torch.load(a.weights, map_location="cpu", weights_only=False)     # the detector's checkpoint, + verifier
     ck["verifier"] = verify.Verifier(net, tau, meta=meta).to_checkpoint()
     out = a.out or a.weights
     torch.save(ck, out)

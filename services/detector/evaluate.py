@@ -127,10 +127,8 @@ def run_frames(camera: CameraSpec, detector: Detector, seeds, width_px: int | No
     for k, s in enumerate(seeds):
         img, labels, gsd = render(camera, s, width_px)
         dets = detector.detect(img, gsd_m=gsd, score_min=score_floor)
-        if verifier is not None:
-            out.append(FrameResult(labels, verifier.filter(img, dets, gsd), empty=empty, first_stage=dets))
-        else:
-            out.append(FrameResult(labels, dets, empty=empty))
+        out.append(FrameResult(labels, dets if verifier is None else verifier.filter(img, dets, gsd), empty=empty,
+                               first_stage=None if verifier is None else dets))
         if progress and (k + 1) % 8 == 0:
             progress(f"  {k + 1}/{len(seeds)} {'empty' if empty else 'populated'} frames at {img.shape[1]} px "
                      f"({time.perf_counter() - t0:.0f} s)")

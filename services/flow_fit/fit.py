@@ -514,8 +514,7 @@ def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBD
     nv = noise_var(s)
     w_meas = np.concatenate([np.asarray(s.ve_mps, float), np.asarray(s.vn_mps, float)])
     table = []
-    sq_err: dict[int, np.ndarray] = {}     # per-drifter squared held-out error of each candidate
-    vec_err: dict[int, np.ndarray] = {}    # and the error vectors [n, 2] (measured - predicted)
+    vec_err: dict[int, np.ndarray] = {}    # per-candidate held-out error vectors [n, 2] (measured - predicted)
     sig_of = {}
     done_zero = False
     # unit-spread prior covariances at the drifters (each prior scales with sigma^2)
@@ -544,22 +543,17 @@ def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBD
                     Kinv = sla.cho_solve(sla.cho_factor(sigma * sigma * K1[(kind, L)] + N, lower=True),
                                          np.eye(2 * n))
                     KR = Kinv @ held_a.T
-                    err = np.empty(n)
-                    vec = np.empty((n, 2))
-                    for i in range(n):
-                        idx = [i, n + i]
-                        d = np.linalg.solve(Kinv[np.ix_(idx, idx)], KR[idx, i])
-                        err[i] = float(d @ d)
-                        vec[i] = d
-                    table.append((lam_a, float(L), float(np.sqrt(err.mean())), kind, float(alpha)))
-                    sq_err[len(table) - 1] = err
+                    vec = np.array([np.linalg.solve(Kinv[np.ix_([i, n + i], [i, n + i])], KR[[i, n + i], i])
+                                    for i in range(n)])
+                    table.append((lam_a, float(L), float(np.sqrt(np.mean(np.sum(vec ** 2, axis=1)))), kind,
+                                  float(alpha)))
                     vec_err[len(table) - 1] = vec
     # the weight: the largest alpha whose best mean squared held-out error is within one
     # standard error of the overall best (the one-standard-error rule, Hastie, Tibshirani
     # & Friedman 2009, sec. 7.10): the surrogate is shrunk only when the held-out drifters
     # say so beyond their own scatter
     k_best = min(range(len(table)), key=lambda k: table[k][2])
-    e_best = sq_err[k_best]
+    e_best = np.sum(vec_err[k_best] ** 2, axis=1)
     limit = float(e_best.mean() + e_best.std(ddof=1) / math.sqrt(n)) if n > 1 else float(e_best.mean())
     alpha = max(t[4] for t in table if t[2] ** 2 <= limit)
     rows = [t for t in table if t[4] == alpha]

@@ -39,22 +39,27 @@ def idw_points(xs, ys, us, vs, power: float, X, Y) -> tuple[np.ndarray, np.ndarr
     return (w * us).sum(-1) / ws, (w * vs).sum(-1) / ws
 
 
+def held_out_errors(xs, ys, us, vs, field_fn: Callable, option) -> np.ndarray:
+    """[n, 2] measured - predicted velocity (E, N) m/s at each drifter i from ``field_fn``
+    built without it: ``field_fn(xs, ys, us, vs, option, X, Y) -> (u, v)``."""
+    xs, ys, us, vs = (np.asarray(a, float) for a in (xs, ys, us, vs))
+    n = len(xs)
+    out = np.zeros((n, 2))
+    for i in range(n):
+        k = np.arange(n) != i
+        pu, pv = field_fn(xs[k], ys[k], us[k], vs[k], option, xs[i:i + 1], ys[i:i + 1])
+        out[i] = (us[i] - pu[0], vs[i] - pv[0])
+    return out
+
+
 def loo_choice(xs, ys, us, vs, field_fn: Callable, options) -> tuple[object, float]:
     """The option whose field, built without drifter i, best predicts drifter i (RMS
-    vector error over the drifters, m/s): (option, score). ``field_fn(xs, ys, us, vs,
-    option, X, Y) -> (u, v)``."""
-    xs, ys, us, vs = (np.asarray(a, float) for a in (xs, ys, us, vs))
-    best: tuple[object, float] = (None, math.inf)
-    n = len(xs)
-    if n < 2:
+    vector error over the drifters, m/s, ``held_out_errors``): (option, score)."""
+    if len(xs) < 2:
         return (options[0], math.nan)
+    best: tuple[object, float] = (None, math.inf)
     for opt in options:
-        err = []
-        for i in range(n):
-            k = np.arange(n) != i
-            pu, pv = field_fn(xs[k], ys[k], us[k], vs[k], opt, xs[i:i + 1], ys[i:i + 1])
-            err.append((pu[0] - us[i]) ** 2 + (pv[0] - vs[i]) ** 2)
-        score = float(np.sqrt(np.mean(err)))
+        score = float(np.sqrt(np.mean(np.sum(held_out_errors(xs, ys, us, vs, field_fn, opt) ** 2, axis=1))))
         if score < best[1]:
             best = (opt, score)
     return best
@@ -92,14 +97,7 @@ def idw_field(grid: SeaGrid, xs, ys, us, vs, power: float, X=None, Y=None) -> tu
 
 def idw_held_out_errors(xs, ys, us, vs, power: float) -> np.ndarray:
     """[n, 2] measured - predicted velocity (E, N) m/s at each drifter from IDW of the others."""
-    xs, ys, us, vs = (np.asarray(a, float) for a in (xs, ys, us, vs))
-    n = len(xs)
-    out = np.zeros((n, 2))
-    for i in range(n):
-        k = np.arange(n) != i
-        pu, pv = idw_points(xs[k], ys[k], us[k], vs[k], power, xs[i:i + 1], ys[i:i + 1])
-        out[i] = (us[i] - pu[0], vs[i] - pv[0])
-    return out
+    return held_out_errors(xs, ys, us, vs, idw_points, power)
 
 
 def blend_weight_cv(model_err: np.ndarray, idw_err: np.ndarray, prior: float,
