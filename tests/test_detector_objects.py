@@ -76,6 +76,29 @@ def test_nearby_objects_and_boxes_in_one_image_stay_apart():
     assert len(f.objects[a].views) == 2
 
 
+def test_a_board_boxed_twice_in_one_image_is_one_view_of_one_object():
+    f = ObjectFuser(FusionConfig(recall=0.9))
+    f.add_capture("1-0", 0.0, nadir_footprint(0, 0, 90.0, 95.0, 53.4))
+    f.add_capture("1-3", 3.0, nadir_footprint(24, 0, 90.0, 95.0, 53.4))
+    a = f.add_detection("a", "1-0", 1, 0.0, "target", 0.9, 0.0, 0.0)
+    b = f.add_detection("b", "1-0", 1, 0.0, "target", 0.5, 0.6, 0.4)      # a second box on its edge
+    c = f.add_detection("c", "1-0", 1, 0.0, "target", 0.9, 2.0, 0.0)      # 2 m away: another board
+    d = f.add_detection("d", "1-3", 1, 3.0, "target", 0.9, 0.1, 0.1)      # the board in the next image
+    assert b == a and d == a and c != a
+    (o,) = [x for x in f.scored() if x.object_id == a]
+    assert len(o.views) == 3 and o.seen == o.covering == 2                # two images, each once
+    assert o.likelihood_ratio == pytest.approx(0.9 / 0.3)
+    # the position is the mean over images of each image's mean view
+    assert o.x_m == pytest.approx((0.3 + 0.1) / 2) and o.y_m == pytest.approx((0.2 + 0.1) / 2)
+    # merging switched off: the second box is an object of its own
+    g = ObjectFuser(FusionConfig(recall=0.9, same_image_merge_m=0.0))
+    g.add_capture("1-0", 0.0, nadir_footprint(0, 0, 90.0, 95.0, 53.4))
+    assert g.add_detection("a", "1-0", 1, 0.0, "target", 0.9, 0.0, 0.0) != \
+        g.add_detection("b", "1-0", 1, 0.0, "target", 0.5, 0.6, 0.4)
+    with pytest.raises(ValueError):
+        FusionConfig(same_image_merge_m=-1.0)
+
+
 def test_a_later_pass_finds_the_object_where_the_water_carried_it():
     u = 0.2                                                              # m/s east
 

@@ -4,9 +4,14 @@ A board seen from a UAV appears in two or three overlapping images of a pass, an
 on later passes; the operator should decide once per object, not per box. Positions are
 ENU metres in the mission frame, times mission seconds.
 
-Association (greedy, in time order). A detection joins the nearest object of the same
-class that has no view from the same image, when its distance to the object's predicted
-position is within ``gate_sigmas`` standard deviations of
+Association (greedy, in time order). A detection first joins an object of the same class
+that already has a view from the same image within ``same_image_merge_m`` (1 m, two sides
+of a 0.5 m board) of it: one thing boxed twice (a second box on a board's edge), since two
+boxes of one image share its pose and differ by the boxes' error only; the object counts
+that image once, and its position is the mean over images of each image's mean view.
+Otherwise it joins the nearest object of the same class that has no view from the same
+image, when its distance to the object's predicted position is within ``gate_sigmas``
+standard deviations of
 
     sigma^2 = geo_sigma_m^2 (1 + 1/n) + (drift_sigma_mps * dt)^2,
 
@@ -48,8 +53,9 @@ measured figures (services/detector/weights/metrics.json) or the paper's.
 Evidence from the score (``FusionConfig.score_likelihood``, when the detector's metrics
 carry one): a false alarm scores lower than a board (on the validation split 9 of the
 14 false boards above the threshold scored below 0.55, 10 of the 169 true ones). The
-likelihood ratio of the views' mean score s, g(s) = f_real(s) / f_false(s) of the
-detections above the operating threshold, multiplies LR once per object: the views of
+likelihood ratio of the views' mean score s (each image's best view once), g(s) =
+f_real(s) / f_false(s) of the detections above the operating threshold, multiplies LR
+once per object: the views of
 one object (the same thing under the same light) score alike, so they are one piece of
 evidence, not k. ``ScoreLikelihood``: a logistic fit of P(real | s) on the validation
 split, log g(s) = a + b s - log(n_real / n_false) (posterior odds over prior odds), clipped
@@ -220,6 +226,7 @@ class FusionConfig:
     strong: float = 0.85              # P(real) at or above: "strong"
     suspicious_lr: float = 0.5        # likelihood ratio below (the misses outweigh the views): "suspicious"
     edge_margin_m: float = 3.0        # a position this close to a footprint edge does not count as covered
+    same_image_merge_m: float = 1.0   # a second box of one image this close to a view of an object joins it (0: never)
     # per class: the score's likelihood ratio (module docstring); empty: scores not used
     score_likelihood: tuple[tuple[str, ScoreLikelihood], ...] = ()
     score_raises: bool = False        # let a high score raise LR (g > 1); default: it can only lower it
@@ -229,8 +236,10 @@ class FusionConfig:
             v = getattr(self, k)
             if not (0.0 < v < 1.0):
                 raise ValueError(f"FusionConfig.{k} must be in (0, 1), got {v!r}")
-        if self.geo_sigma_m <= 0 or self.drift_sigma_mps < 0 or self.gate_sigmas <= 0:
-            raise ValueError("FusionConfig: geo_sigma_m and gate_sigmas must be > 0, drift_sigma_mps >= 0")
+        if self.geo_sigma_m <= 0 or self.drift_sigma_mps < 0 or self.gate_sigmas <= 0 or not (
+                self.same_image_merge_m >= 0):
+            raise ValueError("FusionConfig: geo_sigma_m and gate_sigmas must be > 0, drift_sigma_mps and "
+                             "same_image_merge_m >= 0")
 
     def score_ratio(self, cls: str, score: float) -> float:
         """g(score) of the class's ScoreLikelihood; 1 when it has none."""
@@ -361,7 +370,15 @@ class ObjectFuser:
                  tuple(float(b) for b in list(box_px)[:4]))
         best, best_d = None, math.inf
         c = self.cfg
-        for o in self.objects.values():
+        for o in self.objects.values():              # the same thing boxed twice in one image
+            if o.cls != cls:
+                continue
+            for w in o.views:
+                if w.capture_id == capture_id:
+                    d = math.hypot(v.x_m - w.x_m, v.y_m - w.y_m)
+                    if d <= c.same_image_merge_m and d < best_d:
+                        best, best_d = o, d
+        for o in self.objects.values() if best is None else ():
             if o.cls != cls or any(w.capture_id == capture_id for w in o.views):
                 continue
             px, py = self.position_at(o, v.t_s)
@@ -399,8 +416,14 @@ class ObjectFuser:
         return x1 + dx, y1 + dy
 
     def _refit(self, o: FusedObject) -> None:
+        """Position at the last view's time: the mean over images of each image's mean view
+        (an image with two boxes of the object counts once)."""
         t = o.views[-1].t_s
-        pts = np.array([self._move(w.x_m, w.y_m, w.t_s, t, o.cls) for w in o.views])
+        per_image: dict[str, list[View]] = {}
+        for w in o.views:
+            per_image.setdefault(w.capture_id, []).append(w)
+        pts = np.array([self._move(float(np.mean([w.x_m for w in ws])), float(np.mean([w.y_m for w in ws])),
+                                   ws[0].t_s, t, o.cls) for ws in per_image.values()])
         o.x_m, o.y_m, o.t_s = float(pts[:, 0].mean()), float(pts[:, 1].mean()), t
 
     def set_leeway(self, leeway: LeewaySchedule | None) -> None:
@@ -446,7 +469,10 @@ class ObjectFuser:
         log_lr = (max(seen - 1, 0) * math.log(c.recall / c.recur_false)
                   + (covering - seen) * math.log((1 - c.recall) / (1 - c.recur_false)))
         if c.score_likelihood and o.views:
-            g = c.score_ratio(o.cls, float(np.mean([w.score for w in o.views])))
+            best: dict[str, float] = {}          # each image's best view: an image counts once
+            for w in o.views:
+                best[w.capture_id] = max(best.get(w.capture_id, -math.inf), w.score)
+            g = c.score_ratio(o.cls, float(np.mean(list(best.values()))))
             log_lr += math.log(g if c.score_raises else min(g, 1.0))
         o.likelihood_ratio = math.exp(max(min(log_lr, 700.0), -700.0))
         prior_odds = c.prior_real / (1 - c.prior_real)
