@@ -64,3 +64,20 @@ def test_shipped_metrics_give_r_for_the_simulators_width_and_full_resolution():
     assert 0.5 < sim.r < 1.0 and 0.5 < full.r < 1.0
     assert sim.n_gt >= 90 and full.n_gt >= 90
     assert sim.altitude_m == 75.0 and sim.n_gt >= 90
+
+
+def test_a_new_measurement_keeps_the_condition_table_only_at_its_threshold():
+    """eval --write-metrics (evaluate.measure) carries recall_conditions over while the
+    target threshold it was measured at stands, and drops it, saying why, when it moved."""
+    from services.detector.evaluate import carry_recall_conditions
+
+    table = {"rows": [{"width_px": 1320, "recall_wilson_lower": 0.967}], "threshold": 0.4574}
+    kept = {"thresholds": {"target": 0.45738}}
+    assert carry_recall_conditions({"recall_conditions": table}, kept) == ""
+    assert kept["recall_conditions"] is table
+    moved = {"thresholds": {"target": 0.33}}
+    why = carry_recall_conditions({"recall_conditions": table}, moved)
+    assert "0.4574 -> 0.3300" in why and "recall_conditions" not in moved
+    for prev in ({}, {"recall_conditions": None}, {"recall_conditions": {"rows": []}}, []):
+        m = {"thresholds": {"target": 0.5}}
+        assert carry_recall_conditions(prev, m) == "" and "recall_conditions" not in m

@@ -229,7 +229,12 @@ def _eval(argv: list[str]) -> int:
     if a.write_metrics:
         metrics["training"] = ck.get("meta", {})
         metrics["command"] = "valun detector eval " + " ".join(argv)
-        Path(a.weights).with_name(METRICS_PATH.name).write_text(json.dumps(metrics, indent=2) + "\n")
+        mp = Path(a.weights).with_name(METRICS_PATH.name)
+        prev = json.loads(mp.read_text()) if mp.exists() else {}
+        why = evaluate.carry_recall_conditions(prev, metrics)
+        if why:
+            print(f"{why}: re-run the per-condition passes (services/detector/README.md)", file=sys.stderr)
+        mp.write_text(json.dumps(metrics, indent=2) + "\n")
         # the operating threshold travels with the weights
         ck["threshold"] = float(metrics["threshold"])
         ck["thresholds"] = dict(metrics["thresholds"])

@@ -373,6 +373,21 @@ def measure(camera: CameraSpec, model, n_frames: int = DEFAULT_FRAMES, threshold
     return metrics
 
 
+def carry_recall_conditions(prev: dict, metrics: dict) -> str:
+    """Keep the per-condition table (``recall_conditions``, the GCS's r) of the metrics
+    file ``prev`` in the new ``metrics`` of ``measure`` when the target threshold it was
+    measured at is the new one (the table is 4-decimal rounded); else leave it out. Returns
+    why it was left out ("" when carried or there was none). Mutates ``metrics``."""
+    table = prev.get("recall_conditions") if isinstance(prev, dict) else None
+    if not isinstance(table, dict) or table.get("threshold") is None:
+        return ""
+    new = float(metrics["thresholds"]["target"])
+    if abs(float(table["threshold"]) - round(new, 4)) <= 5e-5:
+        metrics["recall_conditions"] = table
+        return ""
+    return f"the target threshold moved ({float(table['threshold']):.4f} -> {new:.4f}): recall_conditions dropped"
+
+
 def evaluate_yolo(model, root: str, thresholds: dict[str, float], verifier=None) -> dict:
     """Precision/recall/AP per class on a user's labelled folder (native resolution)."""
     from services.detector.data import read_yolo

@@ -154,9 +154,10 @@ class WebService:
             log.error("scenario %s has no mission %d; showing the scenario without mission times",
                       scenario.name, mission_id)
         self.clock = MissionClock.from_env(default_mission_s=mission.start_s if mission else None)
-        r = sensing_recall(scenario).r
+        metrics = load_metrics(scenario)          # read once: the recall and the fusion's score evidence
+        r = sensing_recall(scenario, metrics=metrics).r
         self.picture = OperatorPicture(scenario, mission_id, config, recall=r,
-                                       fusion=fusion_config(load_metrics(scenario), r))
+                                       fusion=fusion_config(metrics, r))
         self.picture.on_clock(self.clock.state, time.time())
         self.lock = threading.Lock()
         self.record = OperatorRecord(state_dir / "operator_record.jsonl")
