@@ -8,6 +8,7 @@
    service keeps running, and a restart re-publishes the checkpointed field.
 """
 import math
+import re
 import socket
 import threading
 import time
@@ -188,5 +189,8 @@ def test_bad_windows_keep_the_last_good_field_and_restart_restores(services, bus
     ff2 = services.start(*args, name="flow-fit-restarted")
     ff2.wait_for("valun flow-fit ready", 60)
     restored = bus.get_latest(KEYS.flow_field, FlowField, timeout_s=5)
-    assert restored and restored[0].detail == "restored from checkpoint"
+    assert restored and restored[0].detail == "restored from checkpoint", ff2.output()[-3000:]
     assert restored[0].window == last_ok.window and np.array_equal(restored[0].u_mps, last_ok.u_mps)
+    # with the fixes it kept and the fields it published (S and D's growth go on from them)
+    m = re.search(r"restored (\d+) fixes and (\d+) published fields", ff2.output())
+    assert m and int(m.group(1)) > 0 and int(m.group(2)) >= 1, ff2.output()[-3000:]

@@ -24,7 +24,9 @@
   the window's status and detail in FlowField.status/detail, and in the ServiceStatus;
   before any good field exists only the ServiceStatus tells.
 - The last good fit (b, field, Newton solutions, figures) is checkpointed in
-  ``--state-dir``; a restarted service re-publishes it and warm-starts from it.
+  ``--state-dir`` with the fields published within the growth lag and the fixes kept
+  (``FlowWindows.history_arrays``); a restarted service re-publishes the fit, warm-starts
+  from it and measures S and D's growth exponent at its next window from the history.
 - ServiceStatus on ``keys.status('flow-fit')`` every ``--status-interval`` wall seconds.
 Mission time comes from VALUN_CLOCK (MissionClock.from_env).
 """
@@ -123,10 +125,12 @@ class FlowFitService:
                                             "D_m2s", "evaluations", "wall_s", "n_fit", "n_validation", "window",
                                             "detail", "D_growth_exponent", "S_lag_s", "S_lag_rms_m")}
         tmp = self.state_dir / (CHECKPOINT + ".tmp.npz")
+        with self.lock:
+            hist = self.core.history_arrays()
         try:
             np.savez(tmp, b=r.b, u=m.u_mps, v=m.v_mps, x_bounded=r.x_bounded, x_open=r.x_open,
                      u_std=m.u_std_mps, v_std=m.v_std_mps, D_field=m.D_field_m2s,
-                     meta=json.dumps(meta, default=float))
+                     meta=json.dumps(meta, default=float), **{"hist_" + k: a for k, a in hist.items()})
             os.replace(tmp, self.state_dir / CHECKPOINT)
         except OSError as exc:
             self.counters["checkpoint_errors"] += 1
@@ -147,6 +151,7 @@ class FlowFitService:
                 res = FitResult(u.astype(float), v.astype(float), meta["E_d_mps"], meta["validation_error_mps"],
                                 z["b"], int(meta["evaluations"]), meta["wall_s"], x_bounded=z["x_bounded"],
                                 x_open=z["x_open"])
+                hist = {k[5:]: z[k] for k in z.files if k.startswith("hist_")}
         except Exception as exc:
             self.counters["checkpoint_errors"] += 1
             log.error("cannot read checkpoint %s: %s", path, exc)
@@ -159,6 +164,16 @@ class FlowFitService:
                         int(meta["n_validation"]), np.asarray(res.b, float), window, **extra,
                         **{k: float(meta[k]) for k in ("D_growth_exponent", "S_lag_s", "S_lag_rms_m") if k in meta})
         self.core.restore(res, msg)
+        if hist:
+            # the fields published and the fixes kept before the stop: S and D's growth
+            # exponent are measured at the next window as if the service had not stopped
+            try:
+                with self.lock:
+                    n = self.core.restore_history(hist)
+                log.info("restored %d fixes and %d published fields", n, len(self.core.published))
+            except (KeyError, ValueError, TypeError) as exc:
+                self.counters["checkpoint_errors"] += 1
+                log.error("checkpoint history unusable (%s): the field is restored without it", exc)
         self.bus.publish_state(self.keys.flow_field, msg)
         self.counters["restored"] += 1
         log.info("restored the window-%d field (t_valid %s) from %s", window,

@@ -37,6 +37,9 @@ from services.flow_fit.uncertainty import diffusion_for_fit
 
 log = logging.getLogger("valun.flow-fit")
 MAX_FIELD_SPEED_MPS = 3.0
+# the numeric DrifterFix fields a checkpoint keeps (``FlowWindows.history_arrays``; role beside them)
+FIX_FIELDS = ("drifter_id", "mmsi", "t_s", "lat", "lon", "x_m", "y_m", "sog_mps", "cog_deg", "ve_mps", "vn_mps",
+              "ve_track_mps", "vn_track_mps", "msg_type", "received_wall_s")
 
 
 @dataclass
@@ -173,6 +176,63 @@ class FlowWindows:
         """Continue from a fit published before (a restarted service's checkpoint)."""
         self.window = int(message.window)
         self.last_good = FitState(result, message)
+
+    # --- history for a checkpoint ---------------------------------------------------------------
+    def history_arrays(self) -> dict[str, np.ndarray]:
+        """What the drift errors and the growth exponent need, as arrays (for a checkpoint):
+        the fields published within the growth lag (``pub_t_s`` [k], ``pub_u_mps`` /
+        ``pub_v_mps`` [k, ny, nx] float32) and every kept fix (``fix_values`` [n, len(
+        FIX_FIELDS)], ``fix_roles`` [n]). A service restarted from them measures S and p at
+        its next window as if it had not stopped (``restore_history``)."""
+        g = self.grid_spec
+        pub = list(self.published)
+        fixes = [f for dq in self.fixes.values() for f in dq]
+        empty = np.zeros((0, g.ny, g.nx), np.float32)
+        return {"pub_t_s": np.array([e[0] for e in pub], float),
+                "pub_u_mps": np.stack([np.asarray(e[1], np.float32) for e in pub]) if pub else empty,
+                "pub_v_mps": np.stack([np.asarray(e[2], np.float32) for e in pub]) if pub else empty,
+                "fix_values": np.array([[float(getattr(f, k)) for k in FIX_FIELDS] for f in fixes],
+                                       float).reshape(-1, len(FIX_FIELDS)),
+                "fix_roles": np.array([str(f.role) for f in fixes], dtype=str)}
+
+    def restore_history(self, arrays) -> int:
+        """Put back ``history_arrays``' fields and fixes (a mapping of those names); the
+        number of fixes restored. Malformed arrays raise ValueError (nothing restored);
+        non-finite fixes are skipped and counted (``fixes_bad``)."""
+        g = self.grid_spec
+        t_pub = np.asarray(arrays["pub_t_s"], float).reshape(-1)
+        pu, pv = np.asarray(arrays["pub_u_mps"]), np.asarray(arrays["pub_v_mps"])
+        vals = np.asarray(arrays["fix_values"], float)
+        roles = np.asarray(arrays["fix_roles"]).reshape(-1)
+        if pu.shape != (len(t_pub), g.ny, g.nx) or pv.shape != pu.shape:
+            raise ValueError(f"published fields {pu.shape} / {pv.shape} do not match {len(t_pub)} x {(g.ny, g.nx)}")
+        if vals.ndim != 2 or vals.shape[1] != len(FIX_FIELDS) or len(roles) != len(vals):
+            raise ValueError(f"fixes {vals.shape} with {len(roles)} roles: expected [n, {len(FIX_FIELDS)}]")
+        pub = sorted(((float(t), pu[k].astype(np.float32), pv[k].astype(np.float32))
+                      for k, t in enumerate(t_pub) if math.isfinite(t)), key=lambda e: e[0])
+        n = 0
+        kept: dict[int, list[DrifterFix]] = {}
+        for row, role in zip(vals, roles):
+            kw = {k: float(x) for k, x in zip(FIX_FIELDS, row)}
+            if not (math.isfinite(kw["t_s"]) and math.isfinite(kw["x_m"]) and math.isfinite(kw["y_m"])
+                    and math.isfinite(kw["drifter_id"])):
+                self.counters["fixes_bad"] += 1
+                continue
+            for k in ("drifter_id", "mmsi", "msg_type"):
+                kw[k] = int(kw[k])
+            kept.setdefault(kw["drifter_id"], []).append(DrifterFix(**kw, role=str(role)))
+            n += 1
+        self.published = deque(pub)
+        for did, fl in kept.items():
+            have = {f.t_s for f in self.fixes.get(did, ())}
+            dq = self.fixes.setdefault(did, deque(maxlen=self._maxlen))
+            items = sorted(list(dq) + [f for f in fl if f.t_s not in have], key=lambda f: f.t_s)
+            dq.clear()
+            dq.extend(items)
+            while dq and dq[-1].t_s - dq[0].t_s > self.history_s:
+                dq.popleft()
+        self.counters["fixes_restored"] += n
+        return n
 
     def _drift_error(self, hist: dict[int, list[tuple[float, float, float]]], roles: dict[int, str], t: float
                      ) -> tuple[float, float, np.ndarray, np.ndarray]:
