@@ -396,3 +396,69 @@ def test_flow_fit_service_measures_the_growth_exponent_from_its_own_published_fi
     # with errors at T_u twice what a persisting error would give, S grows slower: p < 2
     p, _, _ = svc._growth(hist, roles, t, np.full(3, 0.10 * T_u))
     assert p == pytest.approx(2 * math.log(0.05 * lag / (0.10 * T_u)) / math.log(lag / T_u))
+
+
+def test_the_windows_history_survives_a_checkpoint(scenario):
+    """history_arrays -> restore_history: a restarted service has the fields it published
+    and the fixes it kept, so its next window measures S and p as the uninterrupted one."""
+    from services.flow_fit.windows import FIX_FIELDS, FlowWindows
+
+    a = FlowWindows(scenario)
+    T_u, lag = a.T_u, a.growth_lag_s
+    t = scenario.missions[0].start_s
+    for k, (dx, dy) in enumerate(((0, 0), (120, 0), (0, 150))):
+        for j in range(0, int(lag) + 1, 10):
+            x, y = dx + 0.05 * j, float(dy)
+            lat, lon = scenario.frame.to_latlon(x, y)
+            a.add_fix(DrifterFix(k + 1, 900 + k, t - lag + j, lat, lon, x, y, 0.05, 90.0, 0.05, 0.0,
+                                 role="fit" if k < 2 else "validation"))
+    zero = np.zeros(scenario.grid.shape, np.float32)
+    a.published.extend([(t - lag, zero, zero + 0.01), (t - T_u, zero, zero)])
+    arrays = a.history_arrays()
+    assert arrays["fix_values"].shape[1] == len(FIX_FIELDS) and arrays["pub_u_mps"].shape[0] == 2
+    b = FlowWindows(scenario)
+    assert b.restore_history(arrays) == sum(len(q) for q in a.fixes.values())
+    assert repr(b.snapshot()) == repr(a.snapshot())          # every field of every fix (NaN too), roles included
+    assert [e[0] for e in b.published] == [e[0] for e in a.published]
+    assert np.array_equal(b.published[0][2], a.published[0][2])
+    snap = a.snapshot()
+    hist = {k: [(f.t_s, f.x_m, f.y_m) for f in fl] for k, fl in snap.items()}
+    roles = {k: fl[-1].role for k, fl in snap.items()}
+    errs = np.full(2, 0.05 * T_u)
+    assert b._growth(hist, roles, t, errs) == a._growth(hist, roles, t, errs)
+    assert not math.isnan(b._growth(hist, roles, t, errs)[2])
+    # malformed history: refused whole, nothing half-restored; a non-finite fix is skipped and counted
+    c = FlowWindows(scenario)
+    with pytest.raises(ValueError):
+        c.restore_history({**arrays, "pub_u_mps": arrays["pub_u_mps"][:, :5]})
+    with pytest.raises(ValueError):
+        c.restore_history({**arrays, "fix_roles": arrays["fix_roles"][:3]})
+    assert not c.fixes and not c.published
+    bad = arrays["fix_values"].copy()
+    bad[0, FIX_FIELDS.index("t_s")] = math.nan
+    assert c.restore_history({**arrays, "fix_values": bad}) == len(bad) - 1 and c.counters["fixes_bad"] == 1
+
+
+def test_multiplicative_inflation_scales_the_spread_by_what_the_drift_errors_show(scenario):
+    g = scenario.grid
+    T_u = 600.0
+    std = np.where(g.sea, 0.01, 0.0)
+    std[: g.ny // 2] *= 3.0                                    # the flow less known in the south
+    var_starts = np.full(4, 0.01 ** 2 * 2)                     # drifters where the spread is small
+    errs = np.full(4, 2.0 * T_u * 0.01 * math.sqrt(2))         # drift errors twice what it predicts
+    D, k = diffusion_field(g, std, std, T_u, errs, var_starts, inflation="multiplicative")
+    assert k == pytest.approx(4.0)
+    base = (2 * std ** 2) * T_u / 4.0
+    np.testing.assert_allclose(D[g.sea], 4.0 * base[g.sea])  # the structure kept, scaled
+    Da, D_res = diffusion_field(g, std, std, T_u, errs, var_starts)
+    np.testing.assert_allclose(Da[g.sea], D_res + base[g.sea])   # additive: the same remainder everywhere
+    sea_s, sea_n = g.sea.copy(), g.sea.copy()
+    sea_s[g.ny // 2:] = False
+    sea_n[: g.ny // 2] = False
+    assert D[sea_s].mean() / D[sea_n].mean() == pytest.approx(9.0)
+    assert Da[sea_s].mean() / Da[sea_n].mean() < 9.0
+    # errors smaller than the spread predicts: never deflated below the spread
+    _, k1 = diffusion_field(g, std, std, T_u, errs / 10, var_starts, inflation="multiplicative")
+    assert k1 == 1.0
+    with pytest.raises(ValueError):
+        diffusion_field(g, std, std, T_u, errs, var_starts, inflation="both")

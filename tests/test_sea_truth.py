@@ -125,16 +125,29 @@ def test_tracks_and_drift_agree(model, scenario):
     np.testing.assert_allclose(ppos, tracks[2])
 
 
-def test_the_random_part_alone_is_what_a_truth_without_it_lacks(model, scenario):
-    """noise_velocity_on_grid is exactly the random small-scale current: the same truth with
-    noise_speed_mps = 0 (same seed, so the same eddy and tide phases) is the difference."""
+@pytest.mark.parametrize("part, zeroed, lo", [("noise_velocity_on_grid", "noise_speed_mps", 0.5),
+                                               ("tide_velocity_on_grid", "tidal_amp_mps", 0.0)])
+def test_a_part_alone_is_what_a_truth_without_it_lacks(model, scenario, part, zeroed, lo):
+    """noise_velocity_on_grid is exactly the random small-scale current, tide_velocity_on_grid
+    the tidal current: the same truth with that part's speed 0 (same seed, so the same eddy,
+    noise and tide phases) is the difference."""
     import dataclasses
-    quiet = SeaTruthModel(dataclasses.replace(scenario, truth=dataclasses.replace(scenario.truth, noise_speed_mps=0.0)))
+    other = SeaTruthModel(dataclasses.replace(scenario, truth=dataclasses.replace(scenario.truth, **{zeroed: 0.0})))
     t = t0(scenario) + 777.0
     u, v = model.velocity_on_grid(t)
-    nu, nv = model.noise_velocity_on_grid(t)
-    qu, qv = quiet.velocity_on_grid(t)
-    np.testing.assert_allclose(u - nu, qu, atol=1e-12)
-    np.testing.assert_allclose(v - nv, qv, atol=1e-12)
-    rms = float(np.sqrt(np.mean(nu[scenario.grid.sea] ** 2 + nv[scenario.grid.sea] ** 2)))
-    assert 0.5 * scenario.truth.noise_speed_mps < rms < 2.0 * scenario.truth.noise_speed_mps
+    pu, pv = getattr(model, part)(t)
+    ou, ov = other.velocity_on_grid(t)
+    np.testing.assert_allclose(u - pu, ou, atol=1e-12)
+    np.testing.assert_allclose(v - pv, ov, atol=1e-12)
+    assert np.all(pu[~scenario.grid.sea] == 0.0) and np.all(pv[~scenario.grid.sea] == 0.0)
+    rms = float(np.sqrt(np.mean(pu[scenario.grid.sea] ** 2 + pv[scenario.grid.sea] ** 2)))
+    assert lo * getattr(scenario.truth, zeroed) < rms < 2.0 * getattr(scenario.truth, zeroed)
+
+
+def test_the_tide_oscillates_with_its_period(model, scenario):
+    t = t0(scenario) + 777.0
+    tu, tv = model.tide_velocity_on_grid(t)
+    hu, hv = model.tide_velocity_on_grid(t + model.params.tidal_period_s / 2)
+    np.testing.assert_allclose(hu, -tu, atol=1e-12)
+    np.testing.assert_allclose(hv, -tv, atol=1e-12)
+    assert 0.0 < float(np.max(np.hypot(tu, tv))) <= scenario.truth.tidal_amp_mps + 1e-12

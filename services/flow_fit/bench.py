@@ -17,10 +17,11 @@ bootstrap mean), ``idw`` and ``rbf`` (their power / smoothing chosen by the same
 leave-one-drifter-out cross-validation on the fitting drifters, on the default's samples),
 ``idw_coast`` (that IDW with its coast-normal part removed, the blend's) and ``zero``;
 ``idw_trend`` and ``default_trend`` (tried, not kept: those fields changing in time with
-the fitting drifters' velocity trend, interpolated by the same IDW); and three bounds
+the fitting drifters' velocity trend, interpolated by the same IDW); and four bounds
 that read the truth (not estimators): ``bound_truth_steady`` (the truth at t held
 steady), ``bound_truth_trend`` (the truth at t changing with its own local trend, a
-perfectly known linear change) and ``bound_truth_without_random`` (the steady truth
+perfectly known linear change), ``bound_truth_tide_trend`` (the same with the tide's
+change only: a perfect tidal forecast) and ``bound_truth_without_random`` (the steady truth
 without its random small-scale current, ``noise_speed_mps`` at ``noise_length_m``):
 references, not strict lower bounds (docs/flowfit.md).
 Per truth and method: validation velocity RMSE, the validation drifters' position
@@ -302,6 +303,11 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
             "default_field_D_field_held_out_floor", r.u_mps, r.v_mps,
             diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, held_out=True)[0], p_grow),
         "default_field_D_paper": calibration("default_field_D_paper", r.u_mps, r.v_mps, D_paper)}
+    # tried: the spread inflated by the drift errors instead of a uniform remainder added
+    D_mult, k_mult = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, inflation="multiplicative")
+    res["uncertainty"]["inflation_multiplicative"] = k_mult
+    res["uncertainty"]["default_field_D_field_multiplicative"] = calibration(
+        "default_field_D_field_multiplicative", r.u_mps, r.v_mps, D_mult, p_grow)
     if not skip_paper:
         p = fit_plain_pso(sc, fit_fixes, budget_s=paper_budget_s, seed=seed)
         methods["paper"] = {**score(p.u_mps, p.v_mps), "wall_s": p.wall_s, "evaluations": p.evaluations,
@@ -350,6 +356,10 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     # perfectly known linear change of the field would reach
     (ua, va), (ub, vb) = truth.velocity_on_grid(t - 300.0), truth.velocity_on_grid(t + 300.0)
     methods["bound_truth_trend"] = score(tu, tv, ((ub - ua) / 600.0, (vb - va) / 600.0))
+    # the truth at t changing with its tide's exact change alone (the one change a field team
+    # could predict, from tidal tables): how much a tidal forecast could be worth
+    (ta, tva), (tb, tvb) = truth.tide_velocity_on_grid(t - 300.0), truth.tide_velocity_on_grid(t + 300.0)
+    methods["bound_truth_tide_trend"] = score(tu, tv, ((tb - ta) / 600.0, (tvb - tva) / 600.0))
     methods["bound_truth_without_random"] = score(np.where(grid.sea, tu - nu, 0.0), np.where(grid.sea, tv - nv, 0.0))
     res["methods"] = methods
     return res
@@ -405,7 +415,8 @@ def main(argv: list[str]) -> int:
                                                                       [p["methods"]["idw"][k] for p in per])}
     calib = {}
     for case in ("default_field_D_field", "default_field_D_field_ballistic", "default_field_D_field_floored",
-                 "default_field_D_field_held_out_floor", "default_field_D_paper", "paper_field_D_paper"):
+                 "default_field_D_field_held_out_floor", "default_field_D_field_multiplicative",
+                 "default_field_D_paper", "paper_field_D_paper"):
         rows = [p["uncertainty"][case] for p in per if case in p["uncertainty"]]
         if not rows:
             continue

@@ -27,6 +27,13 @@ dispersion the floor stands in for. Beyond T_u the GCS grows D with the field's 
 its drifters' drift errors at T_u and at flow.growth_lag_s (shared.drift.growth_exponent;
 ballistic, 2, until a field that old exists).
 
+Multiplicative inflation (an option, ``inflation="multiplicative"``; not the default): the
+ensemble forecaster's alternative to an additive remainder (Anderson & Anderson 1999,
+Anderson 2001): the spread scaled by what the drift errors show, D(x) = clip(k D_flow(x),
+D_lo, D_max), k = clip(mean_i S_i^2 / (T_u^2 mean_i var(x_i)), 1, 100), which keeps the
+spread's structure (narrow where the flow is known, wide where it is not) instead of
+adding the same D_res everywhere. Tried on the bench (docs/flowfit.md).
+
 Held-out floor (an option, ``held_out_mps``; not the default): the leave-one-drifter-out
 cross-validation's RMS held-out vector error s_cv (m/s, ``fit.CvChoice.score_mps``, from
 the fitting drifters only) as a floor of the velocity variance, max(var_u + var_v,
@@ -112,23 +119,31 @@ def bootstrap_spread(scenario, post, G: np.ndarray, r0: np.ndarray, z_hat: np.nd
                   n_members)
 
 
+INFLATIONS = ("additive", "multiplicative")
+INFLATION_MAX = 100.0        # the largest multiplicative inflation of the spread
+
+
 def diffusion_field(grid: SeaGrid, u_std_mps: np.ndarray, v_std_mps: np.ndarray, T_u_s: float,
                     drift_errors_m=None, var_at_starts=None, D_min_m2s: float = 0.0,
                     D_max_m2s: float = math.inf, floor_always: bool = False,
-                    held_out_mps: float | None = None) -> tuple[np.ndarray, float]:
+                    held_out_mps: float | None = None, inflation: str = "additive") -> tuple[np.ndarray, float]:
     """(D [ny, nx] m^2/s, D_res m^2/s) from the spread and the drifters' drift errors
     (module docstring); without drift errors D_res = 0. 0 on land. The floor D_min
     applies only without drift errors (or with ``floor_always``): D_res is the measured
     dispersion the floor stands in for, and a floor on top of it widens the cloud where
     the flow is known (the bench's calibration, docs/flowfit.md). ``held_out_mps``: the
     cross-validated held-out velocity error (m/s), the floor of the velocity variance
-    (module docstring); None or NaN: the spread alone."""
+    (module docstring); None or NaN: the spread alone. ``inflation``: "additive" (D_res
+    added, the default) or "multiplicative" (the spread scaled; the second value returned
+    is then the factor k)."""
+    if inflation not in INFLATIONS:
+        raise ValueError(f"inflation must be one of {INFLATIONS}, got {inflation!r}")
     var = np.asarray(u_std_mps, float) ** 2 + np.asarray(v_std_mps, float) ** 2
     floor2 = 0.0
     if held_out_mps is not None and math.isfinite(held_out_mps) and held_out_mps > 0:
         floor2 = float(held_out_mps) ** 2
         var = np.maximum(var, floor2)
-    D_res = 0.0
+    D_res, k = 0.0, 1.0
     evidence = drift_errors_m is not None and len(drift_errors_m) > 0
     if evidence:
         e2 = float(np.mean(np.asarray(drift_errors_m, float) ** 2))
@@ -137,14 +152,19 @@ def diffusion_field(grid: SeaGrid, u_std_mps: np.ndarray, v_std_mps: np.ndarray,
         v0 = (float(np.mean(np.maximum(np.asarray(var_at_starts, float), floor2)))
               if var_at_starts is not None and len(var_at_starts) else floor2)
         D_res = max(0.0, e2 - T_u_s * T_u_s * v0) / (4.0 * T_u_s)
+        if inflation == "multiplicative":
+            k = float(np.clip(e2 / (T_u_s * T_u_s * v0), 1.0, INFLATION_MAX)) if v0 > 0 else INFLATION_MAX
     D_lo = D_min_m2s if (floor_always or not evidence) else 0.0
+    if inflation == "multiplicative":
+        D = np.clip(k * var * T_u_s / 4.0, D_lo, D_max_m2s)
+        return np.where(grid.sea, D, 0.0), k
     D = np.clip(D_res + var * T_u_s / 4.0, D_lo, D_max_m2s)
     return np.where(grid.sea, D, 0.0), D_res
 
 
 def diffusion_for_fit(grid: SeaGrid, res, T_u_s: float, drift_errors_m=None, starts_xy_m=None,
                       D_min_m2s: float = 0.0, D_max_m2s: float = math.inf, floor_always: bool = False,
-                      held_out: bool = False) -> tuple[np.ndarray | None, float | None]:
+                      held_out: bool = False, inflation: str = "additive") -> tuple[np.ndarray | None, float | None]:
     """``diffusion_field`` for a fit result (``fit.FitResult``: its u_std_mps / v_std_mps
     spread; with ``held_out`` also its cross-validated held-out error ``cv.score_mps`` as
     the variance floor, module docstring), the spread at the
@@ -161,7 +181,7 @@ def diffusion_for_fit(grid: SeaGrid, res, T_u_s: float, drift_errors_m=None, sta
     cv = getattr(res, "cv", None)
     s_cv = float(cv.score_mps) if (held_out and cv is not None) else None
     return diffusion_field(grid, res.u_std_mps, res.v_std_mps, T_u_s, errs, var0, D_min_m2s, D_max_m2s,
-                           floor_always=floor_always, held_out_mps=s_cv)
+                           floor_always=floor_always, held_out_mps=s_cv, inflation=inflation)
 
 
 def drift_particles(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, D_m2s, xy0_m: np.ndarray,

@@ -195,6 +195,12 @@ class SeaTruthModel:
         a = self._noise_phase0 + 2 * math.pi * (t - self.t_ref_s) / self.params.noise_period_s
         return np.cos(a), np.sin(a)
 
+    def _tide_amplitude(self, t):
+        """The tidal current's signed speed along ``tidal_dir_deg`` away from the coast (m/s)."""
+        p = self.params
+        return p.tidal_amp_mps * np.cos(2 * math.pi * (t - self.t_ref_s) / p.tidal_period_s
+                                        + math.radians(p.tidal_phase_deg))
+
     def _compose(self, x: np.ndarray, y: np.ndarray, t, fields) -> tuple[np.ndarray, np.ndarray]:
         """Sum of the components from the static fields' values at the points."""
         p = self.params
@@ -210,7 +216,7 @@ class SeaTruthModel:
         psi_e = self._eddy_gamma * np.exp(-(dx * dx + dy * dy) / (2 * R2))
         u += ec * (-psi_e * dy / R2) + psi_e * ecy
         v += -(ec * (-psi_e * dx / R2) + psi_e * ecx)
-        tide = p.tidal_amp_mps * np.cos(2 * math.pi * tau / p.tidal_period_s + math.radians(p.tidal_phase_deg)) * tc
+        tide = self._tide_amplitude(t) * tc
         u = u + tide * self._tide_dir[0]
         v = v + tide * self._tide_dir[1]
         return u, v
@@ -229,6 +235,14 @@ class SeaTruthModel:
         ca, sa = self._noise_phase(float(t_s))
         f = self._fields
         return np.where(self._land, 0.0, ca * f[2] + sa * f[4]), np.where(self._land, 0.0, ca * f[3] + sa * f[5])
+
+    def tide_velocity_on_grid(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The tidal part of ``velocity_on_grid(t_s)`` alone (u, v) [ny, nx] (m/s): what a
+        perfect tidal prediction would give. The flow-fit bench uses its change for the
+        bound "the steady truth with its tide's change"."""
+        a = float(self._tide_amplitude(float(t_s)))
+        tc = np.where(self._land, 0.0, self._fields[9])
+        return a * tc * self._tide_dir[0], a * tc * self._tide_dir[1]
 
     def leeway_mps(self) -> tuple[float, float]:
         """Wind-driven drift of a floating target (windage x wind), m/s east/north."""
