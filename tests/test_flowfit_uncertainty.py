@@ -462,3 +462,24 @@ def test_multiplicative_inflation_scales_the_spread_by_what_the_drift_errors_sho
     assert k1 == 1.0
     with pytest.raises(ValueError):
         diffusion_field(g, std, std, T_u, errs, var_starts, inflation="both")
+
+
+def test_a_local_remainder_follows_the_drifters_whose_errors_outgrew_their_spread(scenario):
+    g = scenario.grid
+    T_u = 600.0
+    std = np.where(g.sea, 0.005, 0.0)
+    X, Y = g.meshgrid()
+    sea = np.argwhere(g.sea)
+    a, b = sea[len(sea) // 4], sea[3 * len(sea) // 4]          # two sea cells far apart
+    starts = np.array([[X[tuple(a)], Y[tuple(a)]], [X[tuple(b)], Y[tuple(b)]]])
+    var0 = np.full(2, 2 * 0.005 ** 2)
+    errs = np.array([30.0, 3.0])                                 # the first drifter's error outgrew its spread
+    D, mean_r = diffusion_field(g, std, std, T_u, errs, var0, inflation="local", starts_xy_m=starts)
+    r = np.maximum(0.0, errs ** 2 - T_u ** 2 * var0) / (4 * T_u)
+    assert mean_r == pytest.approx(r.mean())
+    flow = 2 * 0.005 ** 2 * T_u / 4
+    assert D[tuple(a)] == pytest.approx(r[0] + flow, rel=1e-3) and D[tuple(b)] == pytest.approx(r[1] + flow, rel=1e-3)
+    Du, D_res = diffusion_field(g, std, std, T_u, errs, var0)     # uniform: the same remainder at both
+    assert Du[tuple(a)] == pytest.approx(Du[tuple(b)]) and D[tuple(a)] > Du[tuple(a)] > D[tuple(b)]
+    with pytest.raises(ValueError):
+        diffusion_field(g, std, std, T_u, errs, var0, inflation="local", starts_xy_m=starts[:1])

@@ -308,6 +308,10 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     res["uncertainty"]["inflation_multiplicative"] = k_mult
     res["uncertainty"]["default_field_D_field_multiplicative"] = calibration(
         "default_field_D_field_multiplicative", r.u_mps, r.v_mps, D_mult, p_grow)
+    # tried: each drifter's own remainder, interpolated, instead of one uniform D_res
+    D_loc, _ = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, inflation="local")
+    res["uncertainty"]["default_field_D_field_local"] = calibration(
+        "default_field_D_field_local", r.u_mps, r.v_mps, D_loc, p_grow)
     if not skip_paper:
         p = fit_plain_pso(sc, fit_fixes, budget_s=paper_budget_s, seed=seed)
         methods["paper"] = {**score(p.u_mps, p.v_mps), "wall_s": p.wall_s, "evaluations": p.evaluations,
@@ -416,6 +420,7 @@ def main(argv: list[str]) -> int:
     calib = {}
     for case in ("default_field_D_field", "default_field_D_field_ballistic", "default_field_D_field_floored",
                  "default_field_D_field_held_out_floor", "default_field_D_field_multiplicative",
+                 "default_field_D_field_local",
                  "default_field_D_paper", "paper_field_D_paper"):
         rows = [p["uncertainty"][case] for p in per if case in p["uncertainty"]]
         if not rows:

@@ -34,6 +34,12 @@ D_lo, D_max), k = clip(mean_i S_i^2 / (T_u^2 mean_i var(x_i)), 1, 100), which ke
 spread's structure (narrow where the flow is known, wide where it is not) instead of
 adding the same D_res everywhere. Tried on the bench (docs/flowfit.md).
 
+Local remainder (an option, ``inflation="local"``; not the default): each fitting
+drifter's own remainder r_i = max(0, S_i^2 - T_u^2 var(x_i)) / (4 T_u), interpolated by
+inverse distance (power 2) from the drifters' start points, in place of the one D_res: a
+drifter whose drift error outgrew its spread marks less predictable water there.
+Tried on the bench (docs/flowfit.md).
+
 Held-out floor (an option, ``held_out_mps``; not the default): the leave-one-drifter-out
 cross-validation's RMS held-out vector error s_cv (m/s, ``fit.CvChoice.score_mps``, from
 the fitting drifters only) as a floor of the velocity variance, max(var_u + var_v,
@@ -119,14 +125,16 @@ def bootstrap_spread(scenario, post, G: np.ndarray, r0: np.ndarray, z_hat: np.nd
                   n_members)
 
 
-INFLATIONS = ("additive", "multiplicative")
+INFLATIONS = ("additive", "multiplicative", "local")
+LOCAL_IDW_POWER = 2.0        # the "local" remainder's inverse-distance power
 INFLATION_MAX = 100.0        # the largest multiplicative inflation of the spread
 
 
 def diffusion_field(grid: SeaGrid, u_std_mps: np.ndarray, v_std_mps: np.ndarray, T_u_s: float,
                     drift_errors_m=None, var_at_starts=None, D_min_m2s: float = 0.0,
                     D_max_m2s: float = math.inf, floor_always: bool = False,
-                    held_out_mps: float | None = None, inflation: str = "additive") -> tuple[np.ndarray, float]:
+                    held_out_mps: float | None = None, inflation: str = "additive",
+                    starts_xy_m=None) -> tuple[np.ndarray, float]:
     """(D [ny, nx] m^2/s, D_res m^2/s) from the spread and the drifters' drift errors
     (module docstring); without drift errors D_res = 0. 0 on land. The floor D_min
     applies only without drift errors (or with ``floor_always``): D_res is the measured
@@ -134,8 +142,9 @@ def diffusion_field(grid: SeaGrid, u_std_mps: np.ndarray, v_std_mps: np.ndarray,
     the flow is known (the bench's calibration, docs/flowfit.md). ``held_out_mps``: the
     cross-validated held-out velocity error (m/s), the floor of the velocity variance
     (module docstring); None or NaN: the spread alone. ``inflation``: "additive" (D_res
-    added, the default) or "multiplicative" (the spread scaled; the second value returned
-    is then the factor k)."""
+    added, the default), "multiplicative" (the spread scaled; the second value returned
+    is then the factor k) or "local" (each drifter's own remainder, interpolated from its
+    start point, ``starts_xy_m`` [n, 2] m; the second value is their mean)."""
     if inflation not in INFLATIONS:
         raise ValueError(f"inflation must be one of {INFLATIONS}, got {inflation!r}")
     var = np.asarray(u_std_mps, float) ** 2 + np.asarray(v_std_mps, float) ** 2
@@ -155,6 +164,20 @@ def diffusion_field(grid: SeaGrid, u_std_mps: np.ndarray, v_std_mps: np.ndarray,
         if inflation == "multiplicative":
             k = float(np.clip(e2 / (T_u_s * T_u_s * v0), 1.0, INFLATION_MAX)) if v0 > 0 else INFLATION_MAX
     D_lo = D_min_m2s if (floor_always or not evidence) else 0.0
+    if inflation == "local" and evidence:
+        e_i2 = np.asarray(drift_errors_m, float) ** 2
+        v_i = (np.maximum(np.asarray(var_at_starts, float), floor2) if var_at_starts is not None
+               and len(var_at_starts) == len(e_i2) else np.full(len(e_i2), floor2))
+        r_i = np.maximum(0.0, e_i2 - T_u_s * T_u_s * v_i) / (4.0 * T_u_s)
+        st = np.asarray(starts_xy_m, float).reshape(-1, 2)
+        if len(st) != len(r_i):
+            raise ValueError(f"local remainder: {len(r_i)} drift errors but {len(st)} start points")
+        X, Y = grid.meshgrid()
+        d2 = (X[..., None] - st[:, 0]) ** 2 + (Y[..., None] - st[:, 1]) ** 2
+        w = 1.0 / np.maximum(d2, 1.0) ** (LOCAL_IDW_POWER / 2)
+        D_loc = (w * r_i).sum(-1) / w.sum(-1)
+        D = np.clip(D_loc + var * T_u_s / 4.0, D_lo, D_max_m2s)
+        return np.where(grid.sea, D, 0.0), float(np.mean(r_i))
     if inflation == "multiplicative":
         D = np.clip(k * var * T_u_s / 4.0, D_lo, D_max_m2s)
         return np.where(grid.sea, D, 0.0), k
@@ -181,7 +204,8 @@ def diffusion_for_fit(grid: SeaGrid, res, T_u_s: float, drift_errors_m=None, sta
     cv = getattr(res, "cv", None)
     s_cv = float(cv.score_mps) if (held_out and cv is not None) else None
     return diffusion_field(grid, res.u_std_mps, res.v_std_mps, T_u_s, errs, var0, D_min_m2s, D_max_m2s,
-                           floor_always=floor_always, held_out_mps=s_cv, inflation=inflation)
+                           floor_always=floor_always, held_out_mps=s_cv, inflation=inflation,
+                           starts_xy_m=None if starts_xy_m is None else np.asarray(starts_xy_m, float).reshape(-1, 2))
 
 
 def drift_particles(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, D_m2s, xy0_m: np.ndarray,
