@@ -57,6 +57,14 @@ def test_a_board_missed_in_one_image_is_still_found_per_object_and_a_lone_false_
               _frame(PASS_SPACING_M, boards, {0, 1})]
     s = score_pass(CAM, frames, 0.5, recall=0.9)
     assert s["objects_alerted"] == 2 and s["false_objects"] == 0
+    # a second box on a board's edge in an image that also boxed the board: a false detection
+    # per image (IoU < 0.5), but the same thing as an object (the same-image merge, objects.py)
+    frames = [_frame(-PASS_SPACING_M, boards, {0, 1}), _frame(0.0, boards, {0, 1}, false_at=[(0.5, 0.3)]),
+              _frame(PASS_SPACING_M, boards, {0, 1})]
+    s = score_pass(CAM, frames, 0.5, recall=0.9)
+    assert s["fp_image"] == 1 and s["false_objects"] == 0 and s["objects_alerted"] == 2
+    s = score_pass(CAM, frames, 0.5, recall=0.9, fusion={"same_image_merge_m": 0.0})
+    assert s["fp_image"] == 1 and s["false_objects"] == 1                  # before the merge: its own object
 
 
 def test_declared_conditions():
