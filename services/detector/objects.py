@@ -378,15 +378,16 @@ class ObjectFuser:
                     d = math.hypot(v.x_m - w.x_m, v.y_m - w.y_m)
                     if d <= c.same_image_merge_m and d < best_d:
                         best, best_d = o, d
-        for o in self.objects.values() if best is None else ():
-            if o.cls != cls or any(w.capture_id == capture_id for w in o.views):
-                continue
-            px, py = self.position_at(o, v.t_s)
-            dt = abs(v.t_s - o.t_s)
-            sigma = math.sqrt(c.geo_sigma_m ** 2 * (1 + 1 / len(o.views)) + (c.drift_sigma_mps * dt) ** 2)
-            d = math.hypot(v.x_m - px, v.y_m - py)
-            if d <= c.gate_sigmas * sigma and d < best_d:
-                best, best_d = o, d
+        if best is None:                             # else the nearest object this image has not seen
+            for o in self.objects.values():
+                if o.cls != cls or any(w.capture_id == capture_id for w in o.views):
+                    continue
+                px, py = self.position_at(o, v.t_s)
+                dt = abs(v.t_s - o.t_s)
+                sigma = math.sqrt(c.geo_sigma_m ** 2 * (1 + 1 / len(o.views)) + (c.drift_sigma_mps * dt) ** 2)
+                d = math.hypot(v.x_m - px, v.y_m - py)
+                if d <= c.gate_sigmas * sigma and d < best_d:
+                    best, best_d = o, d
         if best is None:                                  # a new object, named after its first view
             best = FusedObject(f"obj_{det_id}", cls)
             self.objects[best.object_id] = best
