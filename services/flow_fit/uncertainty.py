@@ -72,6 +72,8 @@ import scipy.linalg as sla
 from shared.domain import SeaGrid
 from shared.drift import BALLISTIC_EXPONENT, diffusion_growth, gridded_velocity, rk4_step
 
+from services.flow_fit.interpolate import idw_points
+
 
 @dataclass
 class Spread:
@@ -173,9 +175,7 @@ def diffusion_field(grid: SeaGrid, u_std_mps: np.ndarray, v_std_mps: np.ndarray,
         if len(st) != len(r_i):
             raise ValueError(f"local remainder: {len(r_i)} drift errors but {len(st)} start points")
         X, Y = grid.meshgrid()
-        d2 = (X[..., None] - st[:, 0]) ** 2 + (Y[..., None] - st[:, 1]) ** 2
-        w = 1.0 / np.maximum(d2, 1.0) ** (LOCAL_IDW_POWER / 2)
-        D_loc = (w * r_i).sum(-1) / w.sum(-1)
+        D_loc, _ = idw_points(st[:, 0], st[:, 1], r_i, np.zeros_like(r_i), LOCAL_IDW_POWER, X, Y)
         D = np.clip(D_loc + var * T_u_s / 4.0, D_lo, D_max_m2s)
         return np.where(grid.sea, D, 0.0), float(np.mean(r_i))
     if inflation == "multiplicative":
