@@ -90,13 +90,19 @@ class FlowWindows:
         """Keep a fix; the reason it was dropped ("bad": non-finite time or position,
         "duplicate": a fix of that drifter at that time already kept), else None."""
         self.counters["fixes_received"] += 1
+        why = self._keep(fix)
+        if why:
+            self.counters[f"fixes_{why}"] += 1
+        return why
+
+    def _keep(self, fix: DrifterFix) -> str | None:
+        """Insert a fix in its drifter's time-ordered history (trimmed to ``history_s``);
+        "bad" or "duplicate" when it was not kept (add_fix and restore_history count them)."""
         if not (math.isfinite(fix.t_s) and math.isfinite(fix.x_m) and math.isfinite(fix.y_m)):
-            self.counters["fixes_bad"] += 1
             return "bad"
         dq = self.fixes.setdefault(int(fix.drifter_id), deque(maxlen=self._maxlen))
         if dq and fix.t_s <= dq[-1].t_s:
             if any(abs(f.t_s - fix.t_s) < 1e-6 for f in dq):
-                self.counters["fixes_duplicate"] += 1
                 return "duplicate"
             dq.append(fix)
             items = sorted(dq, key=lambda f: f.t_s)
@@ -210,27 +216,18 @@ class FlowWindows:
             raise ValueError(f"fixes {vals.shape} with {len(roles)} roles: expected [n, {len(FIX_FIELDS)}]")
         pub = sorted(((float(t), pu[k].astype(np.float32), pv[k].astype(np.float32))
                       for k, t in enumerate(t_pub) if math.isfinite(t)), key=lambda e: e[0])
+        self.published = deque(pub)
         n = 0
-        kept: dict[int, list[DrifterFix]] = {}
         for row, role in zip(vals, roles):
             kw = {k: float(x) for k, x in zip(FIX_FIELDS, row)}
-            if not (math.isfinite(kw["t_s"]) and math.isfinite(kw["x_m"]) and math.isfinite(kw["y_m"])
-                    and math.isfinite(kw["drifter_id"])):
+            why = "bad"
+            if all(math.isfinite(kw[k]) for k in ("drifter_id", "mmsi", "msg_type")):
+                for k in ("drifter_id", "mmsi", "msg_type"):
+                    kw[k] = int(kw[k])
+                why = self._keep(DrifterFix(**kw, role=str(role)))
+            if why == "bad":
                 self.counters["fixes_bad"] += 1
-                continue
-            for k in ("drifter_id", "mmsi", "msg_type"):
-                kw[k] = int(kw[k])
-            kept.setdefault(kw["drifter_id"], []).append(DrifterFix(**kw, role=str(role)))
-            n += 1
-        self.published = deque(pub)
-        for did, fl in kept.items():
-            have = {f.t_s for f in self.fixes.get(did, ())}
-            dq = self.fixes.setdefault(did, deque(maxlen=self._maxlen))
-            items = sorted(list(dq) + [f for f in fl if f.t_s not in have], key=lambda f: f.t_s)
-            dq.clear()
-            dq.extend(items)
-            while dq and dq[-1].t_s - dq[0].t_s > self.history_s:
-                dq.popleft()
+            n += why is None                      # a duplicate: that fix arrived live already
         self.counters["fixes_restored"] += n
         return n
 

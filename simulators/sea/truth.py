@@ -205,7 +205,6 @@ class SeaTruthModel:
         """Sum of the components from the static fields' values at the points."""
         p = self.params
         um, vm, un1, vn1, un2, vn2, ec, ecx, ecy, tc = fields
-        tau = t - self.t_ref_s
         ca, sa = self._noise_phase(t)
         u = um + ca * un1 + sa * un2  # new arrays: the fields are never written
         v = vm + ca * vn1 + sa * vn2
