@@ -26,3 +26,58 @@ def test_paired_ratio_interval_is_exact_for_proportional_methods_and_brackets_th
     assert lo < a.mean() / b.mean() < hi
     assert _paired_ratio_ci([None, 1.0, 2.0], [1.0, 1.0, 1.0]) is not None          # a missing value is left out
     assert _paired_ratio_ci([1.0], [1.0]) is None
+
+
+def test_accuracy_goals_read_the_ratio_of_means_and_the_worst_truth():
+    from services.flow_fit.bench import accuracy_goals
+
+    def ratio(mean, worst):
+        return {"ratio_of_means": mean, "max": worst}
+
+    ok = accuracy_goals({"position_error_10min_m": ratio(0.8, 1.2), "position_error_60min_m": ratio(0.7, 1.1),
+                         "far_field_rmse_mps": ratio(0.5, 0.9)})
+    assert all(ok.values())
+    miss = accuracy_goals({"position_error_10min_m": ratio(0.79, 1.21), "position_error_60min_m": ratio(0.81, 1.0),
+                           "far_field_rmse_mps": ratio(0.51, 0.6)})
+    assert miss == {"position_10min_mean_ratio_le_0.8": True, "position_60min_mean_ratio_le_0.8": False,
+                    "position_10min_worst_ratio_le_1.2": False, "position_60min_worst_ratio_le_1.2": True,
+                    "far_field_ratio_le_0.5": False}
+
+
+def _truth(scale: float, ranks10, ranks60, extra: bool = False) -> dict:
+    def m(f):
+        return {"validation_velocity_rmse_mps": 0.01 * f, "position_error_10min_m": 8.0 * f,
+                "position_error_60min_m": 50.0 * f, "far_field_rmse_mps": 0.05 * f, "wall_s": 5.0}
+    methods = {"idw": m(scale), "default": m(0.9 * scale), "bound_truth_steady": m(0.5 * scale)}
+    if extra:
+        methods["paper"] = m(2.0)
+    return {"methods": methods, "uncertainty": {"default_field_D_field": {"ranks_10min": ranks10,
+                                                                          "ranks_60min": ranks60}}}
+
+
+def test_summarize_pools_truths_of_several_files_over_the_methods_they_share(tmp_path):
+    import json
+
+    from services.flow_fit.bench import _summarize_files, summarize
+
+    a = {"bench": "flowfit", "first_truth": 0, "per_truth": [_truth(1.0, [0.1, 0.6], [0.3, 0.95], extra=True)]}
+    b = {"bench": "flowfit", "first_truth": 32, "per_truth": [_truth(2.0, [0.4, 0.8], [0.55, 0.2])]}
+    pa, pb = tmp_path / "a.json", tmp_path / "b.json"
+    pa.write_text(json.dumps(a))
+    pb.write_text(json.dumps(b))
+    out = tmp_path / "pooled.json"
+    assert _summarize_files([str(pa), str(pb)], str(out)) == 0
+    doc = json.loads(out.read_text())
+    assert doc["truths"] == 2 and [s["first_truth"] for s in doc["summarized_from"]] == [0, 32]
+    assert "paper" not in doc["summary"]                       # only in one file: not summarised
+    r = doc["ratio_to_idw"]["default"]["position_error_60min_m"]
+    assert r["ratio_of_means"] == pytest.approx(0.9) and r["max"] == pytest.approx(0.9)
+    c = doc["calibration"]["default_field_D_field"]
+    assert c["samples"] == 4 and c["inside_50_10min"] == pytest.approx(0.5) and c["inside_90_60min"] == 0.75
+    assert doc["goals_on_bounds"]["bound_truth_steady"]["position_60min_mean_ratio_le_0.8"] is True
+    assert doc["goals"]["position_60min_mean_ratio_le_0.8"] is False
+    assert summarize(a["per_truth"] + b["per_truth"])["goals"] == doc["goals"]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"bench": "strategies"}))
+    with pytest.raises(SystemExit):
+        _summarize_files([str(bad)], None)

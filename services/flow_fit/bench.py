@@ -34,7 +34,13 @@ held-out error as a floor of the velocity variance) and with the paper's D = S^2
 the fraction of validation-drifter positions inside the 50 % and 90 % regions after
 10 and 60 min, with its Wilson 95 % interval (each case its own particle draw). Then
 mean and spread over the truths, the per-truth ratios to IDW, the ratio of the means to
-IDW's with a paired bootstrap 95 % interval over the truths, and the issue's goals.
+IDW's with a paired bootstrap 95 % interval over the truths, and the issue's goals, on the
+default (``goals``) and on each bound (``goals_on_bounds``: a goal that the truth's own
+field misses is out of reach of an estimate of that kind). Per truth also the distance of
+each validation drifter from the nearest fitting drifter at t (``validation_nearest_fit_m``).
+``valun bench flowfit --summarize A.json [B.json ...] [--out F]``: no runs; the per-truth
+results of those files pooled and summarised the same way (e.g. the reported truths with
+a confirmation run on fresh ones).
 The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 
 A bench entry point, one of the declared exceptions to the layering (tests/test_layers.py):
@@ -253,8 +259,12 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
             out[f"inside_90_{int(h // 60)}min"] = float(np.mean([r <= 0.9 for r in ranks]))
         return out
 
+    # how far each validation drifter starts from the nearest fitting drifter (m): against the
+    # truth's random current's scale (noise_length_m), what interpolation can know there
+    d_val = np.hypot(s.x_m[val_sel][:, None] - xs[None, :], s.y_m[val_sel][:, None] - ys[None, :])
     res: dict = {"truth": overrides, "n_fit": int(fit_sel.sum()), "n_validation": int(val_sel.sum()),
-                 "far_field_cells": int(far.sum())}
+                 "far_field_cells": int(far.sum()),
+                 "validation_nearest_fit_m": [float(x) for x in d_val.min(axis=1)] if d_val.size else []}
     methods: dict = {}
     methods["zero"] = score(np.zeros(grid.shape), np.zeros(grid.shape))
     r = fit_flow(sc, fit_fixes, budget_s=budget_s, seed=seed)
@@ -369,41 +379,12 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     return res
 
 
-def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="valun bench flowfit")
-    ap.add_argument("--scenario", default="valun_bay")
-    ap.add_argument("--truths", type=int, default=8, help="number of truth flows (TRUTHS, cycled with new seeds)")
-    ap.add_argument("--deployment", default="A", help="drifter deployment")
-    ap.add_argument("--t", default=None, help="end of the fit window, local HH:MM (default: mission 1 start)")
-    ap.add_argument("--budget-s", type=float, default=None, help="default fit's trust-region budget")
-    ap.add_argument("--paper-budget-s", type=float, default=30.0, help="plain PSO budget (the paper: 600)")
-    ap.add_argument("--skip-paper", action="store_true")
-    ap.add_argument("--first-truth", type=int, default=0,
-                    help="index of the first truth (truth_overrides); 16 starts the tuning truths on which "
-                         "flow.fit_idw_weight was chosen, disjoint from the reported 0..15")
-    ap.add_argument("--blend-weights", default="",
-                    help="also score the blend (1 - w) model + w IDW at these weights, e.g. 0,0.25,0.5,0.75,1")
-    ap.add_argument("--particles", type=int, default=300, help="particles per validation drifter (calibration)")
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--out", default=None, help="also write the JSON here")
-    args = ap.parse_args(argv)
-    scenario = load_scenario(args.scenario)
-    t = scenario.clock_to_unix(args.t) if args.t else scenario.missions[0].start_s
-    out: dict = {"bench": "flowfit", "load_average_1min_at_start": _load(), "scenario": scenario.name,
-                 "deployment": args.deployment, "t_valid": scenario.unix_to_clock(t), "truths": args.truths,
-                 "first_truth": args.first_truth,
-                 "paper_budget_s": args.paper_budget_s, "cpu_count": __import__("os").cpu_count(), "per_truth": []}
-    t_all = time.perf_counter()
-    weights = tuple(float(w) for w in args.blend_weights.split(",") if w.strip())
-    for i in range(args.first_truth, args.first_truth + args.truths):
-        r = run_truth(scenario, truth_overrides(i), args.deployment, t, args.paper_budget_s, args.budget_s,
-                      args.seed + i, args.particles, args.skip_paper, weights)
-        r["load_average_1min"] = _load()
-        out["per_truth"].append(r)
-        print(json.dumps(_jsonable({"truth": i, **{m: {k: v for k, v in d.items() if "error" in k or "rmse" in k}
-                                                   for m, d in r["methods"].items()}})), file=__import__("sys").stderr)
-    per = out["per_truth"]
-    names = list(per[0]["methods"])
+def summarize(per: list[dict]) -> dict:
+    """Mean and spread over the truths ``per`` (run_truth's dicts) of every method they all
+    have, the ratios to IDW (per truth, and of the means with the paired bootstrap
+    interval), the pooled calibration with Wilson intervals, and the issue's goals on the
+    default and on the bounds."""
+    names = [m for m in per[0]["methods"] if all(m in p["methods"] for p in per)]
     metrics = ("validation_velocity_rmse_mps", "position_error_10min_m", "position_error_60min_m",
                "far_field_rmse_mps", "wall_s")
     summary = {m: {k: _stats([p["methods"][m].get(k) for p in per]) for k in metrics} for m in names}
@@ -433,26 +414,97 @@ def main(argv: list[str]) -> int:
                 calib[case][f"inside_{q}_{h}"] = k / len(ranks)
                 calib[case][f"inside_{q}_{h}_wilson95"] = list(wilson_interval(k, len(ranks)))
                 calib[case]["samples"] = len(ranks)
-    out["summary"] = summary
-    out["ratio_to_idw"] = ratios
-    out["calibration"] = calib
-    dr = ratios["default"]
+    out: dict = {"summary": summary, "ratio_to_idw": ratios, "calibration": calib}
     dc = calib.get("default_field_D_field", {})
     out["goals"] = {
-        "position_10min_mean_ratio_le_0.8": dr["position_error_10min_m"]["ratio_of_means"] <= 0.8,
-        "position_60min_mean_ratio_le_0.8": dr["position_error_60min_m"]["ratio_of_means"] <= 0.8,
-        "position_10min_worst_ratio_le_1.2": dr["position_error_10min_m"]["max"] <= 1.2,
-        "position_60min_worst_ratio_le_1.2": dr["position_error_60min_m"]["max"] <= 1.2,
-        "far_field_ratio_le_0.5": dr["far_field_rmse_mps"]["ratio_of_means"] <= 0.5,
+        **accuracy_goals(ratios["default"]),
         "calibration_within_0.1": all(abs(dc.get(f"inside_{q}_{h}", math.nan) - int(q) / 100) <= 0.1
                                       for q in ("50", "90") for h in ("10min", "60min")),
         "wall_le_60s_per_window": summary["default"]["wall_s"]["max"] <= 60.0,
     }
+    # the same accuracy goals scored on the bounds (they read the truth): a goal that even
+    # the truth's own field held steady misses is out of reach of any steady-field estimate
+    # from these drifters
+    out["goals_on_bounds"] = {m: accuracy_goals(ratios[m]) for m in names if m.startswith("bound_")}
+    return out
+
+
+def accuracy_goals(ratio: dict) -> dict[str, bool]:
+    """The issue's accuracy goals on one method's ratios to IDW (``ratio_to_idw[method]``):
+    10- and 60-minute validation position error at most 0.8x IDW's (ratio of the means
+    over the truths) and at most 1.2x on every truth; far-field error at most 0.5x."""
+    p10, p60, far = (ratio[k] for k in ("position_error_10min_m", "position_error_60min_m", "far_field_rmse_mps"))
+    return {"position_10min_mean_ratio_le_0.8": p10["ratio_of_means"] <= 0.8,
+            "position_60min_mean_ratio_le_0.8": p60["ratio_of_means"] <= 0.8,
+            "position_10min_worst_ratio_le_1.2": p10["max"] <= 1.2,
+            "position_60min_worst_ratio_le_1.2": p60["max"] <= 1.2,
+            "far_field_ratio_le_0.5": far["ratio_of_means"] <= 0.5}
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="valun bench flowfit")
+    ap.add_argument("--scenario", default="valun_bay")
+    ap.add_argument("--truths", type=int, default=8, help="number of truth flows (TRUTHS, cycled with new seeds)")
+    ap.add_argument("--deployment", default="A", help="drifter deployment")
+    ap.add_argument("--t", default=None, help="end of the fit window, local HH:MM (default: mission 1 start)")
+    ap.add_argument("--budget-s", type=float, default=None, help="default fit's trust-region budget")
+    ap.add_argument("--paper-budget-s", type=float, default=30.0, help="plain PSO budget (the paper: 600)")
+    ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--first-truth", type=int, default=0,
+                    help="index of the first truth (truth_overrides); 16 starts the tuning truths on which "
+                         "flow.fit_idw_weight was chosen, disjoint from the reported 0..15")
+    ap.add_argument("--blend-weights", default="",
+                    help="also score the blend (1 - w) model + w IDW at these weights, e.g. 0,0.25,0.5,0.75,1")
+    ap.add_argument("--particles", type=int, default=300, help="particles per validation drifter (calibration)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", default=None, help="also write the JSON here")
+    ap.add_argument("--summarize", nargs="+", default=None, metavar="JSON",
+                    help="run nothing: summarise the per-truth results of these bench JSON files together "
+                         "(e.g. the reported and a confirmation run: the truths pooled)")
+    args = ap.parse_args(argv)
+    if args.summarize:
+        return _summarize_files(args.summarize, args.out)
+    scenario = load_scenario(args.scenario)
+    t = scenario.clock_to_unix(args.t) if args.t else scenario.missions[0].start_s
+    out: dict = {"bench": "flowfit", "load_average_1min_at_start": _load(), "scenario": scenario.name,
+                 "deployment": args.deployment, "t_valid": scenario.unix_to_clock(t), "truths": args.truths,
+                 "first_truth": args.first_truth,
+                 "paper_budget_s": args.paper_budget_s, "cpu_count": __import__("os").cpu_count(), "per_truth": []}
+    t_all = time.perf_counter()
+    weights = tuple(float(w) for w in args.blend_weights.split(",") if w.strip())
+    for i in range(args.first_truth, args.first_truth + args.truths):
+        r = run_truth(scenario, truth_overrides(i), args.deployment, t, args.paper_budget_s, args.budget_s,
+                      args.seed + i, args.particles, args.skip_paper, weights)
+        r["load_average_1min"] = _load()
+        out["per_truth"].append(r)
+        print(json.dumps(_jsonable({"truth": i, **{m: {k: v for k, v in d.items() if "error" in k or "rmse" in k}
+                                                   for m, d in r["methods"].items()}})), file=__import__("sys").stderr)
+    out.update(summarize(out["per_truth"]))
     out["wall_s_total"] = time.perf_counter() - t_all
     out["load_average_1min_at_end"] = _load()
+    return _write(out, args.out)
+
+
+def _write(out: dict, path: str | None) -> int:
     text = json.dumps(_jsonable(out), indent=2)
-    if args.out:
+    if path:
         from pathlib import Path
-        Path(args.out).write_text(text)
+        Path(path).write_text(text)
     print(text)
     return 0
+
+
+def _summarize_files(paths: list[str], out_path: str | None) -> int:
+    """``--summarize``: the per-truth results of bench JSON files, pooled and summarised."""
+    from pathlib import Path
+
+    per, sources = [], []
+    for p in paths:
+        doc = json.loads(Path(p).read_text())
+        if doc.get("bench") != "flowfit" or not doc.get("per_truth"):
+            raise SystemExit(f"{p}: not a flowfit bench JSON with per-truth results")
+        per.extend(doc["per_truth"])
+        sources.append({"file": p, "first_truth": doc.get("first_truth", 0), "truths": len(doc["per_truth"]),
+                        "t_valid": doc.get("t_valid"), "deployment": doc.get("deployment")})
+    return _write({"bench": "flowfit", "summarized_from": sources, "truths": len(per), "per_truth": per,
+                   **summarize(per)}, out_path)
