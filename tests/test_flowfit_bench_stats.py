@@ -81,3 +81,32 @@ def test_summarize_pools_truths_of_several_files_over_the_methods_they_share(tmp
     bad.write_text(json.dumps({"bench": "strategies"}))
     with pytest.raises(SystemExit):
         _summarize_files([str(bad)], None)
+
+
+def test_velocity_correlation_of_a_wave_is_the_cosine_of_the_lag():
+    from types import SimpleNamespace
+
+    from services.flow_fit.bench import velocity_correlation
+    n, cell = 400, 20.0
+    x = (np.arange(n) + 0.5) * cell
+    X, Y = np.meshgrid(x, x)
+    lam = 1600.0
+    u = np.cos(2 * np.pi * X / lam) * np.cos(2 * np.pi * Y / lam)    # correlated the same way along both axes
+    grid = SimpleNamespace(sea=np.ones((n, n), bool), cell_m=cell)
+    c = velocity_correlation(grid, u, u.copy(), lags_m=(0.0, 200.0, 400.0, 800.0))
+    assert c["0"] == pytest.approx(1.0)
+    for lag in (200.0, 400.0, 800.0):
+        assert c[f"{lag:g}"] == pytest.approx(np.cos(2 * np.pi * lag / lam), abs=0.05)   # a finite overlap
+
+
+def test_truth_parts_of_the_scenario_truth_add_up(tmp_path):
+    from services.flow_fit.bench import truth_parts_main
+    from shared.scenario import load_scenario
+
+    sc = load_scenario("valun_bay")
+    d = truth_parts_main(sc, 0, 1, "A", sc.missions[0].start_s)
+    far = d["far_field_mean_rms_mps"]
+    assert set(far) == {"total", "circulation", "eddy", "random", "tide"}
+    assert 0.0 < far["random"] < far["total"] and far["circulation"] > 0.0
+    corr = d["random_velocity_correlation_mean"]
+    assert 0.7 < corr["100"] <= 1.0 and abs(corr["500"]) < 0.2      # the 250 m random current decorrelates

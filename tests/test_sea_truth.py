@@ -151,3 +151,18 @@ def test_the_tide_oscillates_with_its_period(model, scenario):
     np.testing.assert_allclose(hu, -tu, atol=1e-12)
     np.testing.assert_allclose(hv, -tv, atol=1e-12)
     assert 0.0 < float(np.max(np.hypot(tu, tv))) <= scenario.truth.tidal_amp_mps + 1e-12
+
+
+def test_the_components_sum_to_the_truth_and_the_eddy_is_the_eddy(model, scenario):
+    import dataclasses
+    t = t0(scenario) + 777.0
+    parts = model.components_on_grid(t)
+    assert set(parts) == {"circulation", "eddy", "random", "tide"}
+    u, v = model.velocity_on_grid(t)
+    np.testing.assert_allclose(sum(p[0] for p in parts.values()), u, atol=1e-12)
+    np.testing.assert_allclose(sum(p[1] for p in parts.values()), v, atol=1e-12)
+    sea = scenario.grid.sea
+    assert float(np.sqrt(np.mean(parts["eddy"][0][sea] ** 2 + parts["eddy"][1][sea] ** 2))) > 0.1 * scenario.truth.eddy_speed_mps
+    calm = SeaTruthModel(dataclasses.replace(scenario, truth=dataclasses.replace(scenario.truth, eddy_speed_mps=0.0)))
+    eu, ev = calm.components_on_grid(t)["eddy"]
+    assert float(np.max(np.abs(eu))) < 1e-12 and float(np.max(np.abs(ev))) < 1e-12

@@ -40,7 +40,11 @@ field misses is out of reach of an estimate of that kind). Per truth also the di
 each validation drifter from the nearest fitting drifter at t (``validation_nearest_fit_m``).
 ``valun bench flowfit --summarize A.json [B.json ...] [--out F]``: no runs; the per-truth
 results of those files pooled and summarised the same way (e.g. the reported truths with
-a confirmation run on fresh ones).
+a confirmation run on fresh ones). Per truth also the RMS of the truth and of each of its
+parts beyond 1 km from the fitting drifters (``far_field_truth_rms_mps``: circulation,
+eddy, random, tide). ``valun bench flowfit --truth-parts-only [--truths N] [--first-truth
+K]``: no fits, seconds: those parts and the random current's spatial correlation at 100-700
+m (``velocity_correlation``), per truth and averaged: what an estimate could know where.
 The paper: Ivić et al., "UAV-Supported Maritime Search System: Experience from Valun Bay Field Trials".
 
 A bench entry point, one of the declared exceptions to the layering (tests/test_layers.py):
@@ -184,6 +188,70 @@ def _paired_ratio_ci(a, b, n_boot: int = 2000, seed: int = 0) -> list[float] | N
     return [float(np.percentile(r, 2.5)), float(np.percentile(r, 97.5))]
 
 
+def far_field_parts(truth, far: np.ndarray, t: float) -> dict[str, float]:
+    """RMS speed (m/s) over the cells ``far`` of the truth at t and of each of its parts
+    (simulators.sea.truth.SeaTruthModel.components_on_grid): what an estimate there would
+    have to know. IDW's far-field error is about the total (it knows none of it)."""
+    u, v = truth.velocity_on_grid(t)
+    rms = lambda a, b: float(np.sqrt(np.mean(a[far] ** 2 + b[far] ** 2))) if far.any() else math.nan  # noqa: E731
+    return {"total": rms(u, v), **{k: rms(*uv) for k, uv in truth.components_on_grid(t).items()}}
+
+
+def _fit_drifters_far_mask(scenario, truth, deployment: str, t: float) -> np.ndarray:
+    """Sea cells beyond 1 km from every fitting drifter of ``deployment`` at t (true positions)."""
+    dep = next(d for d in scenario.drifter_deployments if d.name == deployment)
+    fit_ids = {d.id for d in dep.drifters if d.role == "fit"}
+    ids, xy = truth.drifter_positions(deployment, t)
+    k = np.array([int(i) in fit_ids for i in ids], bool)
+    X, Y = scenario.grid.meshgrid()
+    dmin = np.min(np.hypot(X[..., None] - xy[k, 0], Y[..., None] - xy[k, 1]), axis=-1)
+    return scenario.grid.sea & (dmin > 1000.0)
+
+
+CORRELATION_LAGS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 700.0)
+
+
+def velocity_correlation(grid, u: np.ndarray, v: np.ndarray, lags_m=CORRELATION_LAGS_M) -> dict[str, float]:
+    """Spatial correlation of a velocity field over the sea cells at each lag (m): the mean
+    over u and v and over east and north shifts of sum(a(x) a(x + lag)) / sqrt(sum a^2 sum
+    a(x + lag)^2), pairs with both cells at sea. For the random current: how much one
+    drifter's velocity says about that part at a point ``lag`` away (its square is the
+    share of the variance an optimal linear estimate from that one drifter removes)."""
+    sea = grid.sea
+    out = {}
+    for lag in lags_m:
+        k = int(round(lag / grid.cell_m))
+        vals = []
+        for a in (u, v):
+            for ax in (0, 1):
+                lo = [slice(None), slice(None)]
+                hi = [slice(None), slice(None)]
+                lo[ax], hi[ax] = slice(0, -k if k else None), slice(k, None)
+                m = sea[tuple(lo)] & sea[tuple(hi)]
+                x, y = a[tuple(lo)][m], a[tuple(hi)][m]
+                vals.append(float(np.sum(x * y) / math.sqrt(float(np.sum(x * x) * np.sum(y * y)))))
+        out[f"{lag:g}"] = float(np.mean(vals))
+    return out
+
+
+def truth_parts_main(scenario, first: int, n: int, deployment: str, t: float) -> dict:
+    """``--truth-parts-only``: per truth, the far field's parts (no fits; seconds)."""
+    from simulators.sea.truth import SeaTruthModel
+
+    rows = []
+    for i in range(first, first + n):
+        ov = truth_overrides(i)
+        sc = dataclasses.replace(scenario, truth=dataclasses.replace(scenario.truth, **ov))
+        truth = SeaTruthModel(sc)
+        rows.append({"truth": ov, "far_field_truth_rms_mps": far_field_parts(
+            truth, _fit_drifters_far_mask(sc, truth, deployment, t), t),
+            "random_velocity_correlation": velocity_correlation(sc.grid, *truth.noise_velocity_on_grid(t))})
+    mean = lambda key: {k: float(np.mean([r[key][k] for r in rows])) for k in rows[0][key]} if rows else {}  # noqa: E731
+    return {"bench": "flowfit_truth_parts", "first_truth": first, "truths": n, "t_valid": scenario.unix_to_clock(t),
+            "deployment": deployment, "per_truth": rows, "far_field_mean_rms_mps": mean("far_field_truth_rms_mps"),
+            "random_velocity_correlation_mean": mean("random_velocity_correlation")}
+
+
 def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget_s: float, budget_s, seed: int,
               n_particles: int = 300, skip_paper: bool = False, blend_weights: tuple[float, ...] = ()) -> dict:
     """Every method on one truth flow (module docstring); a dict of figures."""
@@ -263,7 +331,7 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     # truth's random current's scale (noise_length_m), what interpolation can know there
     d_val = np.hypot(s.x_m[val_sel][:, None] - xs[None, :], s.y_m[val_sel][:, None] - ys[None, :])
     res: dict = {"truth": overrides, "n_fit": int(fit_sel.sum()), "n_validation": int(val_sel.sum()),
-                 "far_field_cells": int(far.sum()),
+                 "far_field_cells": int(far.sum()), "far_field_truth_rms_mps": far_field_parts(truth, far, t),
                  "validation_nearest_fit_m": [float(x) for x in d_val.min(axis=1)] if d_val.size else []}
     methods: dict = {}
     methods["zero"] = score(np.zeros(grid.shape), np.zeros(grid.shape))
@@ -458,6 +526,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--particles", type=int, default=300, help="particles per validation drifter (calibration)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default=None, help="also write the JSON here")
+    ap.add_argument("--truth-parts-only", action="store_true",
+                    help="run no fits: per truth, the RMS of the truth and of each of its parts (circulation, "
+                         "eddy, random, tide) beyond 1 km from the fitting drifters")
     ap.add_argument("--summarize", nargs="+", default=None, metavar="JSON",
                     help="run nothing: summarise the per-truth results of these bench JSON files together "
                          "(e.g. the reported and a confirmation run: the truths pooled)")
@@ -466,6 +537,8 @@ def main(argv: list[str]) -> int:
         return _summarize_files(args.summarize, args.out)
     scenario = load_scenario(args.scenario)
     t = scenario.clock_to_unix(args.t) if args.t else scenario.missions[0].start_s
+    if args.truth_parts_only:
+        return _write(truth_parts_main(scenario, args.first_truth, args.truths, args.deployment, t), args.out)
     out: dict = {"bench": "flowfit", "load_average_1min_at_start": _load(), "scenario": scenario.name,
                  "deployment": args.deployment, "t_valid": scenario.unix_to_clock(t), "truths": args.truths,
                  "first_truth": args.first_truth,

@@ -243,6 +243,18 @@ class SeaTruthModel:
         tc = np.where(self._land, 0.0, self._fields[9])
         return a * tc * self._tide_dir[0], a * tc * self._tide_dir[1]
 
+    def components_on_grid(self, t_s: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """``velocity_on_grid(t_s)`` split into its parts (u, v) [ny, nx] (m/s), which sum to
+        it: "circulation" (the steady coast-following current), "eddy" (the drifting eddy),
+        "random" (``noise_velocity_on_grid``) and "tide" (``tide_velocity_on_grid``). The
+        flow-fit bench reports how much of the flow far from the drifters each part carries."""
+        u, v = self.velocity_on_grid(t_s)
+        f = self._fields
+        circ = (np.where(self._land, 0.0, f[0]), np.where(self._land, 0.0, f[1]))
+        rnd, tide = self.noise_velocity_on_grid(t_s), self.tide_velocity_on_grid(t_s)
+        eddy = (u - circ[0] - rnd[0] - tide[0], v - circ[1] - rnd[1] - tide[1])
+        return {"circulation": circ, "eddy": eddy, "random": rnd, "tide": tide}
+
     def leeway_mps(self) -> tuple[float, float]:
         """Wind-driven drift of a floating target (windage x wind), m/s east/north."""
         p = self.params
