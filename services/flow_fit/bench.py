@@ -253,7 +253,8 @@ def truth_parts_main(scenario, first: int, n: int, deployment: str, t: float) ->
 
 
 def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget_s: float, budget_s, seed: int,
-              n_particles: int = 300, skip_paper: bool = False, blend_weights: tuple[float, ...] = ()) -> dict:
+              n_particles: int = 300, skip_paper: bool = False, blend_weights: tuple[float, ...] = (),
+              sequence: bool = True) -> dict:
     """Every method on one truth flow (module docstring); a dict of figures."""
     import copy
 
@@ -443,6 +444,40 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     (ta, tva), (tb, tvb) = truth.tide_velocity_on_grid(t - 300.0), truth.tide_velocity_on_grid(t + 300.0)
     methods["bound_truth_tide_trend"] = score(tu, tv, ((tb - ta) / 600.0, (tvb - tva) / 600.0))
     methods["bound_truth_without_random"] = score(np.where(grid.sea, tu - nu, 0.0), np.where(grid.sea, tv - nv, 0.0))
+    if sequence:
+        # what the GCS's m sees: a new field every T_u. The validation drifters advected from
+        # t through the fields of the windows ending t, t + T_u, ..., each for one T_u, every
+        # window fitted only on the fixes up to its end (warm-started from the one before, as
+        # the service does); IDW the same; the bound: the truth at each window's end held
+        # steady for its T_u (reads the truth)
+        fields = {"default_sequence": [(r.u_mps, r.v_mps)],
+                  "idw_sequence": [(np.where(grid.sea, iu, 0.0), np.where(grid.sea, iv, 0.0))],
+                  "bound_truth_sequence": [(tu, tv)]}
+        prev = r
+        n_win = int(math.ceil(max(horizons) / T_u))
+        for k in range(1, n_win):
+            tk = t + k * T_u
+            fk = [f for f in fixes if f.t_s <= tk and f.role == "fit"]
+            prev = fit_flow(sc, fk, previous=prev, budget_s=budget_s, seed=seed, ensemble_members=0)
+            fields["default_sequence"].append((prev.u_mps, prev.v_mps))
+            sk = sample_drifters(sc, fk)
+            kf = sk.roles == "fit"
+            pk, _ = idw_power_cv(sk.x_m[kf], sk.y_m[kf], sk.ve_mps[kf], sk.vn_mps[kf])
+            qu, qv = idw_points(sk.x_m[kf], sk.y_m[kf], sk.ve_mps[kf], sk.vn_mps[kf], pk, X, Y)
+            fields["idw_sequence"].append((np.where(grid.sea, qu, 0.0), np.where(grid.sea, qv, 0.0)))
+            fields["bound_truth_sequence"].append(truth.velocity_on_grid(tk))
+        for name, seq in fields.items():
+            out = {}
+            for h in horizons:
+                pos = z0.copy()
+                left = h
+                for (fu, fv) in seq:
+                    if left <= 0:
+                        break
+                    pos = advect_rk4(grid, fu, fv, pos, min(T_u, left))
+                    left -= T_u
+                out[f"position_error_{int(h // 60)}min_m"] = float(np.hypot(*(pos - z_h[h]).T).mean())
+            methods[name] = {**out, "windows": len(seq)}
     res["methods"] = methods
     return res
 
@@ -459,13 +494,18 @@ def summarize(per: list[dict]) -> dict:
     ratios = {}
     for m in names:
         ratios[m] = {}
+        # a field sequence (a new field every T_u) against IDW's sequence, the rest against IDW
+        base = "idw_sequence" if m.endswith("_sequence") and "idw_sequence" in names else "idw"
         for k in ("position_error_10min_m", "position_error_60min_m", "far_field_rmse_mps",
                   "validation_velocity_rmse_mps"):
-            rr = [p["methods"][m][k] / p["methods"]["idw"][k] for p in per if p["methods"]["idw"][k]]
-            ratios[m][k] = {"ratio_of_means": (summary[m][k]["mean"] / summary["idw"][k]["mean"])
-                            if summary["idw"][k]["mean"] else None, **_stats(rr),
+            if any(k not in p["methods"][m] for p in per):
+                continue
+            rr = [p["methods"][m][k] / p["methods"][base][k] for p in per if p["methods"][base][k]]
+            ratios[m][k] = {"ratio_of_means": (summary[m][k]["mean"] / summary[base][k]["mean"])
+                            if summary[base][k]["mean"] else None, **_stats(rr),
                             "ratio_of_means_boot95": _paired_ratio_ci([p["methods"][m].get(k) for p in per],
-                                                                      [p["methods"]["idw"][k] for p in per])}
+                                                                      [p["methods"][base][k] for p in per]),
+                            "against": base}
     calib = {}
     for case in ("default_field_D_field", "default_field_D_field_ballistic", "default_field_D_field_floored",
                  "default_field_D_field_held_out_floor", "default_field_D_field_multiplicative",
@@ -494,6 +534,9 @@ def summarize(per: list[dict]) -> dict:
     # the truth's own field held steady misses is out of reach of any steady-field estimate
     # from these drifters
     out["goals_on_bounds"] = {m: accuracy_goals(ratios[m]) for m in names if m.startswith("bound_")}
+    if "default_sequence" in ratios:
+        # the position goals for what the GCS's m sees (a new field every T_u, against IDW's sequence)
+        out["goals_sequence"] = accuracy_goals(ratios["default_sequence"])
     return out
 
 
@@ -501,12 +544,15 @@ def accuracy_goals(ratio: dict) -> dict[str, bool]:
     """The issue's accuracy goals on one method's ratios to IDW (``ratio_to_idw[method]``):
     10- and 60-minute validation position error at most 0.8x IDW's (ratio of the means
     over the truths) and at most 1.2x on every truth; far-field error at most 0.5x."""
-    p10, p60, far = (ratio[k] for k in ("position_error_10min_m", "position_error_60min_m", "far_field_rmse_mps"))
-    return {"position_10min_mean_ratio_le_0.8": p10["ratio_of_means"] <= 0.8,
-            "position_60min_mean_ratio_le_0.8": p60["ratio_of_means"] <= 0.8,
-            "position_10min_worst_ratio_le_1.2": p10["max"] <= 1.2,
-            "position_60min_worst_ratio_le_1.2": p60["max"] <= 1.2,
-            "far_field_ratio_le_0.5": far["ratio_of_means"] <= 0.5}
+    out = {}
+    for goal, key, stat, limit in (("position_10min_mean_ratio_le_0.8", "position_error_10min_m", "ratio_of_means", 0.8),
+                                   ("position_60min_mean_ratio_le_0.8", "position_error_60min_m", "ratio_of_means", 0.8),
+                                   ("position_10min_worst_ratio_le_1.2", "position_error_10min_m", "max", 1.2),
+                                   ("position_60min_worst_ratio_le_1.2", "position_error_60min_m", "max", 1.2),
+                                   ("far_field_ratio_le_0.5", "far_field_rmse_mps", "ratio_of_means", 0.5)):
+        if key in ratio and ratio[key].get(stat) is not None:     # a sequence row has no far field
+            out[goal] = ratio[key][stat] <= limit
+    return out
 
 
 def main(argv: list[str]) -> int:
@@ -526,6 +572,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--particles", type=int, default=300, help="particles per validation drifter (calibration)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default=None, help="also write the JSON here")
+    ap.add_argument("--no-sequence", action="store_true",
+                    help="skip the field sequences (a new field every T_u over the 60 min: 5 more fits per truth)")
     ap.add_argument("--truth-parts-only", action="store_true",
                     help="run no fits: per truth, the RMS of the truth and of each of its parts (circulation, "
                          "eddy, random, tide) beyond 1 km from the fitting drifters")
@@ -547,7 +595,7 @@ def main(argv: list[str]) -> int:
     weights = tuple(float(w) for w in args.blend_weights.split(",") if w.strip())
     for i in range(args.first_truth, args.first_truth + args.truths):
         r = run_truth(scenario, truth_overrides(i), args.deployment, t, args.paper_budget_s, args.budget_s,
-                      args.seed + i, args.particles, args.skip_paper, weights)
+                      args.seed + i, args.particles, args.skip_paper, weights, not args.no_sequence)
         r["load_average_1min"] = _load()
         out["per_truth"].append(r)
         print(json.dumps(_jsonable({"truth": i, **{m: {k: v for k, v in d.items() if "error" in k or "rmse" in k}
