@@ -80,6 +80,28 @@ def diffusion_growth(age_s: float, T_u_s: float, exponent: float = BALLISTIC_EXP
     return 1.0 if a <= 1.0 else p * a ** (p - 1.0)
 
 
+DIFFUSIVE_EXPONENT = 1.0   # <r^2> ~ t: the errors of successive fields independent (D constant)
+
+
+def diffusion_factor(age_s: float, since_release_s: float | None, T_u_s: float,
+                     exponent: float = BALLISTIC_EXPONENT, sequence_exponent: float = DIFFUSIVE_EXPONENT) -> float:
+    """D(t) / D of the flow estimate in force, for probability released ``since_release_s``
+    ago (the m field's start, the last known position's time; None: not known): the larger
+    of the field's own age law ``diffusion_growth(age, T_u, p)`` (a field held past its
+    period) and the same law in the time since release with the sequence exponent p_seq
+    (``diffusion_growth(since_release, T_u, p_seq)``). A new field every T_u does not make
+    the position error restart: where the successive estimates share their error (the same
+    drifters, the same model), a parcel carried through them drifts off faster than a
+    random walk, <r^2>(tau) = 4 D T_u (tau / T_u)^p_seq over the time tau since its position
+    was known; the flow fit measures p_seq from its drifters carried through the fields it
+    published over the growth lag (``growth_exponent`` on those errors). p_seq = 1 (the
+    default, independent errors) gives the field's own law alone."""
+    f = diffusion_growth(age_s, T_u_s, exponent)
+    if since_release_s is None or not math.isfinite(float(since_release_s)):
+        return f
+    return max(f, diffusion_growth(since_release_s, T_u_s, sequence_exponent))
+
+
 def growth_exponent(S_short_m: float, S_long_m: float, lag_short_s: float, lag_long_s: float) -> float:
     """The exponent p of <r^2> ~ lag^p through two measured RMS drift errors: S_short of
     the field fitted lag_short before now (normally T_u), S_long of the one fitted

@@ -47,6 +47,7 @@ def test_flow_fit_unreachable_for_two_windows_gcs_grows_D_then_fits_resume(tmp_p
         if "stop" not in s and len(ok) >= 2 and now >= sc.clock_to_unix("10:40") + 30.0:
             s["stop"], s["stop_wall"] = now, time.monotonic()
             s["last_fit"] = ok[-1].t_valid_s
+            s["release"] = sc.deployment(sc.missions[0].deployment).time_s
             workstation.cut()
         elif "stop" in s and "cont" not in s and now >= s["stop"] + 2 * T_u + 60.0:
             workstation.restore()
@@ -76,8 +77,8 @@ def test_flow_fit_unreachable_for_two_windows_gcs_grows_D_then_fits_resume(tmp_p
     assert len(during) >= 3, s["gcs"]
     assert len({n for _, n, _ in during}) == 1, during
     assert not [f for f in s["flows"] if f.status == "ok" and stop < f.t_valid_s < cont - 1.0]
-    # ... and D grew on the last field: D(t) = D_fit * diffusion_growth(t - t_valid, T_u)
-    from shared.drift import diffusion_growth
+    # ... and D grew on the last field: D(t) = D_fit * diffusion_factor(t - t_valid, t - release, T_u, p, p_seq)
+    from shared.drift import diffusion_factor
     snaps = [x for x in s["snaps"] if stop <= x[0] <= cont]
     assert len(snaps) >= 3, s["snaps"]
     D_first, D_last = snaps[0][1], snaps[-1][1]
@@ -86,10 +87,13 @@ def test_flow_fit_unreachable_for_two_windows_gcs_grows_D_then_fits_resume(tmp_p
     # the last fit may be older than T_u at the cut already (a fit's wall time is many mission
     # seconds at 100x), so the growth over the outage is (age_last / age_first), at least 1.5x here
     assert D_last > 1.5 * D_first, snaps
-    # with the last good field's measured growth exponent (2 until a field 60 min old exists)
-    p = next(f.D_growth_exponent for f in s["flows"] if f.status == "ok" and f.t_valid_s == s["last_fit"])
-    assert D_last == pytest.approx(D_first * diffusion_growth(age_last, T_u, p) / diffusion_growth(age_first, T_u, p),
-                                   rel=0.1), (p, snaps)
+    # with the last good field's measured growth and sequence exponents (2 until measured),
+    # m's age counted from the deployment (the station's release time)
+    last = next(f for f in s["flows"] if f.status == "ok" and f.t_valid_s == s["last_fit"])
+    p, p_seq, rel = last.D_growth_exponent, last.D_sequence_exponent, s["release"]
+    factor = (lambda t_, age: diffusion_factor(age, t_ - rel, T_u, p, p_seq))  # noqa: E731
+    assert D_last == pytest.approx(D_first * factor(snaps[-1][0], age_last) / factor(snaps[0][0], age_first),
+                                   rel=0.1), (p, p_seq, snaps)
     assert all(b[1] >= a[1] - 1e-12 for a, b in zip(snaps, snaps[1:])), snaps   # never shrinks meanwhile
     flips = [(round(t - stop), a) for (t, a), (_, b) in zip(s["alive"][1:], s["alive"]) if a != b]
     print(f"outage {s['cont_wall'] - s['stop_wall']:.1f} s wall; flow-fit alive changes (mission s from cut): {flips}")

@@ -358,6 +358,32 @@ def test_growth_past_the_update_period_follows_the_measured_exponent(scenario):
     assert ep.D_at(1800.0, 600.0, 100.0) == pytest.approx(0.5 * 2.5 * 3 ** 1.5)
 
 
+def test_D_grows_with_ms_age_by_the_sequence_exponent_when_fields_keep_coming(scenario):
+    """diffusion_factor: the larger of the field's own age law and the same law in the time
+    since release with p_seq; a fresh field (age <= T_u) for m released an hour ago."""
+    from services.gcs.timeline import FlowEpoch
+    from shared.drift import diffusion_factor, diffusion_growth
+
+    assert diffusion_factor(300.0, None, 600.0, 2.5, 1.7) == 1.0                      # no release time: the field's law
+    assert diffusion_factor(300.0, 3600.0, 600.0, 2.5, 1.0) == 1.0                    # independent errors: no growth
+    assert diffusion_factor(300.0, 3600.0, 600.0, 2.5, 1.6) == pytest.approx(1.6 * 6 ** 0.6)
+    assert diffusion_factor(3600.0, 3900.0, 600.0, 2.5, 1.2) == pytest.approx(diffusion_growth(3600.0, 600.0, 2.5))
+    g = scenario.grid
+    ep = FlowEpoch(0, 3300.0, 7, 0.5, np.zeros((g.ny, g.nx + 1)), np.zeros((g.ny + 1, g.nx)), growth_exponent=2.5,
+                   sequence_exponent=1.6)
+    assert ep.D_at(3600.0, 600.0, 100.0) == 0.5                                       # no release time given
+    assert ep.D_at(3600.0, 600.0, 100.0, release_s=0.0) == pytest.approx(0.5 * 1.6 * 6 ** 0.6)
+    assert ep.D_at(3600.0, 600.0, 1.0, release_s=0.0) == 1.0                          # capped at D_max
+    # particles: <r^2> after K windows of fresh fields = 4 D T_u K^p_seq (released at 0)
+    cloud = np.zeros((1000, 2))
+    rng = np.random.default_rng(2)
+    for k in range(6):
+        cloud = drift_particles(g, np.zeros(g.shape), np.zeros(g.shape), 0.05, cloud, (600.0,), 600.0, 1, rng,
+                                release_age_s=k * 600.0, sequence_exponent=1.6)[600.0].reshape(-1, 2)
+    r2 = float(np.mean(np.sum((cloud - cloud.mean(0)) ** 2, axis=1)))
+    assert r2 == pytest.approx(4 * 0.05 * 600.0 * 6 ** 1.6, rel=0.15)
+
+
 def test_flow_fit_service_measures_the_growth_exponent_from_its_own_published_fields(tmp_path, scenario):
     """The service's lagged drift error: fields it published T_u and growth_lag_s ago
     (here zero current) against drifters that moved at 5 cm/s: S grows with the lag, p = 2."""
@@ -427,6 +453,16 @@ def test_the_windows_history_survives_a_checkpoint(scenario):
     errs = np.full(2, 0.05 * T_u)
     assert b._growth(hist, roles, t, errs) == a._growth(hist, roles, t, errs)
     assert not math.isnan(b._growth(hist, roles, t, errs)[2])
+    # the held-out errors of the published fields come back too: the same sequence exponent
+    K = int(round(lag / T_u))
+    a.held_out.extend((t - lag + k * T_u, {1: np.array([0.01, 0.0]), 2: np.array([0.0, -0.01 * (k % 2)])})
+                      for k in range(K))
+    arrays = a.history_arrays()
+    b2 = FlowWindows(scenario)
+    b2.restore_history(arrays)
+    assert b2._sequence_growth(t) == a._sequence_growth(t) and 1.0 < a._sequence_growth(t)[0] < 2.0
+    with pytest.raises(ValueError):
+        FlowWindows(scenario).restore_history({**arrays, "ho_values": arrays["ho_values"][:, :3]})
     # malformed history: refused whole, nothing half-restored; a non-finite fix is skipped and counted
     c = FlowWindows(scenario)
     with pytest.raises(ValueError):
@@ -483,3 +519,36 @@ def test_a_local_remainder_follows_the_drifters_whose_errors_outgrew_their_sprea
     assert Du[tuple(a)] == pytest.approx(Du[tuple(b)]) and D[tuple(a)] > Du[tuple(a)] > D[tuple(b)]
     with pytest.raises(ValueError):
         diffusion_field(g, std, std, T_u, errs, var0, inflation="local", starts_xy_m=starts[:1])
+
+
+def test_the_sequence_error_of_persisting_held_out_errors_grows_ballistically_of_independent_ones_diffusively():
+    from services.flow_fit.drift import held_out_sequence_error
+    from shared.drift import growth_exponent
+    T_u, K = 600.0, 6
+    same = [{1: np.array([0.01, 0.0]), 2: np.array([0.0, 0.02])} for _ in range(K)]
+    S1, SK, n = held_out_sequence_error(same, T_u)
+    assert n == 2 and SK == pytest.approx(K * S1) and growth_exponent(S1, SK, T_u, K * T_u) == pytest.approx(2.0)
+    rng = np.random.default_rng(0)
+    indep = [{i: rng.normal(0, 0.01, 2) for i in range(400)} for _ in range(K)]
+    S1, SK, n = held_out_sequence_error(indep, T_u)
+    assert n == 400 and growth_exponent(S1, SK, T_u, K * T_u) == pytest.approx(1.0, abs=0.1)
+    # a drifter missing from one window is left out of the K-window error, kept in the one-window one
+    gap = [dict(w) for w in same]
+    del gap[3][2]
+    assert held_out_sequence_error(gap, T_u)[2] == 1
+    assert held_out_sequence_error([], T_u)[2] == 0
+
+
+def test_windows_measure_the_sequence_exponent_from_the_last_lag_of_held_out_errors(scenario):
+    from services.flow_fit.windows import FlowWindows
+    w = FlowWindows(scenario)
+    T_u, lag = w.T_u, w.growth_lag_s
+    t = scenario.missions[0].start_s
+    K = int(round(lag / T_u))
+    assert w._sequence_growth(t) == (2.0, w._sequence_growth(t)[1]) and math.isnan(w._sequence_growth(t)[1])
+    w.held_out.extend((t - (K - k) * T_u, {1: np.array([0.01, 0.0])}) for k in range(K - 1))
+    assert w._sequence_growth(t)[0] == 2.0                  # K - 1 fields: not yet measured, ballistic
+    w.held_out.append((t - T_u, {1: np.array([-0.01, 0.0])}))
+    p, S = w._sequence_growth(t)
+    assert p == pytest.approx(max(1.0, 2 * math.log(4 / 1) / math.log(K)))  # 4 of the 6 do not cancel
+    assert S == pytest.approx(4 * 0.01 * T_u)

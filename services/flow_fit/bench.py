@@ -445,39 +445,83 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     methods["bound_truth_tide_trend"] = score(tu, tv, ((tb - ta) / 600.0, (tvb - tva) / 600.0))
     methods["bound_truth_without_random"] = score(np.where(grid.sea, tu - nu, 0.0), np.where(grid.sea, tv - nv, 0.0))
     if sequence:
-        # what the GCS's m sees: a new field every T_u. The validation drifters advected from
-        # t through the fields of the windows ending t, t + T_u, ..., each for one T_u, every
-        # window fitted only on the fixes up to its end (warm-started from the one before, as
-        # the service does); IDW the same; the bound: the truth at each window's end held
-        # steady for its T_u (reads the truth)
-        fields = {"default_sequence": [(r.u_mps, r.v_mps)],
-                  "idw_sequence": [(np.where(grid.sea, iu, 0.0), np.where(grid.sea, iv, 0.0))],
-                  "bound_truth_sequence": [(tu, tv)]}
-        prev = r
+        # what the GCS's m sees in operation: a new field every T_u. The service's own windows
+        # (services.flow_fit.windows.FlowWindows: fit, S, per-cell D, growth exponent) run over
+        # the fixes from an hour and a T_u before t to 50 min after, each window on the fixes up
+        # to its end; the validation drifters advected from t through the fields published at
+        # t, t + T_u, ..., each for one T_u (the GCS's FieldTimeline: a field is in force until
+        # the next, with its own D, not grown within T_u). IDW the same, refitted every T_u;
+        # the bound: the truth at each window's end held steady for its T_u (reads the truth).
+        # Calibration of the sequence: particles drifted through the published fields with
+        # each field's D_field for its T_u (shared.drift.diffusion_growth is 1 within T_u).
+        from services.flow_fit.windows import FlowWindows
+
+        fw = FlowWindows(sc, budget_s=budget_s)
         n_win = int(math.ceil(max(horizons) / T_u))
-        for k in range(1, n_win):
+        pub = {}
+        k0 = int(math.floor(max(lag, T_u) / T_u))       # the windows of the hour before t: S and p at t
+        j = 0
+        for k in range(-k0, n_win):
             tk = t + k * T_u
-            fk = [f for f in fixes if f.t_s <= tk and f.role == "fit"]
-            prev = fit_flow(sc, fk, previous=prev, budget_s=budget_s, seed=seed, ensemble_members=0)
-            fields["default_sequence"].append((prev.u_mps, prev.v_mps))
-            sk = sample_drifters(sc, fk)
+            while j < len(fixes) and fixes[j].t_s <= tk:       # the fixes as they arrive (time-sorted)
+                fw.add_fix(fixes[j])
+                j += 1
+            outc = fw.run(tk)
+            if k >= 0 and outc.message is not None and outc.new_fit:
+                pub[k] = outc.message
+        seq = {"default_sequence": [], "idw_sequence": [], "bound_truth_sequence": []}
+        D_seq = []
+        last = None
+        for k in range(n_win):
+            tk = t + k * T_u
+            last = pub.get(k, last)                    # a failed window: the last good field stays
+            if last is None:
+                break
+            m = last
+            seq["default_sequence"].append((np.asarray(m.u_mps, float), np.asarray(m.v_mps, float)))
+            D_seq.append(np.asarray(m.D_field_m2s, float) if np.size(m.D_field_m2s) else float(m.D_m2s))
+            sk = sample_drifters(sc, [f for f in fixes if f.t_s <= tk and f.role == "fit"])
             kf = sk.roles == "fit"
             pk, _ = idw_power_cv(sk.x_m[kf], sk.y_m[kf], sk.ve_mps[kf], sk.vn_mps[kf])
             qu, qv = idw_points(sk.x_m[kf], sk.y_m[kf], sk.ve_mps[kf], sk.vn_mps[kf], pk, X, Y)
-            fields["idw_sequence"].append((np.where(grid.sea, qu, 0.0), np.where(grid.sea, qv, 0.0)))
-            fields["bound_truth_sequence"].append(truth.velocity_on_grid(tk))
-        for name, seq in fields.items():
+            seq["idw_sequence"].append((np.where(grid.sea, qu, 0.0), np.where(grid.sea, qv, 0.0)))
+            seq["bound_truth_sequence"].append(truth.velocity_on_grid(tk))
+        for name, fields_ in seq.items():
             out = {}
             for h in horizons:
-                pos = z0.copy()
-                left = h
-                for (fu, fv) in seq:
+                pos, left = z0.copy(), h
+                for (fu, fv) in fields_:
                     if left <= 0:
                         break
                     pos = advect_rk4(grid, fu, fv, pos, min(T_u, left))
                     left -= T_u
-                out[f"position_error_{int(h // 60)}min_m"] = float(np.hypot(*(pos - z_h[h]).T).mean())
-            methods[name] = {**out, "windows": len(seq)}
+                out[f"position_error_{int(h // 60)}min_m"] = (float(np.hypot(*(pos - z_h[h]).T).mean())
+                                                            if left <= 0 else None)
+            methods[name] = {**out, "windows": len(fields_)}
+        methods["default_sequence"]["growth_exponents"] = [float(pub[k].D_growth_exponent) for k in sorted(pub)]
+        p_seqs = [float(m_.D_sequence_exponent) for m_ in
+                  [pub.get(k) for k in range(n_win)] if m_ is not None]
+        methods["default_sequence"]["sequence_exponents"] = p_seqs
+        if len(D_seq) == n_win and len(p_seqs) == n_win:
+            # the GCS's law (shared.drift.diffusion_factor: D grows with the particles' age since
+            # their release at t by each window's measured p_seq), and the per-window D alone
+            # (each field's D, not grown within its T_u: the law before, tried and replaced)
+            for case, use_age in (("default_sequence_D_field", True), ("default_sequence_D_field_per_window", False)):
+                rng = np.random.default_rng([seed, 17, zlib.crc32(case.encode())])
+                cloud = np.repeat(z0[:, None, :], n_particles, axis=1).reshape(-1, 2)
+                cal = {}
+                for k, ((fu, fv), Dk) in enumerate(zip(seq["default_sequence"], D_seq)):
+                    cloud = drift_particles(grid, fu, fv, Dk, cloud, (T_u,), T_u, 1, rng,
+                                            release_age_s=k * T_u if use_age else None,
+                                            sequence_exponent=p_seqs[k])[T_u].reshape(-1, 2)
+                    for h in horizons:
+                        if abs((k + 1) * T_u - h) < 1e-6:
+                            cl = cloud.reshape(len(z0), n_particles, 2)
+                            rk = [region_rank(cl[j], z_h[h][j]) for j in range(len(z0))]
+                            cal[f"ranks_{int(h // 60)}min"] = rk
+                            cal[f"inside_50_{int(h // 60)}min"] = float(np.mean([x <= 0.5 for x in rk]))
+                            cal[f"inside_90_{int(h // 60)}min"] = float(np.mean([x <= 0.9 for x in rk]))
+                res["uncertainty"][case] = cal
     res["methods"] = methods
     return res
 
@@ -507,7 +551,9 @@ def summarize(per: list[dict]) -> dict:
                                                                       [p["methods"][base][k] for p in per]),
                             "against": base}
     calib = {}
-    for case in ("default_field_D_field", "default_field_D_field_ballistic", "default_field_D_field_floored",
+    for case in ("default_field_D_field", "default_sequence_D_field", "default_sequence_D_field_per_window",
+                 "default_field_D_field_ballistic",
+                 "default_field_D_field_floored",
                  "default_field_D_field_held_out_floor", "default_field_D_field_multiplicative",
                  "default_field_D_field_local",
                  "default_field_D_paper", "paper_field_D_paper"):

@@ -87,3 +87,28 @@ def lagged_drift_error(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray,
     if not ids:
         return None
     return drift_error(grid, u_mps, v_mps, ids, np.array([roles.get(i, "fit") for i in ids]), a, b, d)
+
+
+
+def held_out_sequence_error(windows: list[dict[int, np.ndarray]], T_u_s: float) -> tuple[float, float, int]:
+    """How the error of a parcel carried through one field after another grows, measured
+    out of sample: ``windows`` are the leave-one-drifter-out velocity errors {drifter id:
+    (E, N) m/s} of K successive published fields (each in force for T_u), at the drifters'
+    own positions, so along their paths. To first order a parcel following drifter i
+    through them is off by T_u |sum_k e_ik| after K T_u and by T_u |e_ik| after one T_u.
+    Returns (S_1, S_K, n): the RMS over drifters and windows of the one-window error and the
+    RMS over the drifters present in every window of the K-window error (m), and n, how
+    many such drifters (0: NaNs). shared.drift.growth_exponent(S_1, S_K, T_u, K T_u) is then
+    2 when the errors persist from field to field and 1 when they are independent. The fit's
+    own drifters carried through the fields (in-sample: each field was fitted to them) would
+    show errors that do not persist; the held-out ones are what a target between them sees."""
+    if not windows:
+        return math.nan, math.nan, 0
+    common = set(windows[0])
+    for w in windows[1:]:
+        common &= set(w)
+    one = [np.hypot(*np.asarray(e, float)) * T_u_s for w in windows for e in w.values()]
+    if not common or not one:
+        return math.nan, math.nan, 0
+    tot = [np.hypot(*np.sum([np.asarray(w[i], float) for w in windows], axis=0)) * T_u_s for i in sorted(common)]
+    return float(np.sqrt(np.mean(np.square(one)))), float(np.sqrt(np.mean(np.square(tot)))), len(common)

@@ -46,7 +46,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.optimize import lsq_linear
 
-from shared.drift import BALLISTIC_EXPONENT
+from shared.drift import BALLISTIC_EXPONENT, DIFFUSIVE_EXPONENT
 from shared.messages import DrifterFix, DrifterRole, FlowField, GridSpec
 from services.flow_fit.models import BaseModel, bounded_model, open_model
 from services.flow_fit.ns import NotConverged, Solution
@@ -333,12 +333,19 @@ class FitResult:
     idw_weight_cv: float = math.nan             # the weight leave-one-drifter-out CV would choose (interpolate.blend_weight_cv)
     u_model_mps: np.ndarray | None = None       # surrogate + correction before the blend (None: w = 0)
     v_model_mps: np.ndarray | None = None
+    # leave-one-drifter-out error (measured - predicted, E and N m/s) of the published estimate
+    # at each fitting drifter (the chosen model candidate's, blended with IDW's as the field is):
+    # out-of-sample errors along the drifters' paths, window after window (the windows'
+    # sequence exponent); ids of those drifters
+    held_out_err_mps: np.ndarray | None = None
+    held_out_ids: np.ndarray | None = None
 
     def to_message(self, t_valid_s: float, grid: GridSpec | None = None, S_m: float = math.nan,
                    S_validation_m: float = math.nan, D_m2s: float = math.nan, window: int = 0,
                    status: str | None = None, detail: str | None = None,
                    D_field_m2s: np.ndarray | None = None, D_growth_exponent: float = BALLISTIC_EXPONENT,
-                   S_lag_s: float = math.nan, S_lag_rms_m: float = math.nan) -> FlowField:
+                   S_lag_s: float = math.nan, S_lag_rms_m: float = math.nan,
+                   D_sequence_exponent: float = DIFFUSIVE_EXPONENT, S_sequence_rms_m: float = math.nan) -> FlowField:
         if grid is None:
             raise ValueError("grid (GridSpec of scenario.grid) is required")
         f32 = (lambda a: np.zeros((0, 0), np.float32) if a is None else np.asarray(a, np.float32))
@@ -351,7 +358,8 @@ class FitResult:
             wall_s=float(self.wall_s), n_fit=int(self.n_fit), n_validation=int(self.n_validation),
             b=np.asarray(self.b, np.float64), window=int(window), u_std_mps=f32(self.u_std_mps),
             v_std_mps=f32(self.v_std_mps), D_field_m2s=f32(D_field_m2s),
-            D_growth_exponent=float(D_growth_exponent), S_lag_s=float(S_lag_s), S_lag_rms_m=float(S_lag_rms_m))
+            D_growth_exponent=float(D_growth_exponent), S_lag_s=float(S_lag_s), S_lag_rms_m=float(S_lag_rms_m),
+            D_sequence_exponent=float(D_sequence_exponent), S_sequence_rms_m=float(S_sequence_rms_m))
 
 
 def grid_spec(scenario) -> GridSpec:
@@ -681,6 +689,8 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     res = _finish(model, s, fit_obj, _Objective(model, val_s) if len(val_s) else None, b_c, sols, evaluations, 0,
                   t0, history)
     res.cv = cv
+    if cv.held_out_err_mps is not None:          # the blend (_blend_idw) replaces it with the blend's
+        res.held_out_err_mps, res.held_out_ids = np.asarray(cv.held_out_err_mps, float), np.asarray(fit_s.ids)
     res.E_d_surrogate_mps = res.E_d_mps
     if not residual:
         _blend_idw(res, grid, fit_s, w_idw)
@@ -741,7 +751,10 @@ def _blend_idw(res: FitResult, grid, fit_s: DrifterSamples, w: float) -> None:
     power, _ = idw_power_cv(xs, ys, us, vs)
     cv = getattr(res, "cv", None)
     if cv is not None and cv.held_out_err_mps is not None and len(cv.held_out_err_mps) == len(xs):
-        res.idw_weight_cv = blend_weight_cv(cv.held_out_err_mps, idw_held_out_errors(xs, ys, us, vs, power), w)[0]
+        e_idw = idw_held_out_errors(xs, ys, us, vs, power)
+        res.idw_weight_cv = blend_weight_cv(cv.held_out_err_mps, e_idw, w)[0]
+        res.held_out_err_mps = (1.0 - w) * np.asarray(cv.held_out_err_mps, float) + w * np.asarray(e_idw, float)
+        res.held_out_ids = np.asarray(fit_s.ids)
     iu, iv = idw_field(grid, xs, ys, us, vs, power)
     res.u_model_mps, res.v_model_mps = res.u_mps, res.v_mps
     res.u_mps = np.where(grid.sea, (1.0 - w) * res.u_mps + w * iu, 0.0)

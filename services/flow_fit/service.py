@@ -123,7 +123,8 @@ class FlowFitService:
         r, m = st.result, st.message
         meta = {k: getattr(m, k) for k in ("t_valid_s", "E_d_mps", "validation_error_mps", "S_m", "S_validation_m",
                                             "D_m2s", "evaluations", "wall_s", "n_fit", "n_validation", "window",
-                                            "detail", "D_growth_exponent", "S_lag_s", "S_lag_rms_m")}
+                                            "detail", "D_growth_exponent", "S_lag_s", "S_lag_rms_m",
+                                            "D_sequence_exponent", "S_sequence_rms_m")}
         tmp = self.state_dir / (CHECKPOINT + ".tmp.npz")
         with self.lock:
             hist = self.core.history_arrays()
@@ -162,7 +163,8 @@ class FlowFitService:
                         float(meta["S_m"]), float(meta["S_validation_m"]), float(meta["D_m2s"]),
                         int(meta["evaluations"]), float(meta["wall_s"]), int(meta["n_fit"]),
                         int(meta["n_validation"]), np.asarray(res.b, float), window, **extra,
-                        **{k: float(meta[k]) for k in ("D_growth_exponent", "S_lag_s", "S_lag_rms_m") if k in meta})
+                        **{k: float(meta[k]) for k in ("D_growth_exponent", "S_lag_s", "S_lag_rms_m",
+                                                       "D_sequence_exponent", "S_sequence_rms_m") if k in meta})
         self.core.restore(res, msg)
         if hist:
             # the fields published and the fixes kept before the stop: S and D's growth

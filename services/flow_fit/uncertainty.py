@@ -70,7 +70,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from shared.domain import SeaGrid
-from shared.drift import BALLISTIC_EXPONENT, diffusion_growth, gridded_velocity, rk4_step
+from shared.drift import BALLISTIC_EXPONENT, DIFFUSIVE_EXPONENT, diffusion_factor, gridded_velocity, rk4_step
 
 from services.flow_fit.interpolate import idw_points
 
@@ -210,11 +210,15 @@ def diffusion_for_fit(grid: SeaGrid, res, T_u_s: float, drift_errors_m=None, sta
 
 def drift_particles(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, D_m2s, xy0_m: np.ndarray,
                     horizons_s, T_u_s: float, n_particles: int, rng: np.random.Generator,
-                    dt_s: float = 30.0, growth_exponent: float = BALLISTIC_EXPONENT) -> dict[float, np.ndarray]:
+                    dt_s: float = 30.0, growth_exponent: float = BALLISTIC_EXPONENT,
+                    release_age_s: float | None = None,
+                    sequence_exponent: float = DIFFUSIVE_EXPONENT) -> dict[float, np.ndarray]:
     """Clouds {horizon s: [n_starts, n_particles, 2]} of particles released at each start
     point (module docstring). ``D_m2s``: scalar or [ny, nx] on ``grid``, grown past T_u
-    with ``growth_exponent`` (shared.drift.diffusion_growth). Particles whose step ends on
-    land stay (stranded), as drifters do in services.flow_fit.drift."""
+    with ``growth_exponent`` and, with ``release_age_s`` (the particles' age at the start,
+    s), with their age and ``sequence_exponent`` (shared.drift.diffusion_factor, the GCS's
+    law). Particles whose step ends on land stay (stranded), as drifters do in
+    services.flow_fit.drift."""
     xy0 = np.asarray(xy0_m, float).reshape(-1, 2)
     horizons = sorted(float(h) for h in horizons_s)
     D = np.broadcast_to(np.asarray(D_m2s, float), grid.shape).astype(float)
@@ -226,7 +230,9 @@ def drift_particles(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, D_m2s, 
     for h in horizons:
         while t < h - 1e-9:
             step = min(dt_s, h - t)
-            grow = diffusion_growth(t + 0.5 * step, T_u_s, growth_exponent)
+            tm = t + 0.5 * step
+            grow = diffusion_factor(tm, None if release_age_s is None else release_age_s + tm, T_u_s,
+                                    growth_exponent, sequence_exponent)
             x, y = p[:, 0], p[:, 1]
             Dp = np.maximum(grid.bilinear(D, x, y), 0.0) * grow
             drift = np.stack([grid.bilinear(Dx, x, y), grid.bilinear(Dy, x, y)], axis=1) * grow

@@ -12,7 +12,11 @@ fixes and, for the window ending at mission time t (s):
   scalar D = S^2 / (4 T_u) (``diffusion_from_scenario``) and the per-cell D field
   (``diffusion_for_fit``: the fit's spread and the fitting drifters' drift errors);
 - measures the growth exponent p of D past T_u from the fields it published about
-  ``flow.growth_lag_s`` ago (``growth_exponent``; ballistic 2 until one that old exists);
+  ``flow.growth_lag_s`` ago (``growth_exponent``; ballistic 2 until one that old exists),
+  and the sequence exponent p_seq from the leave-one-drifter-out errors of the fields it
+  published over that lag, carried along the drifters' paths (``held_out_sequence_error``:
+  how m's error grows with its age while a new field arrives every T_u,
+  shared.drift.diffusion_factor);
 - returns the FlowField to publish: the new field, or after a bad window (too few
   usable drifters, a fit that fails or gives an absurd field) the last good field with
   the window's status and detail (None before any good field).
@@ -31,7 +35,7 @@ import numpy as np
 from shared.drift import BALLISTIC_EXPONENT, diffusion_from_scenario, growth_exponent
 from shared.messages import DrifterFix, FlowField, FlowStatus
 
-from services.flow_fit.drift import lagged_drift_error
+from services.flow_fit.drift import held_out_sequence_error, lagged_drift_error
 from services.flow_fit.fit import FitResult, FlowFitError, estimate_flow, grid_spec, sample_window_s
 from services.flow_fit.uncertainty import diffusion_for_fit
 
@@ -78,6 +82,8 @@ class FlowWindows:
         self.history_s = max(self.T_u, self.growth_lag_s) + self.window_s + 120.0
         # good fields published (t_valid, u, v float32), as old as the growth lag
         self.published: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
+        # their leave-one-drifter-out errors (t_valid, {drifter id: (E, N) m/s}): the sequence exponent
+        self.held_out: deque[tuple[float, dict[int, np.ndarray]]] = deque()
         # a drift error's end points: fixes within this of t - lag and of t
         self._tol_s = max(60.0, float(fl.averaging_window_s))
         self._maxlen = 10_000
@@ -128,6 +134,7 @@ class FlowWindows:
         S_all, S_val, errs, starts = self._drift_error(hist, roles, t)
         D = diffusion_from_scenario(self.scenario, S_all, self.T_u)
         p, lag, S_lag = self._growth(hist, roles, t, errs)
+        p_seq, S_seq = self._sequence_growth(t)
         prev = self.last_good.result if self.last_good else None
         status, detail = "ok", ""
         res: FitResult | None = None
@@ -150,24 +157,32 @@ class FlowWindows:
         self.counters["windows"] += 1
         self.last_window = {"window": self.window, "t_s": t, "status": status, "detail": detail,
                             "n_fixes": len(fixes), "S_m": S_all, "S_validation_m": S_val, "D_m2s": D,
-                            "D_growth_exponent": p, "S_lag_s": lag, "S_lag_rms_m": S_lag}
+                            "D_growth_exponent": p, "S_lag_s": lag, "S_lag_rms_m": S_lag,
+                            "D_sequence_exponent": p_seq, "S_sequence_rms_m": S_seq}
         if status == FlowStatus.OK and res is not None:
             self.counters["fits_ok"] += 1
             fl = self.scenario.flow
             D_field, _ = diffusion_for_fit(self.scenario.grid, res, self.T_u, errs, starts, float(fl.D_min_m2s),
                                            float(fl.D_max_m2s))
             msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail,
-                                 D_field_m2s=D_field, D_growth_exponent=p, S_lag_s=lag, S_lag_rms_m=S_lag)
+                                 D_field_m2s=D_field, D_growth_exponent=p, S_lag_s=lag, S_lag_rms_m=S_lag,
+                                 D_sequence_exponent=p_seq, S_sequence_rms_m=S_seq)
             self.last_good = FitState(res, msg)
             self.published.append((t, msg.u_mps, msg.v_mps))
             while self.published and self.published[0][0] < t - self.growth_lag_s - self.T_u:
                 self.published.popleft()
+            if res.held_out_err_mps is not None and res.held_out_ids is not None:
+                self.held_out.append((t, {int(i): np.asarray(e, float) for i, e in
+                                          zip(res.held_out_ids, res.held_out_err_mps)}))
+            while self.held_out and self.held_out[0][0] < t - self.growth_lag_s - self.T_u:
+                self.held_out.popleft()
             self.last_window.update(E_d_mps=res.E_d_mps, validation_error_mps=res.validation_error_mps,
                                     evaluations=res.evaluations, wall_s=res.wall_s)
             log.info("window %d t=%s: E_d %.4f m/s, validation %.4f m/s, S %.1f m (validation %.1f m), D %.3f m2/s, "
-                     "growth exponent %.2f (S over %.0f s %.1f m RMS), %d evaluations, %.1f s", self.window,
+                     "growth exponent %.2f (S over %.0f s %.1f m RMS), sequence exponent %.2f (%.1f m RMS), "
+                     "%d evaluations, %.1f s", self.window,
                      self.scenario.unix_to_clock(t), res.E_d_mps, res.validation_error_mps, S_all, S_val, D, p,
-                     lag, S_lag, res.evaluations, res.wall_s)
+                     lag, S_lag, p_seq, S_seq, res.evaluations, res.wall_s)
             return WindowOutcome(msg, True, self.last_window)
         self.counters[f"windows_{status}"] += 1
         log.warning("window %d t=%s: %s: %s", self.window, self.scenario.unix_to_clock(t), status, detail)
@@ -188,10 +203,12 @@ class FlowWindows:
         """What the drift errors and the growth exponent need, as arrays (for a checkpoint):
         the fields published within the growth lag (``pub_t_s`` [k], ``pub_u_mps`` /
         ``pub_v_mps`` [k, ny, nx] float32) and every kept fix (``fix_values`` [n, len(
-        FIX_FIELDS)], ``fix_roles`` [n]). A service restarted from them measures S and p at
-        its next window as if it had not stopped (``restore_history``)."""
+        FIX_FIELDS)], ``fix_roles`` [n]), and those fields' held-out errors (``ho_values`` [m,
+        4]: t_valid, drifter id, E, N m/s). A service restarted from them measures S, p and
+        p_seq at its next window as if it had not stopped (``restore_history``)."""
         g = self.grid_spec
         pub = list(self.published)
+        ho = [(tv, i, *e) for tv, d in self.held_out for i, e in d.items()]
         fixes = [f for dq in self.fixes.values() for f in dq]
         empty = np.zeros((0, g.ny, g.nx), np.float32)
         return {"pub_t_s": np.array([e[0] for e in pub], float),
@@ -199,7 +216,8 @@ class FlowWindows:
                 "pub_v_mps": np.stack([np.asarray(e[2], np.float32) for e in pub]) if pub else empty,
                 "fix_values": np.array([[float(getattr(f, k)) for k in FIX_FIELDS] for f in fixes],
                                        float).reshape(-1, len(FIX_FIELDS)),
-                "fix_roles": np.array([str(f.role) for f in fixes], dtype=str)}
+                "fix_roles": np.array([str(f.role) for f in fixes], dtype=str),
+                "ho_values": np.array(ho, float).reshape(-1, 4)}
 
     def restore_history(self, arrays) -> int:
         """Put back ``history_arrays``' fields and fixes (a mapping of those names); the
@@ -216,7 +234,15 @@ class FlowWindows:
             raise ValueError(f"fixes {vals.shape} with {len(roles)} roles: expected [n, {len(FIX_FIELDS)}]")
         pub = sorted(((float(t), pu[k].astype(np.float32), pv[k].astype(np.float32))
                       for k, t in enumerate(t_pub) if math.isfinite(t)), key=lambda e: e[0])
+        ho = np.asarray(arrays["ho_values"], float) if "ho_values" in arrays else np.zeros((0, 4))
+        if ho.ndim != 2 or ho.shape[1] != 4:
+            raise ValueError(f"held-out errors {ho.shape}: expected [m, 4]")
         self.published = deque(pub)
+        by_t: dict[float, dict[int, np.ndarray]] = {}
+        for tv, i, e, n_ in ho:
+            if all(math.isfinite(x) for x in (tv, i, e, n_)):
+                by_t.setdefault(float(tv), {})[int(i)] = np.array([e, n_], float)
+        self.held_out = deque(sorted(by_t.items()))
         n = 0
         for row, role in zip(vals, roles):
             kw = {k: float(x) for k, x in zip(FIX_FIELDS, row)}
@@ -246,6 +272,25 @@ class FlowWindows:
             return none
         fit_k = de.roles != "validation"
         return de.S(), de.S("validation"), de.error_m[fit_k], de.start_xy_m[fit_k]
+
+    def _sequence_growth(self, t: float) -> tuple[float, float]:
+        """(sequence exponent p_seq, RMS error m after the lag): from the leave-one-drifter-out
+        errors of the fields published over the last flow.growth_lag_s (K = lag / T_u of
+        them, the newest K before t), carried along the drifters' paths
+        (``held_out_sequence_error``; shared.drift.growth_exponent of the one-window and the
+        K-window errors); (2, NaN) until K such fields with a drifter in all of them exist:
+        ballistic, the cautious choice."""
+        none = (BALLISTIC_EXPONENT, math.nan)
+        K = int(round(self.growth_lag_s / self.T_u))
+        if K < 2:
+            return none
+        wins = [e for e in self.held_out if t - self.growth_lag_s - 0.5 * self.T_u <= e[0] < t][-K:]
+        if len(wins) < K:
+            return none
+        S1, SK, n = held_out_sequence_error([e[1] for e in wins], self.T_u)
+        if n == 0 or not (math.isfinite(S1) and math.isfinite(SK)):
+            return none
+        return growth_exponent(S1, SK, self.T_u, K * self.T_u), SK
 
     def _growth(self, hist: dict[int, list[tuple[float, float, float]]], roles: dict[int, str], t: float,
                 errs_short: np.ndarray) -> tuple[float, float, float]:

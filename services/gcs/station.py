@@ -23,7 +23,11 @@ positions ENU metres (lat/lon only at the message boundary).
   <r^2> = 4 D T_u ((t - t_valid) / T_u)^p; p is the message's D_growth_exponent, measured
   by the flow fit from its drifters' drift errors at T_u and at flow.growth_lag_s, 2
   (ballistic: a steady field's persisting velocity error) until measured; a value
-  outside shared.drift.GROWTH_EXPONENT_RANGE is logged, counted and replaced by 2).
+  outside shared.drift.GROWTH_EXPONENT_RANGE is logged, counted and replaced by 2). A new
+  field every T_u does not reset m's spread: D is the larger of that and the same law in
+  m's age since its release (the deployment time) with the message's D_sequence_exponent
+  p_seq (shared.drift.diffusion_factor; the flow fit measures it from its drifters carried
+  through the fields it published; 1, no such growth, in a message that does not carry it).
 - Captures: de-duplicated by capture_id; a failed one changes nothing; the footprint is
   the message's footprint_latlon when it has 4 corners, else the camera model at the
   capture pose; it is applied at the first lattice time at or after its t_s.
@@ -54,7 +58,7 @@ from services.gcs.field import ProbabilityField, face_velocities, initial_unifor
 from services.gcs.hedac import GuidanceConfig, HedacController, HedacPotential, UavState, clearance_guard, m_centroid
 from services.gcs.sensing import Sensor, capture_footprint
 from services.gcs.timeline import CaptureEvent, FieldTimeline, FlowEpoch, LeewayEpoch
-from shared.drift import BALLISTIC_EXPONENT, GROWTH_EXPONENT_RANGE, diffusion_from_scenario
+from shared.drift import BALLISTIC_EXPONENT, DIFFUSIVE_EXPONENT, GROWTH_EXPONENT_RANGE, diffusion_from_scenario
 from shared.domain import SeaGrid
 from shared.geo import valid_latlon
 from shared.messages import (ActionAck, FieldSnapshot, FlowField, GridSpec, ImageCapture, OperatorAction, UavCommand,
@@ -161,13 +165,16 @@ class Station:
         self.capture_outcomes: dict[int, list[bool]] = {}   # recent capture success per UAV
 
     def _timeline(self, fld: ProbabilityField, t_valid_s: float | None, window: int, D_base_m2s: float,
-                  detail: str, leeway: LeewayEpoch, growth_exponent: float = BALLISTIC_EXPONENT) -> FieldTimeline:
-        """m on the mission-time lattice of the control period, anchored at the deployment."""
+                  detail: str, leeway: LeewayEpoch, growth_exponent: float = BALLISTIC_EXPONENT,
+                  sequence_exponent: float = DIFFUSIVE_EXPONENT) -> FieldTimeline:
+        """m on the mission-time lattice of the control period, anchored at the deployment
+        (the time m's probability was released: D grows with m's age since then)."""
         uf, vf = fld.faces()
-        start = FlowEpoch(0, t_valid_s, window, D_base_m2s, uf, vf, detail, growth_exponent)
+        start = FlowEpoch(0, t_valid_s, window, D_base_m2s, uf, vf, detail, growth_exponent, sequence_exponent)
         return FieldTimeline(fld, self.sensor, self.deployment.time_s, self.guidance.control_dt_s, start,
                              T_u_s=self.T_u, D_max_m2s=self.D_max, counters=self.counters,
-                             horizon_s=float(self.scenario.hedac.replay_horizon_s), leeway=leeway)
+                             horizon_s=float(self.scenario.hedac.replay_horizon_s), leeway=leeway,
+                             release_s=self.deployment.time_s)
 
     def _leeway_epoch(self, t_valid_s: float | None, east_mps: float, north_mps: float, D_add_m2s: float = 0.0,
                       detail: str = "", k_from: int = 0) -> LeewayEpoch:
@@ -240,8 +247,14 @@ class Station:
             log.error("flow field growth exponent %r outside %s..%s: ballistic (%s) instead", p, lo, hi,
                       BALLISTIC_EXPONENT)
             p = BALLISTIC_EXPONENT
+        p_seq = float(msg.D_sequence_exponent)
+        if not (math.isfinite(p_seq) and lo <= p_seq <= hi):
+            self.counters["flow_bad_sequence_exponent"] += 1
+            log.error("flow field sequence exponent %r outside %s..%s: ballistic (%s) instead", p_seq, lo, hi,
+                      BALLISTIC_EXPONENT)
+            p_seq = BALLISTIC_EXPONENT
         self.timeline.add_flow(float(msg.t_valid_s), int(msg.window), D_base, uf, vf,
-                               f"{msg.status} window {msg.window}", p)
+                               f"{msg.status} window {msg.window}", p, p_seq)
         self.counters["flows"] += 1
         return True
 
@@ -495,7 +508,7 @@ class Station:
             "base_k": base, "head_k": tl.k,
             "flows": [{"k_from": e.k_from, "t_valid_s": e.t_valid_s, "window": e.window,
                        "D_base_m2s": e.D_base_m2s if np.ndim(e.D_base_m2s) == 0 else None, "detail": e.detail,
-                       "growth_exponent": e.growth_exponent}
+                       "growth_exponent": e.growth_exponent, "sequence_exponent": e.sequence_exponent}
                       for e in epochs],
             "captures": [{"k": c.k, "t_s": c.t_s, "capture_id": c.capture_id, "uav_id": c.uav_id,
                           "corners_m": np.asarray(c.corners_m).tolist()} for c in caps],
@@ -548,7 +561,8 @@ class Station:
                      for d in lws]
         self.timeline = self._timeline(fld, None if e0["t_valid_s"] is None else float(e0["t_valid_s"]),
                                        int(e0["window"]), D_of(0, e0), str(e0["detail"]), lw_epochs[0],
-                                       float(e0.get("growth_exponent", BALLISTIC_EXPONENT)))
+                                       float(e0.get("growth_exponent", BALLISTIC_EXPONENT)),
+                                       float(e0.get("sequence_exponent", DIFFUSIVE_EXPONENT)))
         for e in lw_epochs[1:]:
             self.timeline.insert_leeway(e)
         fc = tlm.get("flow_cells")
@@ -559,7 +573,8 @@ class Station:
             self.timeline.insert_flow(FlowEpoch(int(e["k_from"]), float(e["t_valid_s"]), int(e["window"]),
                                                 D_of(n, e), np.asarray(arrays[f"flow{n}_uf"], float),
                                                 np.asarray(arrays[f"flow{n}_vf"], float), str(e["detail"]),
-                                                float(e.get("growth_exponent", BALLISTIC_EXPONENT))))
+                                                float(e.get("growth_exponent", BALLISTIC_EXPONENT)),
+                                                float(e.get("sequence_exponent", DIFFUSIVE_EXPONENT))))
         for c in tlm["captures"]:
             self.timeline.insert_capture(CaptureEvent(int(c["k"]), float(c["t_s"]), str(c["capture_id"]),
                                                       int(c["uav_id"]), np.asarray(c["corners_m"], float)))

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.drift import BALLISTIC_EXPONENT, diffusion_growth
+from shared.drift import BALLISTIC_EXPONENT, DIFFUSIVE_EXPONENT, diffusion_factor
 from services.gcs.field import ProbabilityField
 from services.gcs.sensing import Sensor
 
@@ -53,6 +53,7 @@ class FlowEpoch:
     vf_mps: np.ndarray = field(repr=False)
     detail: str = ""
     growth_exponent: float = BALLISTIC_EXPONENT   # p of D's growth past T_u (FlowField.D_growth_exponent)
+    sequence_exponent: float = DIFFUSIVE_EXPONENT  # p_seq of D's growth with m's age (FlowField.D_sequence_exponent)
 
     @property
     def identity(self) -> tuple[float, int]:
@@ -62,20 +63,25 @@ class FlowEpoch:
     def order(self) -> tuple[int, float, int]:
         return (self.k_from, *self.identity)
 
-    def D_at(self, t_s: float, T_u_s: float, D_max_m2s: float) -> float | np.ndarray:
-        """D(t) = D_base * shared.drift.diffusion_growth(t - t_valid, T_u, p) (1 within T_u,
-        p ((t - t_valid) / T_u)^(p - 1) beyond: p = 2 is the ballistic growth of a steady
-        field's error, the flow fit measures p per window), capped at D_max (m^2/s), per
-        cell when D_base is."""
+    def D_at(self, t_s: float, T_u_s: float, D_max_m2s: float, release_s: float | None = None
+             ) -> float | np.ndarray:
+        """D(t) = D_base * shared.drift.diffusion_factor(t - t_valid, t - release, T_u, p, p_seq):
+        the field's own age law (1 within T_u, p ((t - t_valid) / T_u)^(p - 1) beyond: p = 2
+        is the ballistic growth of a steady field's error, the flow fit measures p per window)
+        or, if larger, the same law in m's age since ``release_s`` with p_seq (successive
+        fields share their error, so m's error grows with its age, not the field's); capped
+        at D_max (m^2/s), per cell when D_base is."""
         if self.t_valid_s is None:
             return self.D_base_m2s
-        D = np.minimum(D_max_m2s, self.D_base_m2s * diffusion_growth(t_s - self.t_valid_s, T_u_s,
-                                                                     self.growth_exponent))
+        since = None if release_s is None else t_s - release_s
+        D = np.minimum(D_max_m2s, self.D_base_m2s * diffusion_factor(t_s - self.t_valid_s, since, T_u_s,
+                                                                     self.growth_exponent, self.sequence_exponent))
         return float(D) if np.ndim(D) == 0 else D
 
     def same_as(self, other: "FlowEpoch") -> bool:
         return (self.identity == other.identity and np.array_equal(self.D_base_m2s, other.D_base_m2s)
                 and self.growth_exponent == other.growth_exponent
+                and self.sequence_exponent == other.sequence_exponent
                 and np.array_equal(self.uf_mps, other.uf_mps) and np.array_equal(self.vf_mps, other.vf_mps))
 
 
@@ -138,10 +144,14 @@ class FieldTimeline:
     def __init__(self, fld: ProbabilityField, sensor: Sensor, t0_s: float, step_s: float, start: FlowEpoch, *,
                  T_u_s: float, D_max_m2s: float, dense_s: float = 60.0, mid_s: float = 900.0, mid_every: int = 10,
                  horizon_s: float = 7200.0, far_every: int = 100,
-                 counters: Counter[str] | None = None, leeway: LeewayEpoch | None = None) -> None:
+                 counters: Counter[str] | None = None, leeway: LeewayEpoch | None = None,
+                 release_s: float | None = None) -> None:
         if not (step_s > 0 and math.isfinite(step_s)):
             raise ValueError(f"bad lattice step {step_s!r}")
         self.t0_s, self.step_s = float(t0_s), float(step_s)
+        # when m's probability was released (its last known position's time): D grows with
+        # the time since (FlowEpoch.D_at); None: with the flow estimate's own age only
+        self.release_s = None if release_s is None else float(release_s)
         self.T_u_s, self.D_max_m2s = float(T_u_s), float(D_max_m2s)
         self.dense_s, self.mid_s, self.mid_every = dense_s, mid_s, max(1, int(mid_every))
         self.horizon_s, self.far_every = horizon_s, max(1, int(far_every))
@@ -149,7 +159,8 @@ class FieldTimeline:
         self.k = self.index_at(fld.t_s, "nearest")
         fld.t_s = self.t_at(self.k)
         self.flows: list[FlowEpoch] = [FlowEpoch(self.k, start.t_valid_s, start.window, start.D_base_m2s,
-                                                 start.uf_mps, start.vf_mps, start.detail, start.growth_exponent)]
+                                                 start.uf_mps, start.vf_mps, start.detail, start.growth_exponent,
+                                                 start.sequence_exponent)]
         self.captures: dict[int, list[CaptureEvent]] = {}
         self.kept: dict[int, _Kept] = {}
         self._kept_order: list[int] = []
@@ -183,7 +194,8 @@ class FieldTimeline:
 
     # --- inputs -------------------------------------------------------------------------
     def add_flow(self, t_valid_s: float, window: int, D_base_m2s: float, uf_mps: np.ndarray, vf_mps: np.ndarray,
-                 detail: str = "", growth_exponent: float = BALLISTIC_EXPONENT) -> int:
+                 detail: str = "", growth_exponent: float = BALLISTIC_EXPONENT,
+                 sequence_exponent: float = DIFFUSIVE_EXPONENT) -> int:
         """Put a flow epoch in force from the lattice time at or after t_valid_s; returns
         the lattice index it starts at."""
         natural = max(self.index_at(t_valid_s, "ceil"), 0)
@@ -191,7 +203,8 @@ class FieldTimeline:
         if k_from > natural:
             self.counters["flows_beyond_replay"] += 1
         D = float(D_base_m2s) if np.ndim(D_base_m2s) == 0 else np.asarray(D_base_m2s, float)
-        new = FlowEpoch(k_from, float(t_valid_s), int(window), D, uf_mps, vf_mps, detail, float(growth_exponent))
+        new = FlowEpoch(k_from, float(t_valid_s), int(window), D, uf_mps, vf_mps, detail, float(growth_exponent),
+                        float(sequence_exponent))
         old = next((e for e in self.flows if e.identity == new.identity), None)
         if old is not None:
             if old.same_as(new):
@@ -322,7 +335,7 @@ class FieldTimeline:
 
     def _D(self, flow: FlowEpoch, leeway: LeewayEpoch, t_s: float) -> float | np.ndarray:
         """The flow's D(t) (scalar or per cell) plus the leeway's uncertainty term, capped at D_max."""
-        D = flow.D_at(t_s, self.T_u_s, self.D_max_m2s)
+        D = flow.D_at(t_s, self.T_u_s, self.D_max_m2s, self.release_s)
         if not leeway.D_add_m2s:
             return D
         if np.ndim(D):

@@ -133,6 +133,7 @@ def flow_windows(record: MissionRecord) -> list[dict[str, Any]]:
              "validation_error_mps": num(f.validation_error_mps), "S_m": num(f.S_m),
              "S_validation_m": num(f.S_validation_m), "D_m2s": num(f.D_m2s),
              "D_growth_exponent": num(f.D_growth_exponent), "S_lag_s": num(f.S_lag_s), "S_lag_rms_m": num(f.S_lag_rms_m),
+             "D_sequence_exponent": num(f.D_sequence_exponent), "S_sequence_rms_m": num(f.S_sequence_rms_m),
              "fit_wall_s": num(f.wall_s),
              "evaluations": f.evaluations, "n_fit": f.n_fit, "n_validation": f.n_validation}
             for f in record.flows]
@@ -509,7 +510,7 @@ def build_html(scenario: Scenario, mission: MissionSpec, record: MissionRecord, 
                    for k, v in metrics.items() if k not in ("flow_windows", "message_counts", "uavs"))
     fw = "".join("<tr>" + "".join(f"<td>{html.escape(str(w.get(c)))}</td>" for c in
                                   ("window", "status", "E_d_mps", "validation_error_mps", "S_m", "D_m2s",
-                                   "D_growth_exponent", "fit_wall_s"))
+                                   "D_growth_exponent", "D_sequence_exponent", "fit_wall_s"))
                  + "</tr>" for w in metrics.get("flow_windows", []))
     body = "".join(f"<figure><img src='data:image/png;base64,{b64}'/><figcaption>{html.escape(cap)}</figcaption></figure>"
                    for cap, b64 in figs)
@@ -523,7 +524,7 @@ deployment {html.escape(mission.deployment)} at {scenario.unix_to_clock(dep.time
 the estimate is what the system computed from the drifters, captures and detections.</p>
 <h2>Metrics</h2><table>{rows}</table>
 <h2>Flow windows</h2><table><tr><th>window</th><th>status</th><th>E_d (m/s)</th><th>validation (m/s)</th>
-<th>S (m)</th><th>D (m²/s)</th><th>D growth exponent</th><th>fit wall (s)</th></tr>{fw}</table>
+<th>S (m)</th><th>D (m²/s)</th><th>D growth exponent</th><th>D sequence exponent</th><th>fit wall (s)</th></tr>{fw}</table>
 {body}
 </body></html>"""
 
