@@ -545,10 +545,13 @@ def test_windows_measure_the_sequence_exponent_from_the_last_lag_of_held_out_err
     T_u, lag = w.T_u, w.growth_lag_s
     t = scenario.missions[0].start_s
     K = int(round(lag / T_u))
-    assert w._sequence_growth(t) == (2.0, w._sequence_growth(t)[1]) and math.isnan(w._sequence_growth(t)[1])
-    w.held_out.extend((t - (K - k) * T_u, {1: np.array([0.01, 0.0])}) for k in range(K - 1))
-    assert w._sequence_growth(t)[0] == 2.0                  # K - 1 fields: not yet measured, ballistic
-    w.held_out.append((t - T_u, {1: np.array([-0.01, 0.0])}))
     p, S = w._sequence_growth(t)
-    assert p == pytest.approx(max(1.0, 2 * math.log(4 / 1) / math.log(K)))  # 4 of the 6 do not cancel
-    assert S == pytest.approx(4 * 0.01 * T_u)
+    assert p == 2.0 and math.isnan(S)                      # no fields yet: ballistic
+    w.held_out.extend((t - (K - k) * T_u, {1: np.array([0.01, 0.0])}) for k in range(2, K - 1))
+    assert w._sequence_growth(t)[0] == 2.0 and math.isnan(w._sequence_growth(t)[1])  # not back to the lag yet
+    w.held_out.appendleft((t - K * T_u, {1: np.array([0.01, 0.0])}))
+    w.held_out.append((t - T_u, {1: np.array([-0.01, 0.0])}))
+    # the window at t - (K - 1) T_u was skipped: the field before stayed in force for 2 T_u
+    p, S = w._sequence_growth(t)
+    assert S == pytest.approx(4 * 0.01 * T_u)              # 5 T_u of +0.01, one of -0.01
+    assert p == pytest.approx(2 * math.log(4 / 1) / math.log(K))

@@ -23,7 +23,16 @@ steady), ``bound_truth_trend`` (the truth at t changing with its own local trend
 perfectly known linear change), ``bound_truth_tide_trend`` (the same with the tide's
 change only: a perfect tidal forecast) and ``bound_truth_without_random`` (the steady truth
 without its random small-scale current, ``noise_speed_mps`` at ``noise_length_m``):
-references, not strict lower bounds (docs/flowfit.md).
+references, not strict lower bounds (docs/flowfit.md). With a new field every T_u, as the
+GCS's m sees them (off with ``--no-sequence``): ``default_sequence`` (the service's own
+windows, services.flow_fit.windows.FlowWindows, run over the fixes from an hour before t
+to 50 min after, each window on the fixes up to its end), ``idw_sequence`` (IDW refitted
+every T_u) and ``bound_truth_sequence`` (the truth at each window's end held for its T_u):
+the validation drifters carried from t through each field for its T_u; a sequence row's
+ratios are to ``idw_sequence``; and the calibration of that sequence with the GCS's law
+(``default_sequence_D_field``: each field's D grown with the particles' age since t by the
+window's sequence exponent, shared.drift.diffusion_factor) and with each field's D alone
+(``default_sequence_D_field_per_window``, the law before).
 Per truth and method: validation velocity RMSE, the validation drifters' position
 error after 10 and 60 min (integrated from their true position at t through the steady
 field, against the truth), the far-field error (RMS against the truth over the sea

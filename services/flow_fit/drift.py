@@ -90,12 +90,15 @@ def lagged_drift_error(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray,
 
 
 
-def held_out_sequence_error(windows: list[dict[int, np.ndarray]], T_u_s: float) -> tuple[float, float, int]:
+def held_out_sequence_error(windows: list[dict[int, np.ndarray]], T_u_s: float,
+                            durations_s: list[float] | None = None) -> tuple[float, float, int]:
     """How the error of a parcel carried through one field after another grows, measured
     out of sample: ``windows`` are the leave-one-drifter-out velocity errors {drifter id:
     (E, N) m/s} of K successive published fields (each in force for T_u), at the drifters'
     own positions, so along their paths. To first order a parcel following drifter i
-    through them is off by T_u |sum_k e_ik| after K T_u and by T_u |e_ik| after one T_u.
+    through them is off by T_u |sum_k e_ik| after K T_u and by T_u |e_ik| after one T_u
+    (``durations_s``: how long each field was in force, when not T_u each: a window a slow
+    fit skipped leaves the one before in force longer; the sum is then sum_k d_k e_ik).
     Returns (S_1, S_K, n): the RMS over drifters and windows of the one-window error and the
     RMS over the drifters present in every window of the K-window error (m), and n, how
     many such drifters (0: NaNs). shared.drift.growth_exponent(S_1, S_K, T_u, K T_u) is then
@@ -110,5 +113,9 @@ def held_out_sequence_error(windows: list[dict[int, np.ndarray]], T_u_s: float) 
     one = [np.hypot(*np.asarray(e, float)) * T_u_s for w in windows for e in w.values()]
     if not common or not one:
         return math.nan, math.nan, 0
-    tot = [np.hypot(*np.sum([np.asarray(w[i], float) for w in windows], axis=0)) * T_u_s for i in sorted(common)]
+    d = [T_u_s] * len(windows) if durations_s is None else [float(x) for x in durations_s]
+    if len(d) != len(windows):
+        raise ValueError(f"{len(d)} durations for {len(windows)} windows")
+    tot = [np.hypot(*np.sum([dk * np.asarray(w[i], float) for dk, w in zip(d, windows)], axis=0))
+           for i in sorted(common)]
     return float(np.sqrt(np.mean(np.square(one)))), float(np.sqrt(np.mean(np.square(tot)))), len(common)

@@ -275,22 +275,31 @@ class FlowWindows:
 
     def _sequence_growth(self, t: float) -> tuple[float, float]:
         """(sequence exponent p_seq, RMS error m after the lag): from the leave-one-drifter-out
-        errors of the fields published over the last flow.growth_lag_s (K = lag / T_u of
-        them, the newest K before t), carried along the drifters' paths
-        (``held_out_sequence_error``; shared.drift.growth_exponent of the one-window and the
-        K-window errors); (2, NaN) until K such fields with a drifter in all of them exist:
-        ballistic, the cautious choice."""
+        errors of the fields in force over the last flow.growth_lag_s (each for as long as
+        it was: a window a slow fit skipped leaves the one before in force), carried along
+        the drifters' paths (``held_out_sequence_error``; shared.drift.growth_exponent of the
+        one-window and the whole-lag errors); (2, NaN) until the fields kept reach back to
+        the lag (the oldest in force then is at most T_u / 2 younger) with at least two of
+        them and a drifter in all: ballistic, the cautious choice."""
         none = (BALLISTIC_EXPONENT, math.nan)
-        K = int(round(self.growth_lag_s / self.T_u))
-        if K < 2:
+        lag = self.growth_lag_s
+        if lag < 2 * self.T_u:
             return none
-        wins = [e for e in self.held_out if t - self.growth_lag_s - 0.5 * self.T_u <= e[0] < t][-K:]
-        if len(wins) < K:
+        t0 = t - lag
+        kept = sorted((e for e in self.held_out if e[0] < t), key=lambda e: e[0])
+        wins, durs = [], []
+        for k, (tv, errs) in enumerate(kept):
+            end = kept[k + 1][0] if k + 1 < len(kept) else t
+            d = min(end, t) - max(tv, t0)
+            if d > 0:
+                wins.append((tv, errs))
+                durs.append(d)
+        if len(wins) < 2 or wins[0][0] > t0 + 0.5 * self.T_u:
             return none
-        S1, SK, n = held_out_sequence_error([e[1] for e in wins], self.T_u)
+        S1, SK, n = held_out_sequence_error([e[1] for e in wins], self.T_u, durs)
         if n == 0 or not (math.isfinite(S1) and math.isfinite(SK)):
             return none
-        return growth_exponent(S1, SK, self.T_u, K * self.T_u), SK
+        return growth_exponent(S1, SK, self.T_u, float(sum(durs))), SK
 
     def _growth(self, hist: dict[int, list[tuple[float, float, float]]], roles: dict[int, str], t: float,
                 errs_short: np.ndarray) -> tuple[float, float, float]:
