@@ -578,11 +578,14 @@ def summarize(per: list[dict]) -> dict:
                 calib[case][f"inside_{q}_{h}_wilson95"] = list(wilson_interval(k, len(ranks)))
                 calib[case]["samples"] = len(ranks)
     out: dict = {"summary": summary, "ratio_to_idw": ratios, "calibration": calib}
-    dc = calib.get("default_field_D_field", {})
+    def calibrated(case: str) -> bool:
+        dc = calib.get(case, {})
+        return all(abs(dc.get(f"inside_{q}_{h}", math.nan) - int(q) / 100) <= 0.1
+                   for q in ("50", "90") for h in ("10min", "60min"))
+
     out["goals"] = {
         **accuracy_goals(ratios["default"]),
-        "calibration_within_0.1": all(abs(dc.get(f"inside_{q}_{h}", math.nan) - int(q) / 100) <= 0.1
-                                      for q in ("50", "90") for h in ("10min", "60min")),
+        "calibration_within_0.1": calibrated("default_field_D_field"),
         "wall_le_60s_per_window": summary["default"]["wall_s"]["max"] <= 60.0,
     }
     # the same accuracy goals scored on the bounds (they read the truth): a goal that even
@@ -591,7 +594,8 @@ def summarize(per: list[dict]) -> dict:
     out["goals_on_bounds"] = {m: accuracy_goals(ratios[m]) for m in names if m.startswith("bound_")}
     if "default_sequence" in ratios:
         # the position goals for what the GCS's m sees (a new field every T_u, against IDW's sequence)
-        out["goals_sequence"] = accuracy_goals(ratios["default_sequence"])
+        out["goals_sequence"] = {**accuracy_goals(ratios["default_sequence"]),
+                                 "calibration_within_0.1": calibrated("default_sequence_D_field")}
     return out
 
 
