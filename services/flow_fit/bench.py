@@ -325,17 +325,23 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
         k = de.roles == "fit"
         return de.error_m[k], de.start_xy_m[k]
 
-    def calibration(case: str, u, v, D, p: float = BALLISTIC_EXPONENT) -> dict:
+    def case_rng(case: str) -> np.random.Generator:
         # each case its own particle draw: adding or reordering a case changes no other's
-        rng = np.random.default_rng([seed, 17, zlib.crc32(case.encode())])
-        clouds = drift_particles(grid, u, v, D, z0, horizons, T_u, n_particles, rng, growth_exponent=p)
+        return np.random.default_rng([seed, 17, zlib.crc32(case.encode())])
+
+    def coverage(clouds: dict) -> dict:
+        """Ranks of the validation drifters' true positions in their clouds {h: [n, P, 2]}."""
         out = {}
-        for h in horizons:
-            ranks = [region_rank(clouds[h][k], z_h[h][k]) for k in range(len(z0))]
+        for h, cl in clouds.items():
+            ranks = [region_rank(cl[k], z_h[h][k]) for k in range(len(z0))]
             out[f"ranks_{int(h // 60)}min"] = ranks
             out[f"inside_50_{int(h // 60)}min"] = float(np.mean([r <= 0.5 for r in ranks]))
             out[f"inside_90_{int(h // 60)}min"] = float(np.mean([r <= 0.9 for r in ranks]))
         return out
+
+    def calibration(case: str, u, v, D, p: float = BALLISTIC_EXPONENT) -> dict:
+        return coverage(drift_particles(grid, u, v, D, z0, horizons, T_u, n_particles, case_rng(case),
+                                        growth_exponent=p))
 
     # how far each validation drifter starts from the nearest fitting drifter (m): against the
     # truth's random current's scale (noise_length_m), what interpolation can know there
@@ -516,21 +522,16 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
             # their release at t by each window's measured p_seq), and the per-window D alone
             # (each field's D, not grown within its T_u: the law before, tried and replaced)
             for case, use_age in (("default_sequence_D_field", True), ("default_sequence_D_field_per_window", False)):
-                rng = np.random.default_rng([seed, 17, zlib.crc32(case.encode())])
+                rng = case_rng(case)
                 cloud = np.repeat(z0[:, None, :], n_particles, axis=1).reshape(-1, 2)
-                cal = {}
+                clouds = {}
                 for k, ((fu, fv), Dk) in enumerate(zip(seq["default_sequence"], D_seq)):
                     cloud = drift_particles(grid, fu, fv, Dk, cloud, (T_u,), T_u, 1, rng,
                                             release_age_s=k * T_u if use_age else None,
                                             sequence_exponent=p_seqs[k])[T_u].reshape(-1, 2)
-                    for h in horizons:
-                        if abs((k + 1) * T_u - h) < 1e-6:
-                            cl = cloud.reshape(len(z0), n_particles, 2)
-                            rk = [region_rank(cl[j], z_h[h][j]) for j in range(len(z0))]
-                            cal[f"ranks_{int(h // 60)}min"] = rk
-                            cal[f"inside_50_{int(h // 60)}min"] = float(np.mean([x <= 0.5 for x in rk]))
-                            cal[f"inside_90_{int(h // 60)}min"] = float(np.mean([x <= 0.9 for x in rk]))
-                res["uncertainty"][case] = cal
+                    clouds.update({h: cloud.reshape(len(z0), n_particles, 2) for h in horizons
+                                   if abs((k + 1) * T_u - h) < 1e-6})
+                res["uncertainty"][case] = coverage(clouds)
     res["methods"] = methods
     return res
 
@@ -632,7 +633,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default=None, help="also write the JSON here")
     ap.add_argument("--no-sequence", action="store_true",
-                    help="skip the field sequences (a new field every T_u over the 60 min: 5 more fits per truth)")
+                    help="skip the field sequences (the service's windows over the hour before and after t: "
+                         "11 more fits per truth)")
     ap.add_argument("--truth-parts-only", action="store_true",
                     help="run no fits: per truth, the RMS of the truth and of each of its parts (circulation, "
                          "eddy, random, tide) beyond 1 km from the fitting drifters")
