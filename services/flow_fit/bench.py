@@ -414,9 +414,14 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
         pD = diffusion_from_scenario(sc, float(np.mean(perr)) if len(perr) else math.nan, T_u)
         res["uncertainty"]["paper_field_D_paper"] = calibration("paper_field_D_paper", p.u_mps, p.v_mps, pD)
     t0 = time.perf_counter()
-    power, sc_idw = idw_power_cv(xs, ys, us, vs)
-    iu, iv = idw_points(xs, ys, us, vs, power, X, Y)
-    methods["idw"] = {**score(np.where(grid.sea, iu, 0.0), np.where(grid.sea, iv, 0.0)),
+    def idw_grid(xs_, ys_, us_, vs_):
+        """IDW of drifter samples on the grid (0 on land), its power by leave-one-drifter-out CV."""
+        power_, score_ = idw_power_cv(xs_, ys_, us_, vs_)
+        gu, gv = idw_points(xs_, ys_, us_, vs_, power_, X, Y)
+        return np.where(grid.sea, gu, 0.0), np.where(grid.sea, gv, 0.0), power_, score_
+
+    iu, iv, power, sc_idw = idw_grid(xs, ys, us, vs)
+    methods["idw"] = {**score(iu, iv),
                       "wall_s": time.perf_counter() - t0, "cv_power": power, "cv_score_mps": sc_idw}
     # the same with its coast-normal part removed near the coast (the IDW the blend uses)
     cu, cv = idw_field(grid, xs, ys, us, vs, power)
@@ -436,7 +441,7 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     # scale the drifters do not resolve: see the bound with the truth's own trend.
     su, sv = idw_points(xs, ys, s.dve_dt_mps2[fit_sel], s.dvn_dt_mps2[fit_sel], power, X, Y)
     trend_drifters = (np.where(grid.sea, su, 0.0), np.where(grid.sea, sv, 0.0))
-    methods["idw_trend"] = {**score(np.where(grid.sea, iu, 0.0), np.where(grid.sea, iv, 0.0), trend_drifters),
+    methods["idw_trend"] = {**score(iu, iv, trend_drifters),
                             "cv_power": power}
     methods["default_trend"] = {**score(r.u_mps, r.v_mps, trend_drifters), "wall_s": r.wall_s}
     t0 = time.perf_counter()
@@ -468,7 +473,7 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
         # the next, with its own D, not grown within T_u). IDW the same, refitted every T_u;
         # the bound: the truth at each window's end held steady for its T_u (reads the truth).
         # Calibration of the sequence: particles drifted through the published fields with
-        # each field's D_field for its T_u (shared.drift.diffusion_growth is 1 within T_u).
+        # each field's D_field for its T_u, grown by the GCS's law or not (below).
         from services.flow_fit.windows import FlowWindows
 
         fw = FlowWindows(sc, budget_s=budget_s)
@@ -485,21 +490,19 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
             if k >= 0 and outc.message is not None and outc.new_fit:
                 pub[k] = outc.message
         seq = {"default_sequence": [], "idw_sequence": [], "bound_truth_sequence": []}
-        D_seq = []
-        last = None
+        D_seq, p_seqs = [], []
+        m = None
         for k in range(n_win):
             tk = t + k * T_u
-            last = pub.get(k, last)                    # a failed window: the last good field stays
-            if last is None:
+            m = pub.get(k, m)                          # a failed window: the last good field stays
+            if m is None:
                 break
-            m = last
             seq["default_sequence"].append((np.asarray(m.u_mps, float), np.asarray(m.v_mps, float)))
             D_seq.append(np.asarray(m.D_field_m2s, float) if np.size(m.D_field_m2s) else float(m.D_m2s))
+            p_seqs.append(float(m.D_sequence_exponent))
             sk = sample_drifters(sc, [f for f in fixes if f.t_s <= tk and f.role == "fit"])
             kf = sk.roles == "fit"
-            pk, _ = idw_power_cv(sk.x_m[kf], sk.y_m[kf], sk.ve_mps[kf], sk.vn_mps[kf])
-            qu, qv = idw_points(sk.x_m[kf], sk.y_m[kf], sk.ve_mps[kf], sk.vn_mps[kf], pk, X, Y)
-            seq["idw_sequence"].append((np.where(grid.sea, qu, 0.0), np.where(grid.sea, qv, 0.0)))
+            seq["idw_sequence"].append(idw_grid(sk.x_m[kf], sk.y_m[kf], sk.ve_mps[kf], sk.vn_mps[kf])[:2])
             seq["bound_truth_sequence"].append(truth.velocity_on_grid(tk))
         for name, fields_ in seq.items():
             out = {}
@@ -514,10 +517,8 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
                                                             if left <= 0 else None)
             methods[name] = {**out, "windows": len(fields_)}
         methods["default_sequence"]["growth_exponents"] = [float(pub[k].D_growth_exponent) for k in sorted(pub)]
-        p_seqs = [float(m_.D_sequence_exponent) for m_ in
-                  [pub.get(k) for k in range(n_win)] if m_ is not None]
         methods["default_sequence"]["sequence_exponents"] = p_seqs
-        if len(D_seq) == n_win and len(p_seqs) == n_win:
+        if len(D_seq) == n_win:
             # the GCS's law (shared.drift.diffusion_factor: D grows with the particles' age since
             # their release at t by each window's measured p_seq), and the per-window D alone
             # (each field's D, not grown within its T_u: the law before, tried and replaced)

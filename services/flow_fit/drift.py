@@ -94,14 +94,15 @@ def held_out_sequence_error(windows: list[dict[int, np.ndarray]], T_u_s: float,
                             durations_s: list[float] | None = None) -> tuple[float, float, int]:
     """How the error of a parcel carried through one field after another grows, measured
     out of sample: ``windows`` are the leave-one-drifter-out velocity errors {drifter id:
-    (E, N) m/s} of K successive published fields (each in force for T_u), at the drifters'
-    own positions, so along their paths. To first order a parcel following drifter i
+    (E, N) m/s} of K successive published fields (each in force for T_u unless
+    ``durations_s`` says otherwise), at the drifters' own positions, so along their paths. To first order a parcel following drifter i
     through them is off by T_u |sum_k e_ik| after K T_u and by T_u |e_ik| after one T_u
     (``durations_s``: how long each field was in force, when not T_u each: a window a slow
     fit skipped leaves the one before in force longer; the sum is then sum_k d_k e_ik).
     Returns (S_1, S_K, n): the RMS over drifters and windows of the one-window error and the
     RMS over the drifters present in every window of the K-window error (m), and n, how
-    many such drifters (0: NaNs). shared.drift.growth_exponent(S_1, S_K, T_u, K T_u) is then
+    many such drifters (0: NaNs). shared.drift.growth_exponent(S_1, S_K, T_u, sum of the
+    durations) is then
     2 when the errors persist from field to field and 1 when they are independent. The fit's
     own drifters carried through the fields (in-sample: each field was fitted to them) would
     show errors that do not persist; the held-out ones are what a target between them sees."""

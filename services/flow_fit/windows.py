@@ -286,11 +286,11 @@ class FlowWindows:
         if lag < 2 * self.T_u:
             return none
         t0 = t - lag
-        kept = sorted((e for e in self.held_out if e[0] < t), key=lambda e: e[0])
+        kept = [e for e in self.held_out if e[0] < t]           # time-ordered (appended, restored sorted)
         wins, durs = [], []
         for k, (tv, errs) in enumerate(kept):
             end = kept[k + 1][0] if k + 1 < len(kept) else t
-            d = min(end, t) - max(tv, t0)
+            d = end - max(tv, t0)
             if d > 0:
                 wins.append((tv, errs))
                 durs.append(d)

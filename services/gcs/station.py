@@ -26,8 +26,9 @@ positions ENU metres (lat/lon only at the message boundary).
   outside shared.drift.GROWTH_EXPONENT_RANGE is logged, counted and replaced by 2). A new
   field every T_u does not reset m's spread: D is the larger of that and the same law in
   m's age since its release (the deployment time) with the message's D_sequence_exponent
-  p_seq (shared.drift.diffusion_factor; the flow fit measures it from its drifters carried
-  through the fields it published; 1, no such growth, in a message that does not carry it).
+  p_seq (shared.drift.diffusion_factor; the flow fit measures it from the leave-one-drifter-out
+  errors of the fields it published, summed along the drifters' paths; 1, no such growth, in
+  a message that does not carry it).
 - Captures: de-duplicated by capture_id; a failed one changes nothing; the footprint is
   the message's footprint_latlon when it has 4 corners, else the camera model at the
   capture pose; it is applied at the first lattice time at or after its t_s.
