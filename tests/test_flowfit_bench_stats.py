@@ -77,6 +77,23 @@ def test_summarize_pools_truths_of_several_files_over_the_methods_they_share(tmp
     assert doc["goals_on_bounds"]["bound_truth_steady"]["position_60min_mean_ratio_le_0.8"] is True
     assert doc["goals"]["position_60min_mean_ratio_le_0.8"] is False
     assert summarize(a["per_truth"] + b["per_truth"])["goals"] == doc["goals"]
+    assert doc["summarized_from"][0]["paper_budget_s"] is None   # the run's conditions kept per source
+    # runs that gave the paper's PSO different budgets are not one "paper" row
+    a60 = {**a, "paper_budget_s": 60.0}
+    a600 = {**a, "paper_budget_s": 600.0, "first_truth": 8}
+    pa.write_text(json.dumps(a60))
+    pb.write_text(json.dumps(a600))
+    with pytest.raises(SystemExit, match="budgets"):
+        _summarize_files([str(pa), str(pb)], None)
+    # a pooled file pooled again keeps its sources' conditions
+    pb.write_text(json.dumps({**a600, "first_truth": 16}))
+    pooled_again = tmp_path / "pooled600.json"
+    assert _summarize_files([str(pa.with_name("b.json"))], str(pooled_again)) == 0
+    pa.write_text(json.dumps(a60))
+    with pytest.raises(SystemExit, match="budgets"):
+        _summarize_files([str(pa), str(pooled_again)], None)
+    doc2 = json.loads(pooled_again.read_text())
+    assert doc2["summarized_from"][0]["paper_budget_s"] == 600.0
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"bench": "strategies"}))
     with pytest.raises(SystemExit):

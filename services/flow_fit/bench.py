@@ -641,7 +641,8 @@ def main(argv: list[str]) -> int:
                          "eddy, random, tide) beyond 1 km from the fitting drifters")
     ap.add_argument("--summarize", nargs="+", default=None, metavar="JSON",
                     help="run nothing: summarise the per-truth results of these bench JSON files together "
-                         "(e.g. the reported and a confirmation run: the truths pooled)")
+                         "(e.g. the reported and a confirmation run: the truths pooled; each run's paper budget and load "
+                         "are kept, and runs that gave the paper's PSO different budgets are refused)")
     args = ap.parse_args(argv)
     if args.summarize:
         return _summarize_files(args.summarize, args.out)
@@ -677,17 +678,37 @@ def _write(out: dict, path: str | None) -> int:
     return 0
 
 
+SOURCE_KEYS = ("t_valid", "deployment", "paper_budget_s", "cpu_count", "wall_s_total",
+               "load_average_1min_at_start", "load_average_1min_at_end")   # kept per source by --summarize
+
+
 def _summarize_files(paths: list[str], out_path: str | None) -> int:
     """``--summarize``: the per-truth results of bench JSON files, pooled and summarised."""
     from pathlib import Path
 
-    per, sources = [], []
+    per, sources, per_file = [], [], []
     for p in paths:
         doc = json.loads(Path(p).read_text())
         if doc.get("bench") != "flowfit" or not doc.get("per_truth"):
             raise SystemExit(f"{p}: not a flowfit bench JSON with per-truth results")
         per.extend(doc["per_truth"])
+        if doc.get("summarized_from"):   # a pooled file: its own sources, in order
+            k = 0
+            for src in doc["summarized_from"]:
+                n = int(src.get("truths", 0))
+                per_file.append(doc["per_truth"][k:k + n])
+                sources.append({**src, "file": f"{p}: {src.get('file')}"})
+                k += n
+            continue
+        per_file.append(doc["per_truth"])
+        # each run's conditions travel with its truths: the paper's budget and the load set
+        # what the wall-clock-bounded fits reached
         sources.append({"file": p, "first_truth": doc.get("first_truth", 0), "truths": len(doc["per_truth"]),
-                        "t_valid": doc.get("t_valid"), "deployment": doc.get("deployment")})
+                        **{k: doc.get(k) for k in SOURCE_KEYS}})
+    budgets = {s["paper_budget_s"] for s, doc_per in zip(sources, per_file)
+               if any("paper" in t.get("methods", {}) for t in doc_per)}
+    if len(budgets) > 1:   # one "paper" row must be one procedure
+        raise SystemExit(f"the runs gave the paper's PSO different budgets {sorted(map(str, budgets))} s: "
+                         "summarise them separately")
     return _write({"bench": "flowfit", "summarized_from": sources, "truths": len(per), "per_truth": per,
                    **summarize(per)}, out_path)
