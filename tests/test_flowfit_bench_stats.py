@@ -88,8 +88,7 @@ def test_summarize_pools_truths_of_several_files_over_the_methods_they_share(tmp
     # a pooled file pooled again keeps its sources' conditions
     pb.write_text(json.dumps({**a600, "first_truth": 16}))
     pooled_again = tmp_path / "pooled600.json"
-    assert _summarize_files([str(pa.with_name("b.json"))], str(pooled_again)) == 0
-    pa.write_text(json.dumps(a60))
+    assert _summarize_files([str(pb)], str(pooled_again)) == 0
     with pytest.raises(SystemExit, match="budgets"):
         _summarize_files([str(pa), str(pooled_again)], None)
     doc2 = json.loads(pooled_again.read_text())

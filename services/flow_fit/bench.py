@@ -686,12 +686,11 @@ def _summarize_files(paths: list[str], out_path: str | None) -> int:
     """``--summarize``: the per-truth results of bench JSON files, pooled and summarised."""
     from pathlib import Path
 
-    per, sources, per_file = [], [], []
+    sources, per_file = [], []   # per source run: its conditions, its truths
     for p in paths:
         doc = json.loads(Path(p).read_text())
         if doc.get("bench") != "flowfit" or not doc.get("per_truth"):
             raise SystemExit(f"{p}: not a flowfit bench JSON with per-truth results")
-        per.extend(doc["per_truth"])
         if doc.get("summarized_from"):   # a pooled file: its own sources, in order
             k = 0
             for src in doc["summarized_from"]:
@@ -705,6 +704,7 @@ def _summarize_files(paths: list[str], out_path: str | None) -> int:
         # what the wall-clock-bounded fits reached
         sources.append({"file": p, "first_truth": doc.get("first_truth", 0), "truths": len(doc["per_truth"]),
                         **{k: doc.get(k) for k in SOURCE_KEYS}})
+    per = [t for run in per_file for t in run]
     budgets = {s["paper_budget_s"] for s, doc_per in zip(sources, per_file)
                if any("paper" in t.get("methods", {}) for t in doc_per)}
     if len(budgets) > 1:   # one "paper" row must be one procedure
