@@ -705,7 +705,7 @@ def _summarize_files(paths: list[str], out_path: str | None) -> int:
         sources.append({"file": p, "first_truth": doc.get("first_truth", 0), "truths": len(doc["per_truth"]),
                         **{k: doc.get(k) for k in SOURCE_KEYS}})
     per = [t for run in per_file for t in run]
-    budgets = {s["paper_budget_s"] for s, doc_per in zip(sources, per_file)
+    budgets = {s.get("paper_budget_s") for s, doc_per in zip(sources, per_file)
                if any("paper" in t.get("methods", {}) for t in doc_per)}
     if len(budgets) > 1:   # one "paper" row must be one procedure
         raise SystemExit(f"the runs gave the paper's PSO different budgets {sorted(map(str, budgets))} s: "
