@@ -107,6 +107,13 @@ class FlowConfig:
                                        lo=10.0, hi=86400.0)
     fit_residual_correction: bool = opt(True, "", "add the divergence-free, coast-tapered interpolation of the "
                                                   "surrogate's residual at the drifters")
+    fit_small_scale_length_m: float = opt(350.0, "m", "correlation length of the current below the surrogate's "
+                                                      "scale, in the correction's prior (a declared assumption about "
+                                                      "the bay; services/flow_fit/fit.py small_scale_prior)",
+                                          lo=1.0, hi=1e5)
+    fit_small_scale_sigma_mps: float = opt(0.0, "m/s", "spread per component of that current (0: none; a "
+                                                       "declared assumption, chosen on tuning truths, docs/flowfit.md)",
+                                           lo=0.0, hi=1.0)
     fit_idw_weight: float = opt(0.5, "", "weight w of inverse-distance weighting of the fitting drifters in the "
                                          "published estimate, (1 - w) (surrogate + correction) + w IDW "
                                          "(services/flow_fit/interpolate.py; chosen on tuning truths, "

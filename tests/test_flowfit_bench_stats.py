@@ -93,6 +93,15 @@ def test_summarize_pools_truths_of_several_files_over_the_methods_they_share(tmp
         _summarize_files([str(pa), str(pooled_again)], None)
     doc2 = json.loads(pooled_again.read_text())
     assert doc2["summarized_from"][0]["paper_budget_s"] == 600.0
+    # runs with different [flow] settings (--flow-set) are not one "default" row
+    pa.write_text(json.dumps({**a, "flow_set": ["fit_small_scale_sigma_mps=0.01"]}))
+    pb.write_text(json.dumps(b))
+    with pytest.raises(SystemExit, match="settings"):
+        _summarize_files([str(pa), str(pb)], None)
+    pa.write_text(json.dumps({**a, "flow": {"fit_idw_weight": 0.5}}))     # a changed default: the resolved [flow]
+    pb.write_text(json.dumps({**b, "flow": {"fit_idw_weight": 0.25}}))
+    with pytest.raises(SystemExit, match="settings"):
+        _summarize_files([str(pa), str(pb)], None)
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"bench": "strategies"}))
     with pytest.raises(SystemExit):

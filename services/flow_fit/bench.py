@@ -261,10 +261,42 @@ def truth_parts_main(scenario, first: int, n: int, deployment: str, t: float) ->
             "random_velocity_correlation_mean": mean("random_velocity_correlation")}
 
 
+def kriged_random_bound(truth, grid, t_s: float, x_m, y_m, ve_mps, vn_mps, se_mps) -> tuple[np.ndarray, np.ndarray]:
+    """A bound, not an estimator (it reads the truth): the truth at ``t_s`` without its random
+    current, plus that random current estimated from drifter samples (positions ENU m,
+    velocities m/s, their standard errors) by the posterior mean of a Gaussian process with the
+    random current's own law: the simulator draws it as the velocity of psi = c(d) g, g white
+    noise smoothed by a Gaussian of standard deviation ``noise_length_m`` (so a
+    squared-exponential covariance of length sqrt(2) noise_length_m), c = 1 - exp(-d /
+    ``coast_taper_m``) (simulators.sea.truth), which is residual.StreamGP's prior exactly; its
+    velocity scale is the truth's random current's RMS per component where c ~ 1. For a
+    Gaussian field that posterior mean is the least-squares best estimate of the random part
+    from these samples (Rasmussen & Williams 2006, sec. 2.2): what an estimate that knew every
+    other part of the flow exactly could reach. (u, v) on ``grid`` [ny, nx], 0 on land."""
+    from services.flow_fit.residual import StreamGP
+
+    p = truth.params
+    tu, tv = truth.velocity_on_grid(t_s)
+    nu, nv = truth.noise_velocity_on_grid(t_s)
+    su, sv = np.where(grid.sea, tu - nu, 0.0), np.where(grid.sea, tv - nv, 0.0)
+    interior = grid.sea & (grid.distance_to_coast_m > 5.0 * p.coast_taper_m)
+    sigma_v = float(np.sqrt(np.mean(nu[interior] ** 2 + nv[interior] ** 2) / 2.0))
+    x, y = np.asarray(x_m, float), np.asarray(y_m, float)
+    if len(x) == 0 or sigma_v <= 0.0:
+        return su, sv
+    gp = StreamGP(grid, math.sqrt(2.0) * p.noise_length_m, sigma_v, coast_length_m=p.coast_taper_m)
+    post = gp.condition(x, y, np.asarray(ve_mps, float) - grid.bilinear(su, x, y),
+                        np.asarray(vn_mps, float) - grid.bilinear(sv, x, y),
+                        np.asarray(se_mps, float) ** 2 + 1e-6)
+    gu, gv = post.grid_mean(grid)
+    return su + gu, sv + gv
+
+
 def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget_s: float, budget_s, seed: int,
               n_particles: int = 300, skip_paper: bool = False, blend_weights: tuple[float, ...] = (),
-              sequence: bool = True) -> dict:
-    """Every method on one truth flow (module docstring); a dict of figures."""
+              sequence: bool = True, bounds_only: bool = False) -> dict:
+    """Every method on one truth flow (module docstring); a dict of figures. ``bounds_only``:
+    no fits (seconds): the baselines (zero, IDW, RBF, IDW refitted every T_u) and the bounds."""
     import copy
 
     from simulators.sea.truth import SeaTruthModel
@@ -351,68 +383,69 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
                  "validation_nearest_fit_m": [float(x) for x in d_val.min(axis=1)] if d_val.size else []}
     methods: dict = {}
     methods["zero"] = score(np.zeros(grid.shape), np.zeros(grid.shape))
-    r = fit_flow(sc, fit_fixes, budget_s=budget_s, seed=seed)
-    d = score(r.u_mps, r.v_mps)
-    d.update(wall_s=r.wall_s, evaluations=r.evaluations, E_d_mps=r.E_d_mps, E_d_surrogate_mps=r.E_d_surrogate_mps,
-             cv_lambda_mps=r.cv.lam_mps, cv_length_m=r.cv.length_m, cv_sigma_mps=r.cv.sigma_mps, cv_kind=r.cv.kind,
-             cv_weight=r.cv.weight, cv_score_mps=r.cv.score_mps)
-    d.update(idw_weight=r.idw_weight, idw_power=r.idw_power)
-    methods["default"] = d
-    if r.u_model_mps is not None:
-        # the surrogate + correction alone, before the blend with IDW (the previous default)
-        methods["model_unblended"] = {**score(r.u_model_mps, r.v_model_mps), "wall_s": r.wall_s}
-    eu, ev = r.u_mps + r.ens_mean_du_mps, r.v_mps + r.ens_mean_dv_mps
-    methods["ensemble_mean"] = {**score(np.where(grid.sea, eu, 0.0), np.where(grid.sea, ev, 0.0)),
-                                "wall_s": r.wall_s}
-    # uncertainty: the default's per-cell D, and the paper's scalar D, from the same hindcast
-    err, starts = hindcast(r.u_mps, r.v_mps)
-    Dfield, D_res = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max)
-    S = float(np.mean(err)) if len(err) else math.nan
-    D_paper = diffusion_from_scenario(sc, S, T_u)
-    # D's growth past T_u, as the service measures it (services.flow_fit.service._growth):
-    # the fields of the windows ending T_u and growth_lag_s before t, each advected from
-    # then to t at the fitting drifters, RMS errors -> shared.drift.growth_exponent
-    p_grow, S_short, S_lag = BALLISTIC_EXPONENT, math.nan, math.nan
-    if lag > T_u:
-        S_of = {}
-        for L in (T_u, lag):
-            old = fit_flow(sc, [f for f in fit_fixes if f.t_s <= t - L], budget_s=budget_s, seed=seed)
-            de = lagged_drift_error(grid, old.u_mps, old.v_mps, hist, roles, t, L)
-            S_of[L] = de.rms("fit") if de is not None else math.nan
-        S_short, S_lag = S_of[T_u], S_of[lag]
-        p_grow = growth_exponent(S_short, S_lag, T_u, lag)
-    far_std = float(np.sqrt(np.mean(r.u_std_mps[far] ** 2 + r.v_std_mps[far] ** 2)))
-    near = grid.sea & (dmin < 200.0)
-    near_std = float(np.sqrt(np.mean(r.u_std_mps[near] ** 2 + r.v_std_mps[near] ** 2))) if near.any() else None
-    res["uncertainty"] = {
-        "S_m": S, "D_paper_m2s": D_paper, "D_res_m2s": D_res, "growth_exponent": p_grow,
-        "S_T_u_rms_m": S_short, "S_lag_rms_m": S_lag, "growth_lag_s": lag,
-        "D_field_m2s": _stats(Dfield[grid.sea]), "spread_far_mps": far_std, "spread_near_drifters_mps": near_std,
-        "default_field_D_field": calibration("default_field_D_field", r.u_mps, r.v_mps, Dfield, p_grow),
-        "default_field_D_field_ballistic": calibration("default_field_D_field_ballistic", r.u_mps, r.v_mps, Dfield),
-        "default_field_D_field_floored": calibration(
-            "default_field_D_field_floored", r.u_mps, r.v_mps,
-            diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, floor_always=True)[0], p_grow),
-        "default_field_D_field_held_out_floor": calibration(
-            "default_field_D_field_held_out_floor", r.u_mps, r.v_mps,
-            diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, held_out=True)[0], p_grow),
-        "default_field_D_paper": calibration("default_field_D_paper", r.u_mps, r.v_mps, D_paper)}
-    # tried: the spread inflated by the drift errors instead of a uniform remainder added
-    D_mult, k_mult = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, inflation="multiplicative")
-    res["uncertainty"]["inflation_multiplicative"] = k_mult
-    res["uncertainty"]["default_field_D_field_multiplicative"] = calibration(
-        "default_field_D_field_multiplicative", r.u_mps, r.v_mps, D_mult, p_grow)
-    # tried: each drifter's own remainder, interpolated, instead of one uniform D_res
-    D_loc, _ = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, inflation="local")
-    res["uncertainty"]["default_field_D_field_local"] = calibration(
-        "default_field_D_field_local", r.u_mps, r.v_mps, D_loc, p_grow)
-    if not skip_paper:
-        p = fit_plain_pso(sc, fit_fixes, budget_s=paper_budget_s, seed=seed)
-        methods["paper"] = {**score(p.u_mps, p.v_mps), "wall_s": p.wall_s, "evaluations": p.evaluations,
-                            "E_d_mps": p.E_d_mps}
-        perr, _ = hindcast(p.u_mps, p.v_mps)
-        pD = diffusion_from_scenario(sc, float(np.mean(perr)) if len(perr) else math.nan, T_u)
-        res["uncertainty"]["paper_field_D_paper"] = calibration("paper_field_D_paper", p.u_mps, p.v_mps, pD)
+    if not bounds_only:   # --bounds-only: no fits, the baselines and the bounds alone
+        r = fit_flow(sc, fit_fixes, budget_s=budget_s, seed=seed)
+        d = score(r.u_mps, r.v_mps)
+        d.update(wall_s=r.wall_s, evaluations=r.evaluations, E_d_mps=r.E_d_mps, E_d_surrogate_mps=r.E_d_surrogate_mps,
+                 cv_lambda_mps=r.cv.lam_mps, cv_length_m=r.cv.length_m, cv_sigma_mps=r.cv.sigma_mps, cv_kind=r.cv.kind,
+                 cv_weight=r.cv.weight, cv_score_mps=r.cv.score_mps)
+        d.update(idw_weight=r.idw_weight, idw_power=r.idw_power)
+        methods["default"] = d
+        if r.u_model_mps is not None:
+            # the surrogate + correction alone, before the blend with IDW (the previous default)
+            methods["model_unblended"] = {**score(r.u_model_mps, r.v_model_mps), "wall_s": r.wall_s}
+        eu, ev = r.u_mps + r.ens_mean_du_mps, r.v_mps + r.ens_mean_dv_mps
+        methods["ensemble_mean"] = {**score(np.where(grid.sea, eu, 0.0), np.where(grid.sea, ev, 0.0)),
+                                    "wall_s": r.wall_s}
+        # uncertainty: the default's per-cell D, and the paper's scalar D, from the same hindcast
+        err, starts = hindcast(r.u_mps, r.v_mps)
+        Dfield, D_res = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max)
+        S = float(np.mean(err)) if len(err) else math.nan
+        D_paper = diffusion_from_scenario(sc, S, T_u)
+        # D's growth past T_u, as the service measures it (services.flow_fit.service._growth):
+        # the fields of the windows ending T_u and growth_lag_s before t, each advected from
+        # then to t at the fitting drifters, RMS errors -> shared.drift.growth_exponent
+        p_grow, S_short, S_lag = BALLISTIC_EXPONENT, math.nan, math.nan
+        if lag > T_u:
+            S_of = {}
+            for L in (T_u, lag):
+                old = fit_flow(sc, [f for f in fit_fixes if f.t_s <= t - L], budget_s=budget_s, seed=seed)
+                de = lagged_drift_error(grid, old.u_mps, old.v_mps, hist, roles, t, L)
+                S_of[L] = de.rms("fit") if de is not None else math.nan
+            S_short, S_lag = S_of[T_u], S_of[lag]
+            p_grow = growth_exponent(S_short, S_lag, T_u, lag)
+        far_std = float(np.sqrt(np.mean(r.u_std_mps[far] ** 2 + r.v_std_mps[far] ** 2)))
+        near = grid.sea & (dmin < 200.0)
+        near_std = float(np.sqrt(np.mean(r.u_std_mps[near] ** 2 + r.v_std_mps[near] ** 2))) if near.any() else None
+        res["uncertainty"] = {
+            "S_m": S, "D_paper_m2s": D_paper, "D_res_m2s": D_res, "growth_exponent": p_grow,
+            "S_T_u_rms_m": S_short, "S_lag_rms_m": S_lag, "growth_lag_s": lag,
+            "D_field_m2s": _stats(Dfield[grid.sea]), "spread_far_mps": far_std, "spread_near_drifters_mps": near_std,
+            "default_field_D_field": calibration("default_field_D_field", r.u_mps, r.v_mps, Dfield, p_grow),
+            "default_field_D_field_ballistic": calibration("default_field_D_field_ballistic", r.u_mps, r.v_mps, Dfield),
+            "default_field_D_field_floored": calibration(
+                "default_field_D_field_floored", r.u_mps, r.v_mps,
+                diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, floor_always=True)[0], p_grow),
+            "default_field_D_field_held_out_floor": calibration(
+                "default_field_D_field_held_out_floor", r.u_mps, r.v_mps,
+                diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, held_out=True)[0], p_grow),
+            "default_field_D_paper": calibration("default_field_D_paper", r.u_mps, r.v_mps, D_paper)}
+        # tried: the spread inflated by the drift errors instead of a uniform remainder added
+        D_mult, k_mult = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, inflation="multiplicative")
+        res["uncertainty"]["inflation_multiplicative"] = k_mult
+        res["uncertainty"]["default_field_D_field_multiplicative"] = calibration(
+            "default_field_D_field_multiplicative", r.u_mps, r.v_mps, D_mult, p_grow)
+        # tried: each drifter's own remainder, interpolated, instead of one uniform D_res
+        D_loc, _ = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, inflation="local")
+        res["uncertainty"]["default_field_D_field_local"] = calibration(
+            "default_field_D_field_local", r.u_mps, r.v_mps, D_loc, p_grow)
+        if not skip_paper:
+            p = fit_plain_pso(sc, fit_fixes, budget_s=paper_budget_s, seed=seed)
+            methods["paper"] = {**score(p.u_mps, p.v_mps), "wall_s": p.wall_s, "evaluations": p.evaluations,
+                                "E_d_mps": p.E_d_mps}
+            perr, _ = hindcast(p.u_mps, p.v_mps)
+            pD = diffusion_from_scenario(sc, float(np.mean(perr)) if len(perr) else math.nan, T_u)
+            res["uncertainty"]["paper_field_D_paper"] = calibration("paper_field_D_paper", p.u_mps, p.v_mps, pD)
     t0 = time.perf_counter()
     def idw_grid(xs_, ys_, us_, vs_):
         """IDW of drifter samples on the grid (0 on land), its power by leave-one-drifter-out CV."""
@@ -427,13 +460,14 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     cu, cv = idw_field(grid, xs, ys, us, vs, power)
     methods["idw_coast"] = {**score(cu, cv), "cv_power": power}
     # the blend at other weights (how flow.fit_idw_weight was chosen, on tuning truths)
-    mu, mv = (r.u_model_mps, r.v_model_mps) if r.u_model_mps is not None else (r.u_mps, r.v_mps)
-    for w in blend_weights:
-        methods[f"blend_w{w:g}"] = score((1 - w) * mu + w * cu, (1 - w) * mv + w * cv)
-    if blend_weights and math.isfinite(r.idw_weight_cv):
-        # the weight chosen per window by leave-one-drifter-out CV (interpolate.blend_weight_cv; tried)
-        w = r.idw_weight_cv
-        methods["blend_cv"] = {**score((1 - w) * mu + w * cu, (1 - w) * mv + w * cv), "idw_weight": w}
+    if not bounds_only:
+        mu, mv = (r.u_model_mps, r.v_model_mps) if r.u_model_mps is not None else (r.u_mps, r.v_mps)
+        for w in blend_weights:
+            methods[f"blend_w{w:g}"] = score((1 - w) * mu + w * cu, (1 - w) * mv + w * cv)
+        if blend_weights and math.isfinite(r.idw_weight_cv):
+            # the weight chosen per window by leave-one-drifter-out CV (interpolate.blend_weight_cv; tried)
+            w = r.idw_weight_cv
+            methods["blend_cv"] = {**score((1 - w) * mu + w * cu, (1 - w) * mv + w * cv), "idw_weight": w}
     # Tried, not kept: a field that changes in time with the drifters' velocity trend
     # (the slope of the samples' straight lines, interpolated by the same IDW) added to
     # IDW and to the default. The slope is Lagrangian (Du/Dt along each drifter's path),
@@ -443,7 +477,8 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     trend_drifters = (np.where(grid.sea, su, 0.0), np.where(grid.sea, sv, 0.0))
     methods["idw_trend"] = {**score(iu, iv, trend_drifters),
                             "cv_power": power}
-    methods["default_trend"] = {**score(r.u_mps, r.v_mps, trend_drifters), "wall_s": r.wall_s}
+    if not bounds_only:
+        methods["default_trend"] = {**score(r.u_mps, r.v_mps, trend_drifters), "wall_s": r.wall_s}
     t0 = time.perf_counter()
     smooth, sc_rbf = loo_choice(xs, ys, us, vs, _rbf_points, (0.0, 1e-3, 1e-2, 1e-1, 1.0))
     ru, rv = _rbf_points(xs, ys, us, vs, smooth, X, Y)
@@ -464,6 +499,11 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     (ta, tva), (tb, tvb) = truth.tide_velocity_on_grid(t - 300.0), truth.tide_velocity_on_grid(t + 300.0)
     methods["bound_truth_tide_trend"] = score(tu, tv, ((tb - ta) / 600.0, (tvb - tva) / 600.0))
     methods["bound_truth_without_random"] = score(np.where(grid.sea, tu - nu, 0.0), np.where(grid.sea, tv - nv, 0.0))
+    # ... and that plus its random current estimated from the fitting drifters under the random
+    # current's own law (kriged_random_bound): the best any estimate from these samples can do
+    # that knows everything else exactly
+    methods["bound_truth_without_random_kriged"] = score(*kriged_random_bound(
+        truth, grid, t, xs, ys, us, vs, s.se_mps[fit_sel]))
     if sequence:
         # what the GCS's m sees in operation: a new field every T_u. The service's own windows
         # (services.flow_fit.windows.FlowWindows: fit, S, per-cell D, growth exponent) run over
@@ -476,34 +516,40 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
         # each field's D_field for its T_u, grown by the GCS's law or not (below).
         from services.flow_fit.windows import FlowWindows
 
-        fw = FlowWindows(sc, budget_s=budget_s)
         n_win = int(math.ceil(max(horizons) / T_u))
         pub = {}
-        k0 = int(math.floor(max(lag, T_u) / T_u))       # the windows of the hour before t: S and p at t
-        j = 0
-        for k in range(-k0, n_win):
-            tk = t + k * T_u
-            while j < len(fixes) and fixes[j].t_s <= tk:       # the fixes as they arrive (time-sorted)
-                fw.add_fix(fixes[j])
-                j += 1
-            outc = fw.run(tk)
-            if k >= 0 and outc.message is not None and outc.new_fit:
-                pub[k] = outc.message
-        seq = {"default_sequence": [], "idw_sequence": [], "bound_truth_sequence": []}
+        if not bounds_only:
+            fw = FlowWindows(sc, budget_s=budget_s)
+            k0 = int(math.floor(max(lag, T_u) / T_u))       # the windows of the hour before t: S and p at t
+            j = 0
+            for k in range(-k0, n_win):
+                tk = t + k * T_u
+                while j < len(fixes) and fixes[j].t_s <= tk:       # the fixes as they arrive (time-sorted)
+                    fw.add_fix(fixes[j])
+                    j += 1
+                outc = fw.run(tk)
+                if k >= 0 and outc.message is not None and outc.new_fit:
+                    pub[k] = outc.message
+        seq = {"idw_sequence": [], "bound_truth_sequence": [], "bound_truth_kriged_sequence": []}
+        if not bounds_only:
+            seq = {"default_sequence": [], **seq}
         D_seq, p_seqs = [], []
         m = None
         for k in range(n_win):
             tk = t + k * T_u
-            m = pub.get(k, m)                          # a failed window: the last good field stays
-            if m is None:
-                break
-            seq["default_sequence"].append((np.asarray(m.u_mps, float), np.asarray(m.v_mps, float)))
-            D_seq.append(np.asarray(m.D_field_m2s, float) if np.size(m.D_field_m2s) else float(m.D_m2s))
-            p_seqs.append(float(m.D_sequence_exponent))
+            if not bounds_only:
+                m = pub.get(k, m)                          # a failed window: the last good field stays
+                if m is None:
+                    break
+                seq["default_sequence"].append((np.asarray(m.u_mps, float), np.asarray(m.v_mps, float)))
+                D_seq.append(np.asarray(m.D_field_m2s, float) if np.size(m.D_field_m2s) else float(m.D_m2s))
+                p_seqs.append(float(m.D_sequence_exponent))
             sk = sample_drifters(sc, [f for f in fixes if f.t_s <= tk and f.role == "fit"])
             kf = sk.roles == "fit"
             seq["idw_sequence"].append(idw_grid(sk.x_m[kf], sk.y_m[kf], sk.ve_mps[kf], sk.vn_mps[kf])[:2])
             seq["bound_truth_sequence"].append(truth.velocity_on_grid(tk))
+            seq["bound_truth_kriged_sequence"].append(kriged_random_bound(
+                truth, grid, tk, sk.x_m[kf], sk.y_m[kf], sk.ve_mps[kf], sk.vn_mps[kf], sk.se_mps[kf]))
         for name, fields_ in seq.items():
             out = {}
             for h in horizons:
@@ -516,8 +562,9 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
                 out[f"position_error_{int(h // 60)}min_m"] = (float(np.hypot(*(pos - z_h[h]).T).mean())
                                                             if left <= 0 else None)
             methods[name] = {**out, "windows": len(fields_)}
-        methods["default_sequence"]["growth_exponents"] = [float(pub[k].D_growth_exponent) for k in sorted(pub)]
-        methods["default_sequence"]["sequence_exponents"] = p_seqs
+        if not bounds_only:
+            methods["default_sequence"]["growth_exponents"] = [float(pub[k].D_growth_exponent) for k in sorted(pub)]
+            methods["default_sequence"]["sequence_exponents"] = p_seqs
         if len(D_seq) == n_win:
             # the GCS's law (shared.drift.diffusion_factor: D grows with the particles' age since
             # their release at t by each window's measured p_seq), and the per-window D alone
@@ -568,7 +615,7 @@ def summarize(per: list[dict]) -> dict:
                  "default_field_D_field_held_out_floor", "default_field_D_field_multiplicative",
                  "default_field_D_field_local",
                  "default_field_D_paper", "paper_field_D_paper"):
-        rows = [p["uncertainty"][case] for p in per if case in p["uncertainty"]]
+        rows = [p["uncertainty"][case] for p in per if case in p.get("uncertainty", {})]
         if not rows:
             continue
         calib[case] = {}
@@ -585,11 +632,12 @@ def summarize(per: list[dict]) -> dict:
         return all(abs(dc.get(f"inside_{q}_{h}", math.nan) - int(q) / 100) <= 0.1
                    for q in ("50", "90") for h in ("10min", "60min"))
 
-    out["goals"] = {
-        **accuracy_goals(ratios["default"]),
-        "calibration_within_0.1": calibrated("default_field_D_field"),
-        "wall_le_60s_per_window": summary["default"]["wall_s"]["max"] <= 60.0,
-    }
+    if "default" in ratios:      # not in a --bounds-only run
+        out["goals"] = {
+            **accuracy_goals(ratios["default"]),
+            "calibration_within_0.1": calibrated("default_field_D_field"),
+            "wall_le_60s_per_window": summary["default"]["wall_s"]["max"] <= 60.0,
+        }
     # the same accuracy goals scored on the bounds (they read the truth): a goal that even
     # the truth's own field held steady misses is out of reach of any steady-field estimate
     # from these drifters
@@ -616,6 +664,23 @@ def accuracy_goals(ratio: dict) -> dict[str, bool]:
     return out
 
 
+def with_flow_settings(scenario, settings: list[str]):
+    """``scenario`` with [flow] fields replaced from "KEY=VALUE" strings (the field's own type;
+    a bench knob: the value is not range-checked as a scenario file's is)."""
+    if not settings:
+        return scenario
+    fields = {f.name: f for f in dataclasses.fields(scenario.flow)}
+    new = {}
+    for item in settings:
+        key, sep, val = item.partition("=")
+        if not sep or key not in fields:
+            raise SystemExit(f"--flow-set {item!r}: expected KEY=VALUE with KEY one of the [flow] settings")
+        cur = getattr(scenario.flow, key)
+        new[key] = (val.lower() in ("1", "true", "yes")) if isinstance(cur, bool) else \
+            int(val) if isinstance(cur, int) else float(val)
+    return dataclasses.replace(scenario, flow=dataclasses.replace(scenario.flow, **new))
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="valun bench flowfit")
     ap.add_argument("--scenario", default="valun_bay")
@@ -636,6 +701,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--no-sequence", action="store_true",
                     help="skip the field sequences (the service's windows over the hour before and after t: "
                          "11 more fits per truth)")
+    ap.add_argument("--flow-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="run with a [flow] setting changed (repeatable), e.g. fit_small_scale_sigma_mps=0.015: "
+                         "how a default was chosen on the tuning truths")
+    ap.add_argument("--bounds-only", action="store_true",
+                    help="run no fits (seconds per truth): the baselines (zero, IDW, RBF, IDW refitted every T_u) "
+                         "and the bounds that read the truth")
     ap.add_argument("--truth-parts-only", action="store_true",
                     help="run no fits: per truth, the RMS of the truth and of each of its parts (circulation, "
                          "eddy, random, tide) beyond 1 km from the fitting drifters")
@@ -646,19 +717,21 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     if args.summarize:
         return _summarize_files(args.summarize, args.out)
-    scenario = load_scenario(args.scenario)
+    scenario = with_flow_settings(load_scenario(args.scenario), args.flow_set)
     t = scenario.clock_to_unix(args.t) if args.t else scenario.missions[0].start_s
     if args.truth_parts_only:
         return _write(truth_parts_main(scenario, args.first_truth, args.truths, args.deployment, t), args.out)
     out: dict = {"bench": "flowfit", "load_average_1min_at_start": _load(), "scenario": scenario.name,
                  "deployment": args.deployment, "t_valid": scenario.unix_to_clock(t), "truths": args.truths,
-                 "first_truth": args.first_truth,
+                 "first_truth": args.first_truth, "flow_set": list(args.flow_set),
+                 "flow": dataclasses.asdict(scenario.flow),
                  "paper_budget_s": args.paper_budget_s, "cpu_count": __import__("os").cpu_count(), "per_truth": []}
     t_all = time.perf_counter()
     weights = tuple(float(w) for w in args.blend_weights.split(",") if w.strip())
     for i in range(args.first_truth, args.first_truth + args.truths):
         r = run_truth(scenario, truth_overrides(i), args.deployment, t, args.paper_budget_s, args.budget_s,
-                      args.seed + i, args.particles, args.skip_paper, weights, not args.no_sequence)
+                      args.seed + i, args.particles, args.skip_paper, weights, not args.no_sequence,
+                      args.bounds_only)
         r["load_average_1min"] = _load()
         out["per_truth"].append(r)
         print(json.dumps(_jsonable({"truth": i, **{m: {k: v for k, v in d.items() if "error" in k or "rmse" in k}
@@ -678,7 +751,7 @@ def _write(out: dict, path: str | None) -> int:
     return 0
 
 
-SOURCE_KEYS = ("t_valid", "deployment", "paper_budget_s", "cpu_count", "wall_s_total",
+SOURCE_KEYS = ("t_valid", "deployment", "paper_budget_s", "flow_set", "flow", "cpu_count", "wall_s_total",
                "load_average_1min_at_start", "load_average_1min_at_end")   # kept per source by --summarize
 
 
@@ -710,5 +783,10 @@ def _summarize_files(paths: list[str], out_path: str | None) -> int:
     if len(budgets) > 1:   # one "paper" row must be one procedure
         raise SystemExit(f"the runs gave the paper's PSO different budgets {sorted(map(str, budgets))} s: "
                          "summarise them separately")
+    settings = {tuple(s.get("flow_set") or ()) for s in sources}
+    configs = {json.dumps(s["flow"], sort_keys=True) for s in sources if s.get("flow") is not None}
+    if len(settings) > 1 or len(configs) > 1:   # one "default" row must be one configuration
+        raise SystemExit(f"the runs used different [flow] settings ({sorted(map(list, settings))}; "
+                         f"{len(configs)} resolved configurations): summarise them separately")
     return _write({"bench": "flowfit", "summarized_from": sources, "truths": len(per), "per_truth": per,
                    **summarize(per)}, out_path)

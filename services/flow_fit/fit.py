@@ -51,7 +51,7 @@ from shared.messages import DrifterFix, DrifterRole, FlowField, GridSpec
 from services.flow_fit.models import BaseModel, bounded_model, open_model
 from services.flow_fit.ns import NotConverged, Solution
 from services.flow_fit.pso import pso
-from services.flow_fit.residual import ProjectedGP, StreamGP
+from services.flow_fit.residual import ProjectedGP, StreamGP, SumGP
 
 log = logging.getLogger("valun.flow-fit.fit")
 MAX_SPEED_MPS = 3.0
@@ -331,6 +331,8 @@ class FitResult:
     idw_weight: float = 0.0                     # w of the blend with IDW (services.flow_fit.interpolate)
     idw_power: float = math.nan                 # IDW's cross-validated power p
     idw_weight_cv: float = math.nan             # the weight leave-one-drifter-out CV would choose (interpolate.blend_weight_cv)
+    u_surrogate_mps: np.ndarray | None = None   # the Navier-Stokes surrogate alone (before correction and blend)
+    v_surrogate_mps: np.ndarray | None = None
     u_model_mps: np.ndarray | None = None       # surrogate + correction before the blend (None: w = 0)
     v_model_mps: np.ndarray | None = None
     # leave-one-drifter-out error (measured - predicted, E and N m/s) of the published estimate
@@ -484,6 +486,22 @@ def make_gp(grid, kind: str, length_m: float, sigma_mps: float):
     raise ValueError(f"unknown correction {kind!r}")
 
 
+def small_scale_prior(grid, flow) -> StreamGP | None:
+    """The prior of the current below the surrogate's scale (None when
+    ``flow.fit_small_scale_sigma_mps`` is 0): a divergence-free, coast-tapered stream-function
+    GP (residual.StreamGP) of length ``flow.fit_small_scale_length_m`` and spread
+    ``flow.fit_small_scale_sigma_mps`` per component. A declared assumption about the bay, not a
+    measurement of this window: nine drifters ~500 m apart cannot estimate a few-hundred-metre
+    covariance per window (its per-window maximum-likelihood choice scattered over the whole
+    candidate grid on the bench and did worse than a fixed one, docs/flowfit.md). It is added
+    to the correction's long-scale prior (residual.SumGP), so the correction interpolates the
+    drifters' small-scale departures only as far as that scale carries them."""
+    sigma = float(flow.fit_small_scale_sigma_mps)
+    if sigma <= 0.0:
+        return None
+    return StreamGP(grid, float(flow.fit_small_scale_length_m), sigma)
+
+
 def _bvls(G: np.ndarray, r0: np.ndarray, lam: float, rows: np.ndarray, lo, hi) -> np.ndarray:
     """argmin |G_r z + r0_r|^2 / n_r + lam^2 |z|^2 / n_b over lo <= z <= hi (r: rows)."""
     n_b = G.shape[1]
@@ -503,7 +521,7 @@ def noise_var(s: DrifterSamples) -> np.ndarray:
 
 
 def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBDAS_MPS,
-              lengths=LENGTHS_M, kinds=CORRECTIONS, weights=WEIGHTS) -> CvChoice:
+              lengths=LENGTHS_M, kinds=CORRECTIONS, weights=WEIGHTS, small=None) -> CvChoice:
     """Leave-one-drifter-out cross-validation over (lambda, surrogate weight alpha,
     correction kind, length) of the estimate "alpha x the linearised surrogate fitted
     without drifter i + the correction of the measured velocities' residuals under it",
@@ -517,7 +535,10 @@ def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBD
     component of alpha x surrogate. alpha: the largest whose best score is within one
     standard error of the best of all (the one-standard-error rule); then, for that alpha,
     among scores within 2 % of its best, the largest lambda, then the stream kind and the
-    longest length win (the smallest forcing, the smoothest correction)."""
+    longest length win (the smallest forcing, the smoothest correction). ``small``: the
+    prior of the current below the surrogate's scale (``small_scale_prior``), added to every
+    candidate's covariance (a held-out drifter is predicted by the long- and short-scale parts
+    together)."""
     n = len(s)
     nv = noise_var(s)
     w_meas = np.concatenate([np.asarray(s.ve_mps, float), np.asarray(s.vn_mps, float)])
@@ -528,6 +549,8 @@ def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBD
     # unit-spread prior covariances at the drifters (each prior scales with sigma^2)
     K1 = {(kind, L): make_gp(grid, kind, L, 1.0).cov(s.x_m, s.y_m, s.x_m, s.y_m) for kind in kinds for L in lengths}
     N = np.diag(np.concatenate([nv, nv])) + 1e-12 * np.eye(2 * n)
+    if small is not None:
+        N = N + small.cov(s.x_m, s.y_m, s.x_m, s.y_m)
     for lam in lams:
         held = np.empty((n, 2 * n))     # residual w_meas - w at every drifter, fitted without i
         for i in range(n):
@@ -660,6 +683,7 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     n_members = int(fl.ensemble_members if ensemble_members is None else ensemble_members)
     w_idw = float(fl.fit_idw_weight if idw_weight is None else idw_weight)
     grid = scenario.grid
+    small = small_scale_prior(grid, fl) if residual else None
 
     def choose(sols_, b_) -> CvChoice:
         G = fit_obj.tangent(sols_) * scale
@@ -701,9 +725,10 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     alpha = float(cv.weight)
     w_fit = fit_obj.w(sols)
     r = fit_obj.w_meas - alpha * w_fit
-    gp = cv.gp(grid)
+    gp = cv.gp(grid) if small is None else SumGP(cv.gp(grid), small)
     post = gp.condition(fit_s.x_m, fit_s.y_m, r[:n], r[n:], noise_var(fit_s))
     cu, cv_ = post.grid_mean(grid)
+    res.u_surrogate_mps, res.v_surrogate_mps = res.u_mps.copy(), res.v_mps.copy()
     res.u_mps = np.where(grid.sea, alpha * res.u_mps + cu, 0.0)
     res.v_mps = np.where(grid.sea, alpha * res.v_mps + cv_, 0.0)
     su, sv = post.mean(s.x_m, s.y_m)
@@ -713,7 +738,12 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     if n_members > 0:
         G = fit_obj.tangent(sols) * scale
         r0 = w_fit - G @ (b_c / scale) - fit_obj.w_meas
-        sp_ = bootstrap_spread(scenario, post, G, r0, b_c / scale, cv.lam_mps, model.coarse_tangent(sols, scale),
+        # the spread from the long-scale correction's posterior: the short-scale prior shapes the
+        # estimate between the drifters, and its variance on top made the drifted clouds too wide
+        # on the tuning truths (docs/flowfit.md, "The current below the surrogate's scale")
+        post_sp = post if small is None else cv.gp(grid).condition(fit_s.x_m, fit_s.y_m, r[:n], r[n:],
+                                                                   noise_var(fit_s))
+        sp_ = bootstrap_spread(scenario, post_sp, G, r0, b_c / scale, cv.lam_mps, model.coarse_tangent(sols, scale),
                                model.coarse_points(), fit_s, noise_var(fit_s), n_members,
                                np.random.default_rng(seed), _bvls, weight=alpha, w_meas=fit_obj.w_meas)
         res.u_std_mps, res.v_std_mps = sp_.u_std_mps, sp_.v_std_mps

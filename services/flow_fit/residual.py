@@ -196,6 +196,30 @@ class ProjectedGP:
     condition = StreamGP.condition
 
 
+class SumGP:
+    """The sum of independent correction priors (e.g. a long-scale StreamGP for the
+    surrogate's structural error and a short-scale one for the sub-kilometre current): its
+    covariance is the sum of theirs (Rasmussen & Williams 2006, sec. 4.2.4)."""
+
+    def __init__(self, *parts) -> None:
+        self.parts = tuple(parts)
+        self.grid = parts[0].grid
+        self.kind = "+".join(p.kind for p in parts)
+
+    def ops(self, x, y) -> list:
+        return [p.ops(x, y) for p in self.parts]
+
+    def cov(self, xa, ya, xb, yb, Aa: list | None = None, Ab: list | None = None) -> np.ndarray:
+        return sum(p.cov(xa, ya, xb, yb, None if Aa is None else Aa[k], None if Ab is None else Ab[k])
+                   for k, p in enumerate(self.parts))
+
+    def prior_var(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        vs = [p.prior_var(x, y) for p in self.parts]
+        return sum(v[0] for v in vs), sum(v[1] for v in vs)
+
+    condition = StreamGP.condition
+
+
 @dataclass
 class Posterior:
     gp: StreamGP
