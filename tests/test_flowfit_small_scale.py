@@ -1,5 +1,5 @@
 """The current below the surrogate's scale: the two-scale correction prior (residual.SumGP
-with fit.small_scale_prior), its place in the cross-validation, and the bench's bound that
+with fit.small_scale_prior), and the bench's bound that
 kriges the truth's random current under its own law (bench.kriged_random_bound)."""
 import dataclasses
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from shared.scenario import load_scenario
-from services.flow_fit.fit import DrifterSamples, cv_choose, small_scale_prior
+from services.flow_fit.fit import small_scale_prior
 from services.flow_fit.residual import StreamGP, SumGP
 
 
@@ -37,23 +37,23 @@ def test_sum_prior_is_the_sum_of_its_parts_and_conditions_like_one_prior(scenari
     assert np.all(vu <= pu + 1e-12)
 
 
-def test_small_scale_prior_is_off_at_zero_spread_and_enters_the_cross_validation(scenario):
+def test_small_scale_prior_is_off_at_zero_spread_and_shapes_the_correction_between_drifters(scenario):
     g = scenario.grid
     fl = scenario.flow
     assert small_scale_prior(g, dataclasses.replace(fl, fit_small_scale_sigma_mps=0.0)) is None
     prior = small_scale_prior(g, dataclasses.replace(fl, fit_small_scale_sigma_mps=0.012,
                                                      fit_small_scale_length_m=400.0))
     assert isinstance(prior, StreamGP) and prior.L == 400.0 and prior.sigma == 0.012
-    n = len(XS)
-    ve, vn = 0.05 + 0.01 * np.sin(XS / 300.0), 0.01 * np.cos(YS / 300.0)
-    s = DrifterSamples(np.arange(1, n + 1), np.array(["fit"] * n), XS, YS, ve, vn, np.zeros(n), {}, np.full(n, 0.002))
-    G = np.zeros((2 * n, 2))                 # a surrogate that explains nothing: the correction does it all
-    r0 = -np.concatenate([ve, vn])
-    plain = cv_choose(g, G, r0, s)
-    two = cv_choose(g, G, r0, s, small=prior)
-    assert two.held_out_err_mps.shape == (n, 2) and np.isfinite(two.score_mps)
-    # the short-scale covariance changes the held-out predictions (it is part of the prior)
-    assert not np.allclose(plain.held_out_err_mps, two.held_out_err_mps)
+    # a residual seen at one drifter: the long-scale prior alone carries it far, the sum of the
+    # two keeps the part the short scale explains near that drifter
+    big = StreamGP(g, 1200.0, 0.01)
+    ru, rv = np.array([0.03, 0.0, 0.0, 0.0, 0.0]), np.zeros(5)
+    one = big.condition(XS, YS, ru, rv, 1e-6)
+    two = SumGP(big, prior).condition(XS, YS, ru, rv, 1e-6)
+    near = one.mean(XS[:1] + 100.0, YS[:1])[0][0], two.mean(XS[:1] + 100.0, YS[:1])[0][0]
+    assert near[0] > 0.01 and near[1] > 0.01                                   # both follow it near it
+    far_x, far_y = np.array([300.0]), np.array([-400.0])                    # between the drifters
+    assert abs(two.mean(far_x, far_y)[0][0]) < abs(one.mean(far_x, far_y)[0][0])
 
 
 def test_kriged_bound_knows_the_smooth_truth_and_interpolates_the_random_current(scenario):

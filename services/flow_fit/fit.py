@@ -521,7 +521,7 @@ def noise_var(s: DrifterSamples) -> np.ndarray:
 
 
 def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBDAS_MPS,
-              lengths=LENGTHS_M, kinds=CORRECTIONS, weights=WEIGHTS, small=None) -> CvChoice:
+              lengths=LENGTHS_M, kinds=CORRECTIONS, weights=WEIGHTS) -> CvChoice:
     """Leave-one-drifter-out cross-validation over (lambda, surrogate weight alpha,
     correction kind, length) of the estimate "alpha x the linearised surrogate fitted
     without drifter i + the correction of the measured velocities' residuals under it",
@@ -535,10 +535,7 @@ def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBD
     component of alpha x surrogate. alpha: the largest whose best score is within one
     standard error of the best of all (the one-standard-error rule); then, for that alpha,
     among scores within 2 % of its best, the largest lambda, then the stream kind and the
-    longest length win (the smallest forcing, the smoothest correction). ``small``: the
-    prior of the current below the surrogate's scale (``small_scale_prior``), added to every
-    candidate's covariance (a held-out drifter is predicted by the long- and short-scale parts
-    together)."""
+    longest length win (the smallest forcing, the smoothest correction)."""
     n = len(s)
     nv = noise_var(s)
     w_meas = np.concatenate([np.asarray(s.ve_mps, float), np.asarray(s.vn_mps, float)])
@@ -549,8 +546,6 @@ def cv_choose(grid, G: np.ndarray, r0: np.ndarray, s: DrifterSamples, lams=LAMBD
     # unit-spread prior covariances at the drifters (each prior scales with sigma^2)
     K1 = {(kind, L): make_gp(grid, kind, L, 1.0).cov(s.x_m, s.y_m, s.x_m, s.y_m) for kind in kinds for L in lengths}
     N = np.diag(np.concatenate([nv, nv])) + 1e-12 * np.eye(2 * n)
-    if small is not None:
-        N = N + small.cov(s.x_m, s.y_m, s.x_m, s.y_m)
     for lam in lams:
         held = np.empty((n, 2 * n))     # residual w_meas - w at every drifter, fitted without i
         for i in range(n):
