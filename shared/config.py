@@ -111,8 +111,9 @@ class FlowConfig:
                                                       "scale, in the correction's prior (a declared assumption about "
                                                       "the bay; services/flow_fit/fit.py small_scale_prior)",
                                           lo=1.0, hi=1e5)
-    fit_small_scale_sigma_mps: float = opt(0.0, "m/s", "spread per component of that current (0: none; a "
-                                                       "declared assumption, chosen on tuning truths, docs/flowfit.md)",
+    fit_small_scale_sigma_mps: float = opt(0.015, "m/s", "spread per component of that current (0: none; a "
+                                                         "declared assumption, chosen on tuning truths and confirmed "
+                                                         "on fresh ones, docs/flowfit.md)",
                                            lo=0.0, hi=1.0)
     fit_idw_weight: float = opt(0.5, "", "weight w of inverse-distance weighting of the fitting drifters in the "
                                          "published estimate, (1 - w) (surrogate + correction) + w IDW "

@@ -22,9 +22,10 @@ a weight alpha < 1 of the surrogate, ``SHRINK_WEIGHTS``, not the default: measur
 on the bench), before the trust region and again at its end. The residual of alpha x
 the surrogate (alpha = 1 by default) at the drifters is then interpolated by the
 divergence-free, coast-consistent Gaussian process of services.flow_fit.residual (or
-its coast-projected component variant, whichever the cross-validation prefers) and
-added to alpha x the surrogate: close to an interpolant near the drifters, the
-(weighted) Navier-Stokes field far from them. The spread of a bootstrap over the fitting drifters (on the
+its coast-projected component variant, whichever the cross-validation prefers), with a
+fixed short-scale prior added for the current below the surrogate's scale
+(``small_scale_prior``), and added to alpha x the surrogate: close to an interpolant near
+the drifters, the (weighted) Navier-Stokes field far from them. The spread of a bootstrap over the fitting drifters (on the
 linearised surrogate) plus the correction's posterior variance is the published
 uncertainty (services.flow_fit.uncertainty).
 
@@ -495,7 +496,9 @@ def small_scale_prior(grid, flow) -> StreamGP | None:
     covariance per window (its per-window maximum-likelihood choice scattered over the whole
     candidate grid on the bench and did worse than a fixed one, docs/flowfit.md). It is added
     to the correction's long-scale prior (residual.SumGP), so the correction interpolates the
-    drifters' small-scale departures only as far as that scale carries them."""
+    drifters' small-scale departures only as far as that scale carries them; the
+    cross-validation's candidates do not include it (with it there, the CV chose weak
+    regularisation, docs/flowfit.md)."""
     sigma = float(flow.fit_small_scale_sigma_mps)
     if sigma <= 0.0:
         return None
