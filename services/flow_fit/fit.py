@@ -26,7 +26,7 @@ its coast-projected component variant, whichever the cross-validation prefers), 
 fixed short-scale prior added for the current below the surrogate's scale
 (``small_scale_prior``), and added to alpha x the surrogate: close to an interpolant near
 the drifters, the (weighted) Navier-Stokes field far from them. The spread of a bootstrap over the fitting drifters (on the
-linearised surrogate) plus the correction's posterior variance is the published
+linearised surrogate) plus the long-scale correction's posterior variance is the published
 uncertainty (services.flow_fit.uncertainty).
 
 ``fit_plain_pso`` (``--method paper``) is the paper's procedure: PSO on full solves of
