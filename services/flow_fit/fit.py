@@ -332,8 +332,6 @@ class FitResult:
     idw_weight: float = 0.0                     # w of the blend with IDW (services.flow_fit.interpolate)
     idw_power: float = math.nan                 # IDW's cross-validated power p
     idw_weight_cv: float = math.nan             # the weight leave-one-drifter-out CV would choose (interpolate.blend_weight_cv)
-    u_surrogate_mps: np.ndarray | None = None   # the Navier-Stokes surrogate alone (before correction and blend)
-    v_surrogate_mps: np.ndarray | None = None
     u_model_mps: np.ndarray | None = None       # surrogate + correction before the blend (None: w = 0)
     v_model_mps: np.ndarray | None = None
     # leave-one-drifter-out error (measured - predicted, E and N m/s) of the published estimate
@@ -726,7 +724,6 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     gp = cv.gp(grid) if small is None else SumGP(cv.gp(grid), small)
     post = gp.condition(fit_s.x_m, fit_s.y_m, r[:n], r[n:], noise_var(fit_s))
     cu, cv_ = post.grid_mean(grid)
-    res.u_surrogate_mps, res.v_surrogate_mps = res.u_mps.copy(), res.v_mps.copy()
     res.u_mps = np.where(grid.sea, alpha * res.u_mps + cu, 0.0)
     res.v_mps = np.where(grid.sea, alpha * res.v_mps + cv_, 0.0)
     su, sv = post.mean(s.x_m, s.y_m)
