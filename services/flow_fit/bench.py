@@ -665,20 +665,29 @@ def accuracy_goals(ratio: dict) -> dict[str, bool]:
 
 
 def with_flow_settings(scenario, settings: list[str]):
-    """``scenario`` with [flow] fields replaced from "KEY=VALUE" strings (the field's own type;
-    a bench knob: the value is not range-checked as a scenario file's is)."""
+    """``scenario`` with [flow] fields replaced from "KEY=VALUE" strings, each VALUE a TOML value
+    typed and range-checked by the scenario file's own parser (shared.config.parse_section)."""
+    import tomllib
+
+    from shared.config import ConfigError, FlowConfig, parse_section
+
     if not settings:
         return scenario
-    fields = {f.name: f for f in dataclasses.fields(scenario.flow)}
-    new = {}
+    table = {}
     for item in settings:
         key, sep, val = item.partition("=")
-        if not sep or key not in fields:
+        if not sep:
             raise SystemExit(f"--flow-set {item!r}: expected KEY=VALUE with KEY one of the [flow] settings")
-        cur = getattr(scenario.flow, key)
-        new[key] = (val.lower() in ("1", "true", "yes")) if isinstance(cur, bool) else \
-            int(val) if isinstance(cur, int) else float(val)
-    return dataclasses.replace(scenario, flow=dataclasses.replace(scenario.flow, **new))
+        try:
+            table[key] = tomllib.loads(f"v = {val}")["v"]
+        except tomllib.TOMLDecodeError:
+            table[key] = val                     # a bare word: a string setting
+    try:
+        parsed = parse_section(FlowConfig, table, "--flow-set [flow]")
+    except ConfigError as e:
+        raise SystemExit(f"{e} (expected KEY=VALUE with KEY one of the [flow] settings)") from None
+    return dataclasses.replace(scenario, flow=dataclasses.replace(
+        scenario.flow, **{k: getattr(parsed, k) for k in table}))
 
 
 def main(argv: list[str]) -> int:

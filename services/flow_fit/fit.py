@@ -721,7 +721,8 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
     alpha = float(cv.weight)
     w_fit = fit_obj.w(sols)
     r = fit_obj.w_meas - alpha * w_fit
-    gp = cv.gp(grid) if small is None else SumGP(cv.gp(grid), small)
+    long_gp = cv.gp(grid)
+    gp = long_gp if small is None else SumGP(long_gp, small)
     post = gp.condition(fit_s.x_m, fit_s.y_m, r[:n], r[n:], noise_var(fit_s))
     cu, cv_ = post.grid_mean(grid)
     res.u_mps = np.where(grid.sea, alpha * res.u_mps + cu, 0.0)
@@ -736,8 +737,8 @@ def fit_flow(scenario, fixes: list[DrifterFix], previous: FitResult | None = Non
         # the spread from the long-scale correction's posterior: the short-scale prior shapes the
         # estimate between the drifters, and its variance on top made the drifted clouds too wide
         # on the tuning truths (docs/flowfit.md, "The current below the surrogate's scale")
-        post_sp = post if small is None else cv.gp(grid).condition(fit_s.x_m, fit_s.y_m, r[:n], r[n:],
-                                                                   noise_var(fit_s))
+        post_sp = post if small is None else long_gp.condition(fit_s.x_m, fit_s.y_m, r[:n], r[n:],
+                                                               noise_var(fit_s))
         sp_ = bootstrap_spread(scenario, post_sp, G, r0, b_c / scale, cv.lam_mps, model.coarse_tangent(sols, scale),
                                model.coarse_points(), fit_s, noise_var(fit_s), n_members,
                                np.random.default_rng(seed), _bvls, weight=alpha, w_meas=fit_obj.w_meas)
