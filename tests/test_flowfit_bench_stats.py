@@ -135,3 +135,27 @@ def test_truth_parts_of_the_scenario_truth_add_up(tmp_path):
     assert 0.0 < far["random"] < far["total"] and far["circulation"] > 0.0
     corr = d["random_velocity_correlation_mean"]
     assert 0.7 < corr["100"] <= 1.0 and abs(corr["500"]) < 0.2      # the 250 m random current decorrelates
+
+
+def test_markdown_writes_the_docs_tables_from_a_summary_and_bolds_a_missed_goal(tmp_path):
+    import json
+
+    from services.flow_fit.bench import _summarize_files, markdown, summarize
+
+    per = [_truth(1.0, [0.1, 0.6], [0.3, 0.95], extra=True), _truth(2.0, [0.4, 0.8], [0.55, 0.2], extra=True)]
+    per[0]["truth"] = {"seed": 7}
+    doc = {"per_truth": per, "first_truth": 0, "truths": 2, "flow": {"fit_idw_weight": 0.5}, **summarize(per)}
+    text = markdown(doc, paper_budget_s=60.0)
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in text.splitlines() if line.startswith("| ")}
+    assert "2 truths" in text and "fit_idw_weight 0.5" in text
+    assert "0.0135 ± 0.0064" in rows["**default (surrogate + correction, blended with IDW by `fit_idw_weight`)**"]
+    assert "(PSO on full solves, 60 s)" in text                            # the paper row names its budget
+    assert "0.90 (0.90..0.90)" in rows["**default (surrogate + correction, blended with IDW by `fit_idw_weight`)**"]
+    # the goals: the default's ratio 0.9 misses the 0.8 mean goal (bold), the bound's 0.5 meets it
+    assert rows["10 min, mean <= 0.8"].split(" | ")[1:] == ["**0.90**", "0.50 |"]
+    assert rows["seed 7"].startswith("| seed 7 | 7.2 / - / 8.0 |")            # per truth, missing values as "-"
+    # the same tables from --summarize's --markdown
+    p, md = tmp_path / "a.json", tmp_path / "a.md"
+    p.write_text(json.dumps({"bench": "flowfit", "first_truth": 0, "paper_budget_s": 60.0, "per_truth": per}))
+    assert _summarize_files([str(p)], None, str(md)) == 0
+    assert md.read_text().split("\n", 2)[2] == text.split("\n", 2)[2]    # the same but the sources lines

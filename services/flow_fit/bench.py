@@ -49,7 +49,9 @@ field misses is out of reach of an estimate of that kind). Per truth also the di
 each validation drifter from the nearest fitting drifter at t (``validation_nearest_fit_m``).
 ``valun bench flowfit --summarize A.json [B.json ...] [--out F]``: no runs; the per-truth
 results of those files pooled and summarised the same way (e.g. the reported truths with
-a confirmation run on fresh ones). Per truth also the RMS of the truth and of each of its
+a confirmation run on fresh ones). ``--markdown MD`` (a run or --summarize) also writes
+the summary as docs/flowfit.md's tables (``markdown``: methods, calibration, the goals on
+the default and the bounds, one row per truth), so the docs are the JSON's figures. Per truth also the RMS of the truth and of each of its
 parts beyond 1 km from the fitting drifters (``far_field_truth_rms_mps``: circulation,
 eddy, random, tide). ``valun bench flowfit --truth-parts-only [--truths N] [--first-truth
 K]``: no fits, seconds: those parts and the random current's spatial correlation at 100-700
@@ -664,6 +666,152 @@ def accuracy_goals(ratio: dict) -> dict[str, bool]:
     return out
 
 
+# the rows of docs/flowfit.md's tables, in order; a method or case not named here is
+# listed after them under its JSON name
+METHOD_LABELS = {
+    "default": "**default (surrogate + correction, blended with IDW by `fit_idw_weight`)**",
+    "model_unblended": "surrogate + correction alone (`fit_idw_weight` 0)",
+    "ensemble_mean": "ensemble mean (bootstrap, blended)",
+    "paper": "surrogate paper (PSO on full solves, {paper_budget})",
+    "idw": "IDW (power by the same CV)",
+    "idw_coast": "IDW, coast-normal part removed (the blend's IDW)",
+    "rbf": "thin-plate RBF (smoothing by the same CV)",
+    "zero": "zero current",
+    "idw_trend": "IDW + the drifters' velocity trend (tried, not kept)",
+    "default_trend": "default + the drifters' velocity trend (tried, not kept)",
+    "default_sequence": "**default, a new field every T_u** (the service's windows; what the GCS's m sees; "
+                        "ratios to IDW refitted every T_u)",
+    "idw_sequence": "IDW refitted every T_u",
+    "bound_truth_steady": "bound: the truth at t held steady (reads the truth)",
+    "bound_truth_trend": "bound: the truth at t with its own local trend (reads the truth)",
+    "bound_truth_tide_trend": "bound: the truth at t with its tide's change only, a perfect tidal forecast "
+                              "(reads the truth)",
+    "bound_truth_without_random": "bound: the steady truth without its random 250 m current (reads the truth)",
+    "bound_truth_without_random_kriged": "bound: the same + that current kriged from the fitting drifters under "
+                                         "its own covariance (reads the truth)",
+    "bound_truth_sequence": "bound: the truth at each window's end, held for its T_u (reads the truth)",
+    "bound_truth_kriged_sequence": "bound: the kriged bound at each window's end, held for its T_u (reads the truth)",
+}
+CALIBRATION_LABELS = {
+    "default_sequence_D_field": "**a new field every T_u (the service's windows), each field's D grown with m's "
+                                "age by the measured p_seq (the GCS's law)**",
+    "default_sequence_D_field_per_window": "a new field every T_u, each field's D alone (the GCS's law before 22 Dec)",
+    "default_field_D_field": "one field held for the hour (a lost link), per-cell D from the spread and drift "
+                             "errors, growth exponent measured per window",
+    "default_field_D_field_ballistic": "the same, ballistic growth (p = 2 always)",
+    "default_field_D_field_floored": "one field, per-cell D with the D_min floor always, measured growth",
+    "default_field_D_field_held_out_floor": "one field, per-cell D with the CV held-out error as the variance "
+                                            "floor (not kept)",
+    "default_field_D_field_multiplicative": "one field, per-cell D by multiplicative inflation of the spread "
+                                            "(tried, not kept)",
+    "default_field_D_field_local": "one field, per-cell D with each drifter's own remainder, interpolated "
+                                   "(tried, not kept)",
+    "default_field_D_paper": "default field, paper D = S^2/(4 T_u), ballistic growth",
+    "paper_field_D_paper": "paper field, paper D, ballistic growth",
+}
+GOAL_ROWS = (("10 min, mean <= 0.8", "position_error_10min_m", "ratio_of_means", 0.8),
+             ("10 min, every truth <= 1.2", "position_error_10min_m", "max", 1.2),
+             ("60 min, mean <= 0.8", "position_error_60min_m", "ratio_of_means", 0.8),
+             ("60 min, every truth <= 1.2", "position_error_60min_m", "max", 1.2),
+             ("far field (> 1 km), mean <= 0.5", "far_field_rmse_mps", "ratio_of_means", 0.5))
+
+
+def _ordered(names, labels: dict) -> list:
+    return [n for n in labels if n in names] + [n for n in names if n not in labels]
+
+
+def markdown(doc: dict, paper_budget_s: float | None = None) -> str:
+    """A bench document's summary (``summarize``'s keys, with ``per_truth``) as the markdown
+    tables of docs/flowfit.md: the methods (mean +- standard deviation over the truths, the
+    ratios to IDW), the calibration (Wilson 95 %), the issue's goals on the default and the
+    bounds (bold: missed), and one row per truth. Pure: the text, no I/O."""
+    def f(x, nd):
+        return "-" if x is None else f"{x:.{nd}f}"
+
+    summ, ratios, calib = doc["summary"], doc["ratio_to_idw"], doc.get("calibration", {})
+    n = len(doc.get("per_truth", [])) or doc.get("truths")
+    cols = (("validation_velocity_rmse_mps", 4), ("position_error_10min_m", 1), ("position_error_60min_m", 0),
+            ("far_field_rmse_mps", 4))
+    runs = doc.get("summarized_from") or [doc]
+    lines = [f"{n} truths; mean +- standard deviation over the truths. Runs: " + "; ".join(
+        f"{r.get('file', 'this run')}: truths {r.get('first_truth', 0)}..{r.get('first_truth', 0) + r.get('truths', 0) - 1}"
+        f", {f(r.get('wall_s_total') and r['wall_s_total'] / 60, 0)} min, load "
+        f"{f(r.get('load_average_1min_at_start'), 1)}-{f(r.get('load_average_1min_at_end'), 1)}"
+        + (f", --flow-set {' '.join(r['flow_set'])}" if r.get("flow_set") else "") for r in runs) + ".",
+             "[flow] as run: " + ("; ".join(sorted({", ".join(f"{k} {v}" for k, v in sorted(r["flow"].items())
+                                                            if k.startswith("fit_"))
+                                                  for r in runs if r.get("flow")})) or "not recorded") + ".", "",
+             "| method | validation velocity RMSE m/s | 10-min position error m | 60-min position error m | "
+             "far-field RMSE m/s (> 1 km) | vs IDW, ratio of the means (paired bootstrap 95 %): 10 min / 60 min / "
+             "far field | per-truth ratio 10 / 60 min: mean (worst) | fit wall s (max) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    budget = f"{paper_budget_s:g} s" if paper_budget_s is not None else "its budget"
+    for m in _ordered(summ, METHOD_LABELS):
+        s, r = summ[m], ratios.get(m, {})
+        cells = []
+        for k, nd in cols:
+            st = s[k]
+            cells.append("-" if st["mean"] is None else f"{st['mean']:.{nd}f} ± {st['std']:.{nd}f}")
+
+        def rom(k):
+            if k not in r or r[k]["ratio_of_means"] is None:
+                return "-"
+            ci = r[k].get("ratio_of_means_boot95")
+            return f"{r[k]['ratio_of_means']:.2f}" + (f" ({ci[0]:.2f}..{ci[1]:.2f})" if ci else "")
+
+        def per(k):
+            return "-" if k not in r or r[k]["mean"] is None else f"{r[k]['mean']:.2f} ({r[k]['max']:.2f})"
+
+        wall = s["wall_s"]
+        lines.append(f"| {METHOD_LABELS.get(m, m).format(paper_budget=budget)} | " + " | ".join(cells)
+                     + f" | {rom('position_error_10min_m')} / {rom('position_error_60min_m')} / "
+                     f"{rom('far_field_rmse_mps')} | {per('position_error_10min_m')} / "
+                     f"{per('position_error_60min_m')} | "
+                     + ("-" if wall["mean"] is None else f"{wall['mean']:.1f} ({wall['max']:.1f})") + " |")
+    if calib:
+        k = next(iter(calib.values()))["samples"]
+        lines += ["", f"| uncertainty ({k} validation-drifter positions per horizon; Wilson 95 %) | inside 50 % at "
+                  "10 min | inside 90 % at 10 min | inside 50 % at 60 min | inside 90 % at 60 min |",
+                  "| --- | --- | --- | --- | --- |"]
+        for case in _ordered(calib, CALIBRATION_LABELS):
+            c = calib[case]
+            cells = [f"{c[f'inside_{q}_{h}']:.2f} ({c[f'inside_{q}_{h}_wilson95'][0]:.2f}.."
+                     f"{c[f'inside_{q}_{h}_wilson95'][1]:.2f})" for h in ("10min", "60min") for q in ("50", "90")]
+            lines.append(f"| {CALIBRATION_LABELS.get(case, case)} | " + " | ".join(cells) + " |")
+    goal_cols = [m for m in _ordered(ratios, METHOD_LABELS)
+                 if m in ("default", "default_sequence") or m.startswith("bound_")]
+    if goal_cols:
+        lines += ["", "| goal (ratio to IDW; bold: missed) | " + " | ".join(goal_cols) + " |",
+                  "| --- |" + " --- |" * len(goal_cols)]
+        for label, key, stat, limit in GOAL_ROWS:
+            cells = []
+            for m in goal_cols:
+                v = ratios[m].get(key, {}).get(stat)
+                cells.append("-" if v is None else (f"**{v:.2f}**" if v > limit else f"{v:.2f}"))
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    per_truth = doc.get("per_truth", [])
+    if per_truth and all("default" in p["methods"] for p in per_truth):
+        lines += ["", "| truth | 10 min default / unblended / IDW m | 60 min default / unblended / IDW m | far field "
+                  "default / IDW m/s | lambda m/s, correction, L m; CV score m/s; IDW power | spread far / near "
+                  "drifters m/s | D_res m^2/s | growth: S at 10 / 60 min m RMS, p |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for p in per_truth:
+            ms, u = p["methods"], p.get("uncertainty", {})
+            d, mu, idw = ms["default"], ms.get("model_unblended", {}), ms["idw"]
+            name = ", ".join(f"{k} {v}" for k, v in p.get("truth", {}).items()) or "-"
+            lines.append(
+                f"| {name} | {f(d['position_error_10min_m'], 1)} / {f(mu.get('position_error_10min_m'), 1)} / "
+                f"{f(idw['position_error_10min_m'], 1)} | {f(d['position_error_60min_m'], 0)} / "
+                f"{f(mu.get('position_error_60min_m'), 0)} / {f(idw['position_error_60min_m'], 0)} | "
+                f"{f(d['far_field_rmse_mps'], 3)} / {f(idw['far_field_rmse_mps'], 3)} | "
+                f"{f(d.get('cv_lambda_mps'), 2)}, {d.get('cv_kind', '-')}, {f(d.get('cv_length_m'), 0)}; "
+                f"{f(d.get('cv_score_mps'), 3)}; {d.get('idw_power', '-')} | "
+                f"{f(u.get('spread_far_mps'), 3)} / {f(u.get('spread_near_drifters_mps'), 3)} | "
+                f"{f(u.get('D_res_m2s'), 3)} | {f(u.get('S_T_u_rms_m'), 1)} / {f(u.get('S_lag_rms_m'), 0)}, "
+                f"{f(u.get('growth_exponent'), 2)} |")
+    return "\n".join(lines) + "\n"
+
+
 def with_flow_settings(scenario, settings: list[str]):
     """``scenario`` with [flow] fields replaced from "KEY=VALUE" strings, each VALUE a TOML value
     typed and range-checked by the scenario file's own parser (shared.config.parse_section)."""
@@ -707,6 +855,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--particles", type=int, default=300, help="particles per validation drifter (calibration)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default=None, help="also write the JSON here")
+    ap.add_argument("--markdown", default=None, metavar="MD",
+                    help="also write the summary as docs/flowfit.md's tables (methods, calibration, goals, per truth)")
     ap.add_argument("--no-sequence", action="store_true",
                     help="skip the field sequences (the service's windows over the hour before and after t: "
                          "11 more fits per truth)")
@@ -725,7 +875,7 @@ def main(argv: list[str]) -> int:
                          "are kept, and runs that gave the paper's PSO different budgets are refused)")
     args = ap.parse_args(argv)
     if args.summarize:
-        return _summarize_files(args.summarize, args.out)
+        return _summarize_files(args.summarize, args.out, args.markdown)
     scenario = with_flow_settings(load_scenario(args.scenario), args.flow_set)
     t = scenario.clock_to_unix(args.t) if args.t else scenario.missions[0].start_s
     if args.truth_parts_only:
@@ -748,14 +898,18 @@ def main(argv: list[str]) -> int:
     out.update(summarize(out["per_truth"]))
     out["wall_s_total"] = time.perf_counter() - t_all
     out["load_average_1min_at_end"] = _load()
-    return _write(out, args.out)
+    return _write(out, args.out, args.markdown, None if args.skip_paper else args.paper_budget_s)
 
 
-def _write(out: dict, path: str | None) -> int:
+def _write(out: dict, path: str | None, markdown_path: str | None = None,
+           paper_budget_s: float | None = None) -> int:
+    from pathlib import Path
+
     text = json.dumps(_jsonable(out), indent=2)
     if path:
-        from pathlib import Path
         Path(path).write_text(text)
+    if markdown_path:
+        Path(markdown_path).write_text(markdown(json.loads(text), paper_budget_s))
     print(text)
     return 0
 
@@ -764,7 +918,7 @@ SOURCE_KEYS = ("t_valid", "deployment", "paper_budget_s", "flow_set", "flow", "c
                "load_average_1min_at_start", "load_average_1min_at_end")   # kept per source by --summarize
 
 
-def _summarize_files(paths: list[str], out_path: str | None) -> int:
+def _summarize_files(paths: list[str], out_path: str | None, markdown_path: str | None = None) -> int:
     """``--summarize``: the per-truth results of bench JSON files, pooled and summarised."""
     from pathlib import Path
 
@@ -798,4 +952,4 @@ def _summarize_files(paths: list[str], out_path: str | None) -> int:
         raise SystemExit(f"the runs used different [flow] settings ({sorted(map(list, settings))}; "
                          f"{len(configs)} resolved configurations): summarise them separately")
     return _write({"bench": "flowfit", "summarized_from": sources, "truths": len(per), "per_truth": per,
-                   **summarize(per)}, out_path)
+                   **summarize(per)}, out_path, markdown_path, next(iter(budgets), None))
