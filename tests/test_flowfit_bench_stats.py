@@ -153,6 +153,8 @@ def test_markdown_writes_the_docs_tables_from_a_summary_and_bolds_a_missed_goal(
     assert "0.90 (0.90..0.90)" in rows["**default (surrogate + correction, blended with IDW by `fit_idw_weight`)**"]
     # the goals: the default's ratio 0.9 misses the 0.8 mean goal (bold), the bound's 0.5 meets it
     assert rows["10 min, mean <= 0.8"].split(" | ")[1:] == ["**0.90**", "0.50 |"]
+    # the calibration goal: the largest deviation of the four cells (here the 60-min 90 % region, 0.75)
+    assert rows["calibration, largest deviation from nominal <= 0.1"].split(" | ")[1:] == ["**0.150**", "- |"]
     assert rows["seed 7"].startswith("| seed 7 | 7.2 / - / 8.0 |")            # per truth, missing values as "-"
     # the same tables from --summarize's --markdown
     p, md = tmp_path / "a.json", tmp_path / "a.md"

@@ -769,7 +769,7 @@ def markdown(doc: dict, paper_budget_s: float | None = None) -> str:
                      f"{per('position_error_60min_m')} | "
                      + ("-" if wall["mean"] is None else f"{wall['mean']:.1f} ({wall['max']:.1f})") + " |")
     if calib:
-        k = next(iter(calib.values()))["samples"]
+        k = max(c["samples"] for c in calib.values())
         lines += ["", f"| uncertainty ({k} validation-drifter positions per horizon; Wilson 95 %) | inside 50 % at "
                   "10 min | inside 90 % at 10 min | inside 50 % at 60 min | inside 90 % at 60 min |",
                   "| --- | --- | --- | --- | --- |"]
@@ -777,7 +777,8 @@ def markdown(doc: dict, paper_budget_s: float | None = None) -> str:
             c = calib[case]
             cells = [f"{c[f'inside_{q}_{h}']:.2f} ({c[f'inside_{q}_{h}_wilson95'][0]:.2f}.."
                      f"{c[f'inside_{q}_{h}_wilson95'][1]:.2f})" for h in ("10min", "60min") for q in ("50", "90")]
-            lines.append(f"| {CALIBRATION_LABELS.get(case, case)} | " + " | ".join(cells) + " |")
+            fewer = f" ({c['samples']} positions: the truths that ran it)" if c["samples"] != k else ""
+            lines.append(f"| {CALIBRATION_LABELS.get(case, case)}{fewer} | " + " | ".join(cells) + " |")
     goal_cols = [m for m in _ordered(ratios, METHOD_LABELS)
                  if m in ("default", "default_sequence") or m.startswith("bound_")]
     if goal_cols:
@@ -789,6 +790,15 @@ def markdown(doc: dict, paper_budget_s: float | None = None) -> str:
                 v = ratios[m].get(key, {}).get(stat)
                 cells.append("-" if v is None else (f"**{v:.2f}**" if v > limit else f"{v:.2f}"))
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        # the calibration goal: the largest |inside - nominal| of the four cells, for one field
+        # held and for the GCS's law (a field every T_u)
+        cells = []
+        for m in goal_cols:
+            c = calib.get({"default": "default_field_D_field", "default_sequence": "default_sequence_D_field"}.get(m, ""))
+            dev = None if not c else max(abs(c[f"inside_{q}_{h}"] - int(q) / 100)
+                                         for q in ("50", "90") for h in ("10min", "60min"))
+            cells.append("-" if dev is None else (f"**{dev:.3f}**" if dev > 0.1 else f"{dev:.3f}"))
+        lines.append("| calibration, largest deviation from nominal <= 0.1 | " + " | ".join(cells) + " |")
     per_truth = doc.get("per_truth", [])
     if per_truth and all("default" in p["methods"] for p in per_truth):
         lines += ["", "| truth | 10 min default / unblended / IDW m | 60 min default / unblended / IDW m | far field "
