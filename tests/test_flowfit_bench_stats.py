@@ -144,6 +144,8 @@ def test_markdown_writes_the_docs_tables_from_a_summary_and_bolds_a_missed_goal(
 
     per = [_truth(1.0, [0.1, 0.6], [0.3, 0.95], extra=True), _truth(2.0, [0.4, 0.8], [0.55, 0.2], extra=True)]
     per[0]["truth"] = {"seed": 7}
+    for p in per:
+        p["validation_nearest_fit_m"] = [300.0, 700.0]
     doc = {"per_truth": per, "first_truth": 0, "truths": 2, "flow": {"fit_idw_weight": 0.5}, **summarize(per)}
     text = markdown(doc, paper_budget_s=60.0)
     rows = {line.split(" | ")[0].lstrip("| "): line for line in text.splitlines() if line.startswith("| ")}
@@ -155,6 +157,9 @@ def test_markdown_writes_the_docs_tables_from_a_summary_and_bolds_a_missed_goal(
     assert rows["10 min, mean <= 0.8"].split(" | ")[1:] == ["**0.90**", "0.50 |"]
     # the calibration goal: the largest deviation of the four cells (here the 60-min 90 % region, 0.75)
     assert rows["calibration, largest deviation from nominal <= 0.1"].split(" | ")[1:] == ["**0.150**", "- |"]
+    # by validation drifter: the first (ranks 0.1, 0.4 at 10 min; 0.3, 0.55 at 60) and the second
+    assert rows["one field held, drifter 1 (300 m)"].split(" | ")[1:] == ["1.00", "1.00", "0.50", "1.00 |"]
+    assert rows["one field held, drifter 2 (700 m)"].split(" | ")[1:] == ["0.00", "1.00", "0.50", "0.50 |"]
     assert rows["seed 7"].startswith("| seed 7 | 7.2 / - / 8.0 |")            # per truth, missing values as "-"
     # the same tables from --summarize's --markdown
     p, md = tmp_path / "a.json", tmp_path / "a.md"

@@ -629,6 +629,20 @@ def summarize(per: list[dict]) -> dict:
                 calib[case][f"inside_{q}_{h}_wilson95"] = list(wilson_interval(k, len(ranks)))
                 calib[case]["samples"] = len(ranks)
     out: dict = {"summary": summary, "ratio_to_idw": ratios, "calibration": calib}
+    # the same by validation drifter (their order in each truth: by id), with how far each
+    # starts from the nearest fitting drifter: whether m is too wide near the drifters and
+    # too narrow away from them, or the reverse
+    n_val = {len(p.get("validation_nearest_fit_m", [])) for p in per}
+    if len(n_val) == 1 and (nv := n_val.pop()):
+        by = {}
+        for case in ("default_field_D_field", "default_sequence_D_field"):
+            rows = [p["uncertainty"][case] for p in per if case in p.get("uncertainty", {})]
+            if len(rows) != len(per):
+                continue
+            by[case] = [{"nearest_fit_m_mean": float(np.mean([p["validation_nearest_fit_m"][k] for p in per])),
+                         **{f"inside_{q}_{h}": float(np.mean([row[f"ranks_{h}"][k] <= int(q) / 100 for row in rows]))
+                            for h in ("10min", "60min") for q in ("50", "90")}} for k in range(nv)]
+        out["calibration_by_validation_drifter"] = by
     def calibrated(case: str) -> bool:
         dc = calib.get(case, {})
         return all(abs(dc.get(f"inside_{q}_{h}", math.nan) - int(q) / 100) <= 0.1
@@ -779,6 +793,17 @@ def markdown(doc: dict, paper_budget_s: float | None = None) -> str:
                      f"{c[f'inside_{q}_{h}_wilson95'][1]:.2f})" for h in ("10min", "60min") for q in ("50", "90")]
             fewer = f" ({c['samples']} positions: the truths that ran it)" if c["samples"] != k else ""
             lines.append(f"| {CALIBRATION_LABELS.get(case, case)}{fewer} | " + " | ".join(cells) + " |")
+    by = doc.get("calibration_by_validation_drifter") or {}
+    if by:
+        lines += ["", f"| by validation drifter ({n} positions per row; mean distance to the nearest fitting drifter at t) "
+                  "| inside 50 % at "
+                  "10 min | inside 90 % at 10 min | inside 50 % at 60 min | inside 90 % at 60 min |",
+                  "| --- | --- | --- | --- | --- |"]
+        for case, rows in by.items():
+            name = {"default_field_D_field": "one field held", "default_sequence_D_field": "the GCS's law"}[case]
+            for k, row in enumerate(rows):
+                lines.append(f"| {name}, drifter {k + 1} ({row['nearest_fit_m_mean']:.0f} m) | " + " | ".join(
+                    f"{row[f'inside_{q}_{h}']:.2f}" for h in ("10min", "60min") for q in ("50", "90")) + " |")
     goal_cols = [m for m in _ordered(ratios, METHOD_LABELS)
                  if m in ("default", "default_sequence") or m.startswith("bound_")]
     if goal_cols:
