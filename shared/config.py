@@ -123,6 +123,10 @@ class FlowConfig:
     min_fit_drifters: int = opt(3, "", "fewest fitting drifters for a fit", lo=1, hi=1000)
     D_estimator: str = opt("paper", "", "diffusion from the drift error S: paper S^2/(4 T_u), rao S^2/(2 T_u), "
                                         "mean_distance S^2/(pi T_u)", choices=("paper", "rao", "mean_distance"))
+    D_inflation: str = opt("additive", "", "how the fitting drifters' drift errors widen the spread's per-cell D "
+                                           "(services/flow_fit/uncertainty.py): additive (a uniform remainder "
+                                           "D_res), multiplicative (k x the spread's D), local (each drifter's own "
+                                           "remainder, interpolated)", choices=("additive", "multiplicative", "local"))
     D_min_m2s: float = opt(0.05, "m^2/s", "floor of the m-field diffusion (the scalar D always; the "
                                                  "per-cell D only before drift errors are measured)", lo=0.0, hi=1000.0)
     D_max_m2s: float = opt(20.0, "m^2/s", "cap of the m-field diffusion", lo=0.0, hi=10000.0)

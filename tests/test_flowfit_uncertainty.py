@@ -555,3 +555,37 @@ def test_windows_measure_the_sequence_exponent_from_the_last_lag_of_held_out_err
     p, S = w._sequence_growth(t)
     assert S == pytest.approx(4 * 0.01 * T_u)              # 5 T_u of +0.01, one of -0.01
     assert p == pytest.approx(2 * math.log(4 / 1) / math.log(K))
+
+
+def test_the_windows_widen_D_as_flow_D_inflation_says(scenario):
+    """The service's per-cell D follows [flow] D_inflation: the same two windows of fixes
+    from the sea simulator, additive (a uniform remainder over the spread's D) against
+    multiplicative (k x the spread's D: the ratio of the two D fields then varies over the
+    sea, since the spread does)."""
+    import dataclasses
+
+    from simulators.sea.truth import SeaTruthModel
+    from services.flow_fit.bench import with_flow_settings
+    from services.flow_fit.synthetic import truth_fixes
+    from services.flow_fit.windows import FlowWindows
+
+    with pytest.raises(SystemExit, match="choices|one of"):
+        with_flow_settings(scenario, ["D_inflation=inflated"])
+    mult = with_flow_settings(scenario, ["D_inflation=multiplicative"])
+    assert mult.flow.D_inflation == "multiplicative" and scenario.flow.D_inflation == "additive"
+    sc = dataclasses.replace(scenario, flow=dataclasses.replace(scenario.flow, ensemble_members=8))
+    t = sc.missions[0].start_s
+    T_u = float(sc.flow.T_u_s)
+    fixes, _ = truth_fixes(sc, SeaTruthModel(sc), "A", t - 2 * T_u - 60.0, t, seed=3)
+    D = {}
+    for name in ("additive", "multiplicative"):
+        s = dataclasses.replace(sc, flow=dataclasses.replace(sc.flow, D_inflation=name))
+        w = FlowWindows(s)
+        for f in fixes:
+            w.add_fix(f)
+        w.run(t - T_u)
+        out = w.run(t)
+        assert out.message is not None and np.size(out.message.D_field_m2s)
+        D[name] = np.asarray(out.message.D_field_m2s, float)[sc.grid.sea]
+    ratio = D["multiplicative"] / np.maximum(D["additive"], 1e-12)
+    assert np.ptp(ratio) > 0.1 and np.all(D["multiplicative"] > 0) and np.all(D["additive"] > 0)

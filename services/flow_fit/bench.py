@@ -401,7 +401,7 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
                                     "wall_s": r.wall_s}
         # uncertainty: the default's per-cell D, and the paper's scalar D, from the same hindcast
         err, starts = hindcast(r.u_mps, r.v_mps)
-        Dfield, D_res = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max)
+        Dfield, D_res = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, inflation=fl.D_inflation)
         S = float(np.mean(err)) if len(err) else math.nan
         D_paper = diffusion_from_scenario(sc, S, T_u)
         # D's growth past T_u, as the service measures it (services.flow_fit.service._growth):

@@ -140,12 +140,12 @@ def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_
         fit_k = de.roles != "validation"
         errs, starts = de.error_m[fit_k], de.start_xy_m[fit_k]
     D_field, D_res = diffusion_for_fit(scenario.grid, res, T_u, errs, starts, float(fl.D_min_m2s),
-                                       float(fl.D_max_m2s))
+                                       float(fl.D_max_m2s), inflation=fl.D_inflation)
     out.mkdir(parents=True, exist_ok=True)
     summary = {
         "scenario": scenario.name, "t_valid_s": t_end, "E_d_mps": res.E_d_mps,
         "validation_error_mps": res.validation_error_mps, "S_m": S, "S_validation_m": S_val, "D_m2s": D,
-        "D_estimator": fl.D_estimator, "method": res.method,
+        "D_estimator": fl.D_estimator, "D_inflation": fl.D_inflation, "method": res.method,
         "E_d_surrogate_mps": res.E_d_surrogate_mps,
         "cv": None if res.cv is None else {"lambda_mps": res.cv.lam_mps, "kind": res.cv.kind,
                                            "length_m": res.cv.length_m, "sigma_mps": res.cv.sigma_mps,

@@ -163,7 +163,7 @@ class FlowWindows:
             self.counters["fits_ok"] += 1
             fl = self.scenario.flow
             D_field, _ = diffusion_for_fit(self.scenario.grid, res, self.T_u, errs, starts, float(fl.D_min_m2s),
-                                           float(fl.D_max_m2s))
+                                           float(fl.D_max_m2s), inflation=fl.D_inflation)
             msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail,
                                  D_field_m2s=D_field, D_growth_exponent=p, S_lag_s=lag, S_lag_rms_m=S_lag,
                                  D_sequence_exponent=p_seq, S_sequence_rms_m=S_seq)
