@@ -82,6 +82,9 @@ class LandUnitConfig:
                                        "station's MWV/MWD wind sentences)", lo=1, hi=65535)
 
 
+D_INFLATIONS = ("additive", "multiplicative", "local")   # flow.D_inflation (services/flow_fit/uncertainty.py)
+
+
 @dataclass(frozen=True, kw_only=True)
 class FlowConfig:
     T_u_s: float = opt(600.0, "s", "flow update period (paper: 10 min)", lo=10.0, hi=86400.0)
@@ -126,7 +129,7 @@ class FlowConfig:
     D_inflation: str = opt("additive", "", "how the fitting drifters' drift errors widen the spread's per-cell D "
                                            "(services/flow_fit/uncertainty.py): additive (a uniform remainder "
                                            "D_res), multiplicative (k x the spread's D), local (each drifter's own "
-                                           "remainder, interpolated)", choices=("additive", "multiplicative", "local"))
+                                           "remainder, interpolated)", choices=D_INFLATIONS)
     D_min_m2s: float = opt(0.05, "m^2/s", "floor of the m-field diffusion (the scalar D always; the "
                                                  "per-cell D only before drift errors are measured)", lo=0.0, hi=1000.0)
     D_max_m2s: float = opt(20.0, "m^2/s", "cap of the m-field diffusion", lo=0.0, hi=10000.0)

@@ -308,7 +308,8 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     from services.flow_fit.fit import fit_flow, fit_plain_pso, sample_drifters
     from services.flow_fit.interpolate import idw_field, idw_points, idw_power_cv, loo_choice
     from services.flow_fit.synthetic import truth_fixes
-    from services.flow_fit.uncertainty import diffusion_for_fit, drift_particles, region_rank
+    from services.flow_fit.uncertainty import (diffusion_for_fit, diffusion_for_scenario_fit, drift_particles,
+                                               region_rank)
 
     sc = dataclasses.replace(scenario, truth=dataclasses.replace(scenario.truth, **overrides))
     fl = sc.flow
@@ -401,7 +402,7 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
                                     "wall_s": r.wall_s}
         # uncertainty: the default's per-cell D, and the paper's scalar D, from the same hindcast
         err, starts = hindcast(r.u_mps, r.v_mps)
-        Dfield, D_res = diffusion_for_fit(grid, r, T_u, err, starts, D_min, D_max, inflation=fl.D_inflation)
+        Dfield, D_res = diffusion_for_scenario_fit(sc, r, T_u, err, starts)
         S = float(np.mean(err)) if len(err) else math.nan
         D_paper = diffusion_from_scenario(sc, S, T_u)
         # D's growth past T_u, as the service measures it (services.flow_fit.service._growth):
@@ -586,6 +587,10 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
     return res
 
 
+# the calibration cases summarised by validation drifter, with their names in the docs
+BY_DRIFTER_CASES = {"default_field_D_field": "one field held", "default_sequence_D_field": "the GCS's law"}
+
+
 def summarize(per: list[dict]) -> dict:
     """Mean and spread over the truths ``per`` (run_truth's dicts) of every method they all
     have, the ratios to IDW (per truth, and of the means with the paired bootstrap
@@ -635,7 +640,7 @@ def summarize(per: list[dict]) -> dict:
     n_val = {len(p.get("validation_nearest_fit_m", [])) for p in per}
     if len(n_val) == 1 and (nv := n_val.pop()):
         by = {}
-        for case in ("default_field_D_field", "default_sequence_D_field"):
+        for case in BY_DRIFTER_CASES:
             rows = [p["uncertainty"][case] for p in per if case in p.get("uncertainty", {})]
             if len(rows) != len(per):
                 continue
@@ -800,7 +805,7 @@ def markdown(doc: dict, paper_budget_s: float | None = None) -> str:
                   "10 min | inside 90 % at 10 min | inside 50 % at 60 min | inside 90 % at 60 min |",
                   "| --- | --- | --- | --- | --- |"]
         for case, rows in by.items():
-            name = {"default_field_D_field": "one field held", "default_sequence_D_field": "the GCS's law"}[case]
+            name = BY_DRIFTER_CASES[case]
             for k, row in enumerate(rows):
                 lines.append(f"| {name}, drifter {k + 1} ({row['nearest_fit_m_mean']:.0f} m) | " + " | ".join(
                     f"{row[f'inside_{q}_{h}']:.2f}" for h in ("10min", "60min") for q in ("50", "90")) + " |")

@@ -43,7 +43,7 @@ from shared.scenario import load_scenario
 from services.flow_fit.drift import lagged_drift_error
 from services.flow_fit.fit import (METHODS, FitResult, FlowFitError, estimate_flow, flow_model, grid_spec,
                                    sample_window_s)
-from services.flow_fit.uncertainty import diffusion_for_fit
+from services.flow_fit.uncertainty import diffusion_for_scenario_fit
 from services.mission.fixes import parse_time, read_fixes
 
 log = logging.getLogger("valun.flowfit")
@@ -139,8 +139,7 @@ def run(scenario, fixes: list[DrifterFix], out: Path, budget_s: float | None, t_
         D = diffusion_from_scenario(scenario, S, T_u)
         fit_k = de.roles != "validation"
         errs, starts = de.error_m[fit_k], de.start_xy_m[fit_k]
-    D_field, D_res = diffusion_for_fit(scenario.grid, res, T_u, errs, starts, float(fl.D_min_m2s),
-                                       float(fl.D_max_m2s), inflation=fl.D_inflation)
+    D_field, D_res = diffusion_for_scenario_fit(scenario, res, T_u, errs, starts)
     out.mkdir(parents=True, exist_ok=True)
     summary = {
         "scenario": scenario.name, "t_valid_s": t_end, "E_d_mps": res.E_d_mps,

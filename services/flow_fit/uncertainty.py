@@ -69,6 +69,7 @@ from typing import Callable
 import numpy as np
 import scipy.linalg as sla
 
+from shared.config import D_INFLATIONS as INFLATIONS
 from shared.domain import SeaGrid
 from shared.drift import BALLISTIC_EXPONENT, DIFFUSIVE_EXPONENT, diffusion_factor, gridded_velocity, rk4_step
 
@@ -127,7 +128,6 @@ def bootstrap_spread(scenario, post, G: np.ndarray, r0: np.ndarray, z_hat: np.nd
                   n_members)
 
 
-INFLATIONS = ("additive", "multiplicative", "local")
 LOCAL_IDW_POWER = 2.0        # the "local" remainder's inverse-distance power
 INFLATION_MAX = 100.0        # the largest multiplicative inflation of the spread
 
@@ -192,8 +192,8 @@ def diffusion_for_fit(grid: SeaGrid, res, T_u_s: float, drift_errors_m=None, sta
     spread; with ``held_out`` also its cross-validated held-out error ``cv.score_mps`` as
     the variance floor, module docstring), the spread at the
     drifters' start points ``starts_xy_m`` [n, 2] taken from it. (None, None) when the fit
-    has no spread (``--method paper``). The one call the service, ``valun flowfit`` and the
-    bench make."""
+    has no spread (``--method paper``); ``diffusion_for_scenario_fit`` gives it the scenario's
+    floor, cap and inflation."""
     if res.u_std_mps is None:
         return None, None
     errs = None if drift_errors_m is None or len(drift_errors_m) == 0 else np.asarray(drift_errors_m, float)
@@ -206,6 +206,16 @@ def diffusion_for_fit(grid: SeaGrid, res, T_u_s: float, drift_errors_m=None, sta
     return diffusion_field(grid, res.u_std_mps, res.v_std_mps, T_u_s, errs, var0, D_min_m2s, D_max_m2s,
                            floor_always=floor_always, held_out_mps=s_cv, inflation=inflation,
                            starts_xy_m=None if starts_xy_m is None else np.asarray(starts_xy_m, float).reshape(-1, 2))
+
+
+def diffusion_for_scenario_fit(scenario, res, T_u_s: float, drift_errors_m=None,
+                               starts_xy_m=None) -> tuple[np.ndarray | None, float | None]:
+    """``diffusion_for_fit`` with the scenario's [flow] floor, cap and inflation
+    (D_min_m2s, D_max_m2s, D_inflation): the per-cell D the service, ``valun flowfit``
+    and the bench's default publish."""
+    fl = scenario.flow
+    return diffusion_for_fit(scenario.grid, res, T_u_s, drift_errors_m, starts_xy_m, float(fl.D_min_m2s),
+                             float(fl.D_max_m2s), inflation=fl.D_inflation)
 
 
 def drift_particles(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray, D_m2s, xy0_m: np.ndarray,

@@ -10,7 +10,7 @@ fixes and, for the window ending at mission time t (s):
 - measures the drift error S of the previous good field over [t - T_u, t] (the paper's
   S: every drifter advected from its fix T_u ago, ``lagged_drift_error``), the paper's
   scalar D = S^2 / (4 T_u) (``diffusion_from_scenario``) and the per-cell D field
-  (``diffusion_for_fit``: the fit's spread and the fitting drifters' drift errors);
+  (``diffusion_for_scenario_fit``: the fit's spread and the fitting drifters' drift errors);
 - measures the growth exponent p of D past T_u from the fields it published about
   ``flow.growth_lag_s`` ago (``growth_exponent``; ballistic 2 until one that old exists),
   and the sequence exponent p_seq from the leave-one-drifter-out errors of the fields it
@@ -37,7 +37,7 @@ from shared.messages import DrifterFix, FlowField, FlowStatus
 
 from services.flow_fit.drift import held_out_sequence_error, lagged_drift_error
 from services.flow_fit.fit import FitResult, FlowFitError, estimate_flow, grid_spec, sample_window_s
-from services.flow_fit.uncertainty import diffusion_for_fit
+from services.flow_fit.uncertainty import diffusion_for_scenario_fit
 
 log = logging.getLogger("valun.flow-fit")
 MAX_FIELD_SPEED_MPS = 3.0
@@ -161,9 +161,7 @@ class FlowWindows:
                             "D_sequence_exponent": p_seq, "S_sequence_rms_m": S_seq}
         if status == FlowStatus.OK and res is not None:
             self.counters["fits_ok"] += 1
-            fl = self.scenario.flow
-            D_field, _ = diffusion_for_fit(self.scenario.grid, res, self.T_u, errs, starts, float(fl.D_min_m2s),
-                                           float(fl.D_max_m2s), inflation=fl.D_inflation)
+            D_field, _ = diffusion_for_scenario_fit(self.scenario, res, self.T_u, errs, starts)
             msg = res.to_message(t, self.grid_spec, S_all, S_val, D, self.window, detail=detail,
                                  D_field_m2s=D_field, D_growth_exponent=p, S_lag_s=lag, S_lag_rms_m=S_lag,
                                  D_sequence_exponent=p_seq, S_sequence_rms_m=S_seq)
