@@ -83,6 +83,7 @@ class LandUnitConfig:
 
 
 D_INFLATIONS = ("additive", "multiplicative", "local")   # flow.D_inflation (services/flow_fit/uncertainty.py)
+SEQUENCE_POOLINGS = ("rms", "per_drifter")   # flow.sequence_pooling (services/flow_fit/drift.py)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -137,6 +138,11 @@ class FlowConfig:
                                            "advected to now) that measures how D grows with a field's age past "
                                            "T_u (shared.drift.growth_exponent); 0: ballistic growth always",
                               lo=0.0, hi=86400.0)
+    sequence_pooling: str = opt("per_drifter", "", "how the sequence exponent p_seq pools the drifters' held-out "
+                                                   "errors (services/flow_fit/drift.py): per_drifter (the mean of "
+                                                   "each drifter's own exponent; chosen by a rule on tuning truths, "
+                                                   "docs/flowfit.md) or rms (the RMS one-window and whole-lag errors "
+                                                   "over the drifters, before 22 Dec)", choices=SEQUENCE_POOLINGS)
 
 
 @dataclass(frozen=True, kw_only=True)

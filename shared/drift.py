@@ -94,8 +94,9 @@ def diffusion_factor(age_s: float, since_release_s: float | None, T_u_s: float,
     drifters, the same model), a parcel carried through them drifts off faster than a
     random walk, <r^2>(tau) = 4 D T_u (tau / T_u)^p_seq over the time tau since its position
     was known; the flow fit measures p_seq from the leave-one-drifter-out errors of the fields
-    it published over the growth lag, summed along the drifters' paths (``growth_exponent`` on
-    those errors, services.flow_fit.drift.held_out_sequence_error). p_seq = 1 (the
+    it published over the growth lag, summed along the drifters' paths (``growth_exponent`` of
+    each drifter's errors, averaged over the drifters as flow.sequence_pooling says,
+    services.flow_fit.drift.held_out_sequence_exponent). p_seq = 1 (the
     default, independent errors) gives the field's own law alone."""
     f = diffusion_growth(age_s, T_u_s, exponent)
     if since_release_s is None or not math.isfinite(float(since_release_s)):

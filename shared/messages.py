@@ -180,8 +180,10 @@ class FlowField:
     S_lag_s: float = math.nan
     S_lag_rms_m: float = math.nan
     # how D grows with the time since m's release when a new field arrives every T_u
-    # (shared.drift.diffusion_factor): the exponent p_seq measured from the fitting drifters
-    # carried through the fields published over the last S_lag_s (S_sequence_rms_m); 1 (the
+    # (shared.drift.diffusion_factor): the exponent p_seq measured from the fitting drifters'
+    # leave-one-drifter-out errors summed along their paths through the fields published over
+    # the last S_lag_s (each drifter's exponent, averaged: flow.sequence_pooling; the RMS
+    # K-window error S_sequence_rms_m); 1 (the
     # default: successive fields' errors independent, no growth) in a message that does not
     # measure it; the flow fit publishes 2 (ballistic) and NaN until it has the fields
     D_sequence_exponent: float = 1.0

@@ -539,6 +539,48 @@ def test_the_sequence_error_of_persisting_held_out_errors_grows_ballistically_of
     assert held_out_sequence_error([], T_u)[2] == 0
 
 
+def test_the_sequence_exponent_pooled_per_drifter_gives_each_drifter_one_vote():
+    """flow.sequence_pooling: RMS pooling is decided by the drifter with the largest held-out
+    error (an edge drifter's extrapolation); per_drifter is the mean of each one's exponent."""
+    from services.flow_fit.drift import held_out_sequence_error, held_out_sequence_exponent
+    from shared.drift import growth_exponent
+    T_u, K = 600.0, 6
+    # drifter 1: a large error that persists (p = 2); drifter 2: a small one that alternates
+    # in sign, so that it nearly cancels along the path (p clipped to 1, independent errors' value)
+    wins = [{1: np.array([0.08, 0.0]), 2: np.array([0.0, 0.001 + 0.01 * (-1) ** k])} for k in range(K)]
+    S1, SK, n = held_out_sequence_error(wins, T_u)
+    p_rms, SK_rms, n_rms = held_out_sequence_exponent(wins, T_u, pooling="rms")
+    assert (SK_rms, n_rms) == (SK, n) and p_rms == pytest.approx(growth_exponent(S1, SK, T_u, K * T_u))
+    assert p_rms > 1.95
+    p_pd, SK_pd, n_pd = held_out_sequence_exponent(wins, T_u, pooling="per_drifter")
+    assert (SK_pd, n_pd) == (SK, 2) and p_pd == pytest.approx(0.5 * (2.0 + 1.0))
+    # durations weight the path's sum the same way for both poolings
+    durs = [T_u] * (K - 2) + [2 * T_u, T_u]
+    assert held_out_sequence_exponent(wins, T_u, durs, "per_drifter")[1] == pytest.approx(
+        held_out_sequence_error(wins, T_u, durs)[1])
+    assert math.isnan(held_out_sequence_exponent([], T_u, pooling="per_drifter")[0])
+    exact = [{1: np.array([0.08, 0.0]), 2: np.array([0.0, 0.01 * (-1) ** k])} for k in range(K)]
+    assert held_out_sequence_exponent(exact, T_u, pooling="per_drifter")[0] == pytest.approx(1.5)
+    with pytest.raises(ValueError):
+        held_out_sequence_exponent(wins, T_u, pooling="median")
+
+
+def test_the_windows_pool_the_sequence_exponent_as_flow_sequence_pooling_says(scenario):
+    import dataclasses
+    from services.flow_fit.windows import FlowWindows
+    t = scenario.missions[0].start_s
+    ps = {}
+    for pooling in ("rms", "per_drifter"):
+        sc = dataclasses.replace(scenario, flow=dataclasses.replace(scenario.flow, sequence_pooling=pooling))
+        w = FlowWindows(sc)
+        K = int(round(w.growth_lag_s / w.T_u))
+        w.held_out.extend((t - (K - k) * w.T_u, {1: np.array([0.08, 0.0]),
+                                                  2: np.array([0.0, 0.001 + 0.01 * (-1) ** k])})
+                          for k in range(K))
+        ps[pooling] = w._sequence_growth(t)[0]
+    assert ps["rms"] > 1.95 and ps["per_drifter"] == pytest.approx(1.5)
+
+
 def test_windows_measure_the_sequence_exponent_from_the_last_lag_of_held_out_errors(scenario):
     from services.flow_fit.windows import FlowWindows
     w = FlowWindows(scenario)

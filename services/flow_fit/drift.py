@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.domain import SeaGrid
-from shared.drift import advect_rk4
+from shared.config import SEQUENCE_POOLINGS
+from shared.drift import GROWTH_EXPONENT_RANGE, advect_rk4, growth_exponent
 
 
 @dataclass
@@ -90,6 +91,24 @@ def lagged_drift_error(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray,
 
 
 
+def _held_out_paths(windows: list[dict[int, np.ndarray]], T_u_s: float, durations_s: list[float] | None):
+    """(one-window errors of every drifter in every window m, {drifter id in every window:
+    (its one-window errors m, its K-window error m)}, durations s); ``held_out_sequence_error``."""
+    d = [T_u_s] * len(windows) if durations_s is None else [float(x) for x in durations_s]
+    if len(d) != len(windows):
+        raise ValueError(f"{len(d)} durations for {len(windows)} windows")
+    if not windows:
+        return [], {}, d
+    common = set(windows[0])
+    for w in windows[1:]:
+        common &= set(w)
+    one = [np.hypot(*np.asarray(e, float)) * T_u_s for w in windows for e in w.values()]
+    paths = {i: ([float(np.hypot(*np.asarray(w[i], float))) * T_u_s for w in windows],
+                 float(np.hypot(*np.sum([dk * np.asarray(w[i], float) for dk, w in zip(d, windows)], axis=0))))
+             for i in sorted(common)}
+    return one, paths, d
+
+
 def held_out_sequence_error(windows: list[dict[int, np.ndarray]], T_u_s: float,
                             durations_s: list[float] | None = None) -> tuple[float, float, int]:
     """How the error of a parcel carried through one field after another grows, measured
@@ -106,17 +125,35 @@ def held_out_sequence_error(windows: list[dict[int, np.ndarray]], T_u_s: float,
     2 when the errors persist from field to field and 1 when they are independent. The fit's
     own drifters carried through the fields (in-sample: each field was fitted to them) would
     show errors that do not persist; the held-out ones are what a target between them sees."""
-    if not windows:
+    one, paths, _ = _held_out_paths(windows, T_u_s, durations_s)
+    if not paths or not one:
         return math.nan, math.nan, 0
-    common = set(windows[0])
-    for w in windows[1:]:
-        common &= set(w)
-    one = [np.hypot(*np.asarray(e, float)) * T_u_s for w in windows for e in w.values()]
-    if not common or not one:
+    tot = [k for _, k in paths.values()]
+    return float(np.sqrt(np.mean(np.square(one)))), float(np.sqrt(np.mean(np.square(tot)))), len(paths)
+
+
+def held_out_sequence_exponent(windows: list[dict[int, np.ndarray]], T_u_s: float,
+                               durations_s: list[float] | None = None,
+                               pooling: str = "rms") -> tuple[float, float, int]:
+    """(p_seq, S_K m, n): the sequence exponent from ``held_out_sequence_error``'s errors,
+    pooled over the drifters present in every window as ``pooling`` says (flow.sequence_pooling):
+    "rms": shared.drift.growth_exponent of the RMS one-window and K-window errors, which
+    weights each drifter's persistence by its error squared (the edge drifters, whose
+    held-out errors are extrapolations, decide it); "per_drifter": the mean of each drifter's
+    own exponent (its one-window RMS and its K-window error), one vote each: the magnitude
+    of the error is the per-cell D's, p_seq only how it persists. S_K is the RMS K-window
+    error either way; (NaN, NaN, 0) without a drifter in every window."""
+    if pooling not in SEQUENCE_POOLINGS:
+        raise ValueError(f"pooling must be one of {SEQUENCE_POOLINGS}, got {pooling!r}")
+    one, paths, d = _held_out_paths(windows, T_u_s, durations_s)
+    if not paths or not one:
         return math.nan, math.nan, 0
-    d = [T_u_s] * len(windows) if durations_s is None else [float(x) for x in durations_s]
-    if len(d) != len(windows):
-        raise ValueError(f"{len(d)} durations for {len(windows)} windows")
-    tot = [np.hypot(*np.sum([dk * np.asarray(w[i], float) for dk, w in zip(d, windows)], axis=0))
-           for i in sorted(common)]
-    return float(np.sqrt(np.mean(np.square(one)))), float(np.sqrt(np.mean(np.square(tot)))), len(common)
+    lag = float(sum(d))
+    S_K = float(np.sqrt(np.mean(np.square([k for _, k in paths.values()]))))
+    if pooling == "rms":
+        p = growth_exponent(float(np.sqrt(np.mean(np.square(one)))), S_K, T_u_s, lag)
+    else:
+        lo = GROWTH_EXPONENT_RANGE[0]       # a drifter whose errors cancelled along its path exactly
+        p = float(np.mean([growth_exponent(float(np.sqrt(np.mean(np.square(o)))), k, T_u_s, lag)
+                           if k > 0 else lo for o, k in paths.values()]))
+    return p, S_K, len(paths)

@@ -14,7 +14,7 @@ fixes and, for the window ending at mission time t (s):
 - measures the growth exponent p of D past T_u from the fields it published about
   ``flow.growth_lag_s`` ago (``growth_exponent``; ballistic 2 until one that old exists),
   and the sequence exponent p_seq from the leave-one-drifter-out errors of the fields it
-  published over that lag, carried along the drifters' paths (``held_out_sequence_error``:
+  published over that lag, carried along the drifters' paths (``held_out_sequence_exponent``:
   how m's error grows with its age while a new field arrives every T_u,
   shared.drift.diffusion_factor);
 - returns the FlowField to publish: the new field, or after a bad window (too few
@@ -35,7 +35,7 @@ import numpy as np
 from shared.drift import BALLISTIC_EXPONENT, diffusion_from_scenario, growth_exponent
 from shared.messages import DrifterFix, FlowField, FlowStatus
 
-from services.flow_fit.drift import held_out_sequence_error, lagged_drift_error
+from services.flow_fit.drift import held_out_sequence_exponent, lagged_drift_error
 from services.flow_fit.fit import FitResult, FlowFitError, estimate_flow, grid_spec, sample_window_s
 from services.flow_fit.uncertainty import diffusion_for_scenario_fit
 
@@ -275,8 +275,8 @@ class FlowWindows:
         """(sequence exponent p_seq, RMS error m after the lag): from the leave-one-drifter-out
         errors of the fields in force over the last flow.growth_lag_s (each for as long as
         it was: a window a slow fit skipped leaves the one before in force), carried along
-        the drifters' paths (``held_out_sequence_error``; shared.drift.growth_exponent of the
-        one-window and the whole-lag errors); (2, NaN) until the fields kept reach back to
+        the drifters' paths (``held_out_sequence_exponent``, pooled over the drifters as
+        flow.sequence_pooling says); (2, NaN) until the fields kept reach back to
         the lag (the oldest in force then is at most T_u / 2 younger) with at least two of
         them and a drifter in all: ballistic, the cautious choice."""
         none = (BALLISTIC_EXPONENT, math.nan)
@@ -294,10 +294,11 @@ class FlowWindows:
                 durs.append(d)
         if len(wins) < 2 or wins[0][0] > t0 + 0.5 * self.T_u:
             return none
-        S1, SK, n = held_out_sequence_error([e[1] for e in wins], self.T_u, durs)
-        if n == 0 or not (math.isfinite(S1) and math.isfinite(SK)):
+        p, SK, n = held_out_sequence_exponent([e[1] for e in wins], self.T_u, durs,
+                                              self.scenario.flow.sequence_pooling)
+        if n == 0 or not (math.isfinite(p) and math.isfinite(SK)):
             return none
-        return growth_exponent(S1, SK, self.T_u, float(sum(durs))), SK
+        return p, SK
 
     def _growth(self, hist: dict[int, list[tuple[float, float, float]]], roles: dict[int, str], t: float,
                 errs_short: np.ndarray) -> tuple[float, float, float]:
