@@ -145,15 +145,14 @@ def held_out_sequence_exponent(windows: list[dict[int, np.ndarray]], T_u_s: floa
     error either way; (NaN, NaN, 0) without a drifter in every window."""
     if pooling not in SEQUENCE_POOLINGS:
         raise ValueError(f"pooling must be one of {SEQUENCE_POOLINGS}, got {pooling!r}")
-    one, paths, d = _held_out_paths(windows, T_u_s, durations_s)
-    if not paths or not one:
+    S_1, S_K, n = held_out_sequence_error(windows, T_u_s, durations_s)
+    if n == 0:
         return math.nan, math.nan, 0
+    _, paths, d = _held_out_paths(windows, T_u_s, durations_s)
     lag = float(sum(d))
-    S_K = float(np.sqrt(np.mean(np.square([k for _, k in paths.values()]))))
     if pooling == "rms":
-        p = growth_exponent(float(np.sqrt(np.mean(np.square(one)))), S_K, T_u_s, lag)
-    else:
-        lo = GROWTH_EXPONENT_RANGE[0]       # a drifter whose errors cancelled along its path exactly
-        p = float(np.mean([growth_exponent(float(np.sqrt(np.mean(np.square(o)))), k, T_u_s, lag)
-                           if k > 0 else lo for o, k in paths.values()]))
-    return p, S_K, len(paths)
+        return growth_exponent(S_1, S_K, T_u_s, lag), S_K, n
+    lo = GROWTH_EXPONENT_RANGE[0]       # a drifter whose errors cancelled along its path exactly
+    p = float(np.mean([growth_exponent(float(np.sqrt(np.mean(np.square(o)))), k, T_u_s, lag)
+                       if k > 0 else lo for o, k in paths.values()]))
+    return p, S_K, n
