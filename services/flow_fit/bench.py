@@ -589,6 +589,17 @@ def run_truth(scenario, overrides: dict, deployment: str, t: float, paper_budget
 
 # the calibration cases summarised by validation drifter, with their names in the docs
 BY_DRIFTER_CASES = {"default_field_D_field": "one field held", "default_sequence_D_field": "the GCS's law"}
+# the issue's calibration goal: every cell within this of its nominal coverage, scored on the
+# calibration case of each estimate (one field held; a field every T_u, the GCS's law)
+CALIBRATION_GOAL = 0.1
+GOAL_CALIBRATION_CASES = {"default": "default_field_D_field", "default_sequence": "default_sequence_D_field"}
+
+
+def calibration_deviation(cells: dict) -> float:
+    """The largest |inside - nominal| of a calibration case's four cells (50 % and 90 % at 10
+    and 60 minutes; ``summarize``'s ``calibration`` entries); NaN when a cell is missing."""
+    return max(abs(cells.get(f"inside_{q}_{h}", math.nan) - int(q) / 100)
+               for q in ("50", "90") for h in ("10min", "60min"))
 
 
 def summarize(per: list[dict]) -> dict:
@@ -649,14 +660,12 @@ def summarize(per: list[dict]) -> dict:
                             for h in ("10min", "60min") for q in ("50", "90")}} for k in range(nv)]
         out["calibration_by_validation_drifter"] = by
     def calibrated(case: str) -> bool:
-        dc = calib.get(case, {})
-        return all(abs(dc.get(f"inside_{q}_{h}", math.nan) - int(q) / 100) <= 0.1
-                   for q in ("50", "90") for h in ("10min", "60min"))
+        return calibration_deviation(calib.get(case, {})) <= CALIBRATION_GOAL
 
     if "default" in ratios:      # not in a --bounds-only run
         out["goals"] = {
             **accuracy_goals(ratios["default"]),
-            "calibration_within_0.1": calibrated("default_field_D_field"),
+            "calibration_within_0.1": calibrated(GOAL_CALIBRATION_CASES["default"]),
             "wall_le_60s_per_window": summary["default"]["wall_s"]["max"] <= 60.0,
         }
     # the same accuracy goals scored on the bounds (they read the truth): a goal that even
@@ -666,7 +675,7 @@ def summarize(per: list[dict]) -> dict:
     if "default_sequence" in ratios:
         # the position goals for what the GCS's m sees (a new field every T_u, against IDW's sequence)
         out["goals_sequence"] = {**accuracy_goals(ratios["default_sequence"]),
-                                 "calibration_within_0.1": calibrated("default_sequence_D_field")}
+                                 "calibration_within_0.1": calibrated(GOAL_CALIBRATION_CASES["default_sequence"])}
     return out
 
 
@@ -824,10 +833,9 @@ def markdown(doc: dict, paper_budget_s: float | None = None) -> str:
         # held and for the GCS's law (a field every T_u)
         cells = []
         for m in goal_cols:
-            c = calib.get({"default": "default_field_D_field", "default_sequence": "default_sequence_D_field"}.get(m, ""))
-            dev = None if not c else max(abs(c[f"inside_{q}_{h}"] - int(q) / 100)
-                                         for q in ("50", "90") for h in ("10min", "60min"))
-            cells.append("-" if dev is None else (f"**{dev:.3f}**" if dev > 0.1 else f"{dev:.3f}"))
+            c = calib.get(GOAL_CALIBRATION_CASES.get(m, ""))
+            dev = calibration_deviation(c) if c else None
+            cells.append("-" if dev is None else (f"**{dev:.3f}**" if dev > CALIBRATION_GOAL else f"{dev:.3f}"))
         lines.append("| calibration, largest deviation from nominal <= 0.1 | " + " | ".join(cells) + " |")
     per_truth = doc.get("per_truth", [])
     if per_truth and all("default" in p["methods"] for p in per_truth):

@@ -91,6 +91,10 @@ def lagged_drift_error(grid: SeaGrid, u_mps: np.ndarray, v_mps: np.ndarray,
 
 
 
+def _rms(x) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
 def _held_out_paths(windows: list[dict[int, np.ndarray]], T_u_s: float, durations_s: list[float] | None):
     """(one-window errors of every drifter in every window m, {drifter id in every window:
     (its one-window errors m, its K-window error m)}, durations s); ``held_out_sequence_error``."""
@@ -128,8 +132,7 @@ def held_out_sequence_error(windows: list[dict[int, np.ndarray]], T_u_s: float,
     one, paths, _ = _held_out_paths(windows, T_u_s, durations_s)
     if not paths or not one:
         return math.nan, math.nan, 0
-    tot = [k for _, k in paths.values()]
-    return float(np.sqrt(np.mean(np.square(one)))), float(np.sqrt(np.mean(np.square(tot)))), len(paths)
+    return _rms(one), _rms([k for _, k in paths.values()]), len(paths)
 
 
 def held_out_sequence_exponent(windows: list[dict[int, np.ndarray]], T_u_s: float,
@@ -145,14 +148,12 @@ def held_out_sequence_exponent(windows: list[dict[int, np.ndarray]], T_u_s: floa
     error either way; (NaN, NaN, 0) without a drifter in every window."""
     if pooling not in SEQUENCE_POOLINGS:
         raise ValueError(f"pooling must be one of {SEQUENCE_POOLINGS}, got {pooling!r}")
-    S_1, S_K, n = held_out_sequence_error(windows, T_u_s, durations_s)
-    if n == 0:
+    one, paths, d = _held_out_paths(windows, T_u_s, durations_s)
+    if not paths or not one:
         return math.nan, math.nan, 0
-    _, paths, d = _held_out_paths(windows, T_u_s, durations_s)
-    lag = float(sum(d))
+    lag, S_K = float(sum(d)), _rms([k for _, k in paths.values()])
     if pooling == "rms":
-        return growth_exponent(S_1, S_K, T_u_s, lag), S_K, n
+        return growth_exponent(_rms(one), S_K, T_u_s, lag), S_K, len(paths)
     lo = GROWTH_EXPONENT_RANGE[0]       # a drifter whose errors cancelled along its path exactly
-    p = float(np.mean([growth_exponent(float(np.sqrt(np.mean(np.square(o)))), k, T_u_s, lag)
-                       if k > 0 else lo for o, k in paths.values()]))
-    return p, S_K, n
+    p = float(np.mean([growth_exponent(_rms(o), k, T_u_s, lag) if k > 0 else lo for o, k in paths.values()]))
+    return p, S_K, len(paths)
